@@ -1,0 +1,1 @@
+"""Compiled host kernels used behind the public JAX API."""

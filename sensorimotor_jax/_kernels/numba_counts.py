@@ -1,0 +1,31 @@
+"""numba CPU kernel for transition counts (imported lazily; numba is optional at import)."""
+
+import numba
+import numpy as np
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def count_rows(rows, cols, motor, out):
+    """out[motor[t], rows[t, a], cols[t, b]] += 1 for all t, a, b, in place.
+
+    One thread per pre-saccadic RF a: thread a only touches rows ``rows[:, a]``, a
+    (Q, N^a, S) slab of ``out`` that stays in cache, so no two threads write the same cell.
+
+    Args:
+      rows, cols: (T, A) int32 global state indices (state + offset of its RF).
+      motor: (T,) int32 saccade indices.
+      out: (Q, S, S) int32 accumulator, updated in place.
+    """
+    t_len, n_rf = rows.shape
+    for a in numba.prange(n_rf):
+        for t in range(t_len):
+            r = rows[t, a]
+            slab = out[motor[t], r]
+            for b in range(n_rf):
+                slab[cols[t, b]] += 1
+    return out
+
+
+def _warmup():
+    out = np.zeros((1, 2, 2), np.int32)
+    count_rows(np.zeros((1, 1), np.int32), np.zeros((1, 1), np.int32), np.zeros(1, np.int32), out)

@@ -1,0 +1,316 @@
+"""Exact sensorimotor transition counts, with one public entry point and several kernels.
+
+``counts[q, off[a] + i, off[b] + j]`` is the number of saccades ``t`` with
+``motor[t] == q``, ``pre[t, a] == i`` and ``post[t, b] == j``, where ``off`` is the
+exclusive cumulative sum of the per-RF numbers of states. Block ``(q, a, b)`` of this
+``(Q, S, S)`` array is the paper's block of the predictive model.
+
+Kernels (``backend=``):
+
+* ``"numba"``: a compiled CPU loop, one thread per pre-saccadic RF ``a``, each filling
+  its own rows (a ``(Q, N^a, S)`` table that stays in cache). The default on CPU.
+* ``"onehot"``: multi-hot bf16 matrices multiplied with float32 accumulation on the
+  matrix units, exact while a chunk has fewer than 2^24 saccades. The default on GPU/TPU.
+* ``"scatter"``: plain JAX ``.at[].add``; portable reference, jittable.
+
+Totals over many chunks are held in a :class:`CountsState` as two int32 arrays
+(``low`` and ``high``, value = high * 2^30 + low), so a cell stays exact far past 2^31
+without 64-bit JAX.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Int
+
+__all__ = [
+    "BACKENDS",
+    "CountsState",
+    "counts_init",
+    "counts_update",
+    "counts_total",
+    "default_backend",
+    "transition_counts",
+    "validate_transitions",
+]
+
+BACKENDS = ("auto", "numba", "onehot", "scatter")
+_CARRY_BITS = 30
+_CARRY_LIMIT = 1 << _CARRY_BITS
+_ONEHOT_MAX_T = 1 << 24  # float32 accumulation is exact below this many rows
+_SCATTER_BLOCK = 2048  # saccades per scatter step (bounds the index buffer)
+
+
+# --------------------------------------------------------------------- validation
+def _offsets(n_states: Sequence[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(np.int32)
+
+
+def validate_transitions(pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int) -> None:
+    """Check shapes, dtypes and ranges of a batch of transitions; raise ``ValueError``.
+
+    Args:
+      pre, post: (T, A) integer states before and after each saccade.
+      motor: (T,) integer saccade indices.
+      n_states: A ints, the states of each RF.
+      n_motors: number of saccades Q.
+
+    Raises:
+      ValueError: naming the argument and what is wrong with it.
+    """
+    n_states = tuple(int(n) for n in n_states)
+    if len(n_states) == 0 or min(n_states) < 1:
+        raise ValueError(f"n_states must be a non-empty list of positive ints; got {list(n_states)}.")
+    if int(n_motors) < 1:
+        raise ValueError(f"n_motors must be >= 1; got {n_motors}.")
+    n_rf = len(n_states)
+    for name, x in (("pre", pre), ("post", post)):
+        if not hasattr(x, "shape") or len(x.shape) != 2 or x.shape[1] != n_rf:
+            shape = getattr(x, "shape", type(x).__name__)
+            raise ValueError(f"{name} must have shape (T, A) with A = len(n_states) = {n_rf}; got {shape}.")
+    if not hasattr(motor, "shape") or len(motor.shape) != 1:
+        raise ValueError(f"motor must have shape (T,); got {getattr(motor, 'shape', type(motor).__name__)}.")
+    if not (pre.shape[0] == post.shape[0] == motor.shape[0]):
+        raise ValueError(
+            f"pre, post and motor must have the same length T; got {pre.shape[0]}, {post.shape[0]}, {motor.shape[0]}."
+        )
+    if pre.shape[0] >= 2**31 - 1:
+        raise ValueError("at most 2^31 - 2 transitions per call; split the data and use counts_update.")
+    for name, x in (("pre", pre), ("post", post), ("motor", motor)):
+        if not jnp.issubdtype(x.dtype, jnp.integer):
+            raise ValueError(f"{name} must be an integer array; got dtype {x.dtype}.")
+    if isinstance(pre, jax.core.Tracer) or isinstance(post, jax.core.Tracer) or isinstance(motor, jax.core.Tracer):
+        return  # values are unknown under tracing; the caller vouches for the ranges
+    if pre.shape[0] == 0:
+        return
+    m = np.asarray(motor)
+    if m.min() < 0 or m.max() >= n_motors:
+        bad = int(np.flatnonzero((m < 0) | (m >= n_motors))[0])
+        raise ValueError(f"motor[{bad}] = {int(m[bad])} is out of range [0, {n_motors}) (n_motors = {n_motors}).")
+    limit = np.asarray(n_states)
+    for name, x in (("pre", pre), ("post", post)):
+        x = np.asarray(x)
+        bad = (x < 0) | (x >= limit[None, :])
+        if bad.any():
+            t, a = (int(v) for v in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{name}[{t}, {a}] = {int(x[t, a])} is out of range: RF {a} has n_states[{a}] = "
+                f"{limit[a]} states (valid 0..{limit[a] - 1})."
+            )
+
+
+# --------------------------------------------------------------------- kernels
+def _numba_kernel():
+    from sensorimotor_jax._kernels.numba_counts import count_rows
+
+    return count_rows
+
+
+def _numba_available() -> bool:
+    try:
+        _numba_kernel()
+    except ImportError:
+        return False
+    return True
+
+
+def default_backend() -> str:
+    """The kernel ``"auto"`` picks: numba on CPU when it is installed, else onehot."""
+    if jax.default_backend() == "cpu":
+        return "numba" if _numba_available() else "scatter"
+    return "onehot"
+
+
+def _resolve(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}.")
+    return default_backend() if backend == "auto" else backend
+
+
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors"), donate_argnums=0)
+def _scatter_add(low, pre, post, motor, *, n_states, n_motors):
+    """low + counts of the batch, by plain scatter-add in blocks of saccades."""
+    s = sum(n_states)
+    off = jnp.asarray(_offsets(n_states))
+    t, a = pre.shape
+    pad = (-t) % _SCATTER_BLOCK
+    valid = jnp.arange(t + pad) < t
+    rows = jnp.pad(pre.astype(jnp.int32) + off[None], ((0, pad), (0, 0)))
+    cols = jnp.pad(post.astype(jnp.int32) + off[None], ((0, pad), (0, 0)))
+    mot = jnp.where(valid, jnp.pad(motor.astype(jnp.int32), (0, pad)), n_motors)  # n_motors: dropped
+    shape = (-1, _SCATTER_BLOCK)
+
+    def step(flat, block):
+        r, c, m = block
+        idx = (m[:, None, None] * s + r[:, :, None]) * s + c[:, None, :]
+        return flat.at[idx.reshape(-1)].add(1, mode="drop"), None
+
+    blocks = (rows.reshape(shape + (a,)), cols.reshape(shape + (a,)), mot.reshape(shape))
+    flat, _ = jax.lax.scan(step, low.reshape(-1), blocks)
+    return flat.reshape(low.shape)
+
+
+def _multi_hot(states, off, s):
+    t = states.shape[0]
+    return jnp.zeros((t, s), jnp.bfloat16).at[jnp.arange(t)[:, None], states + off[None]].set(1)
+
+
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors"), donate_argnums=0)
+def _onehot_add(low, pre, post, motor, *, n_states, n_motors):
+    """low + counts of the batch, as Q multi-hot matrix products (bf16 in, f32 out)."""
+    s = sum(n_states)
+    off = jnp.asarray(_offsets(n_states))
+    x = _multi_hot(pre.astype(jnp.int32), off, s)
+    y = _multi_hot(post.astype(jnp.int32), off, s)
+
+    def one_motor(q):
+        xq = jnp.where((motor == q)[:, None], x, jnp.zeros_like(x))
+        return jax.lax.dot_general(xq, y, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+
+    counts = jax.lax.map(one_motor, jnp.arange(n_motors))
+    return low + counts.astype(jnp.int32)
+
+
+def _add_batch(low, pre, post, motor, n_states, n_motors, backend):
+    """low + counts of one batch with the chosen kernel; consumes ``low``."""
+    if backend == "numba":
+        off = _offsets(n_states)
+        rows = np.ascontiguousarray(np.asarray(pre, np.int32) + off[None])
+        cols = np.ascontiguousarray(np.asarray(post, np.int32) + off[None])
+        low = np.asarray(low) if isinstance(low, np.ndarray) else np.array(low)
+        _numba_kernel()(rows, cols, np.ascontiguousarray(np.asarray(motor, np.int32)), low)
+        return low
+    if backend == "onehot":
+        t = pre.shape[0]
+        for start in range(0, max(t, 1), _ONEHOT_MAX_T):
+            sl = slice(start, start + _ONEHOT_MAX_T)
+            low = _onehot_add(low, pre[sl], post[sl], motor[sl], n_states=n_states, n_motors=n_motors)
+        return low
+    return _scatter_add(jnp.asarray(low), pre, post, motor, n_states=n_states, n_motors=n_motors)
+
+
+def _zeros(shape, backend):
+    return np.zeros(shape, np.int32) if backend == "numba" else jnp.zeros(shape, jnp.int32)
+
+
+def transition_counts(
+    pre: Int[Array, "t rf"],
+    post: Int[Array, "t rf"],
+    motor: Int[Array, " t"],
+    *,
+    n_states: Sequence[int],
+    n_motors: int,
+    backend: str = "auto",
+) -> Int[Array, "q s s"]:
+    """Count transitions (s^a_i, m_q -> s^b_j) for every pair of RFs.
+
+    Args:
+      pre: (T, A) integer pre-saccadic state of each RF.
+      post: (T, A) integer post-saccadic state of each RF.
+      motor: (T,) integer saccade index.
+      n_states: A ints, the number of states of each RF.
+      n_motors: number of saccades Q.
+      backend: one of :data:`BACKENDS`.
+
+    Returns:
+      (Q, S, S) int32 array, S = sum(n_states), with
+      ``out[q, off[a]+i, off[b]+j] = #{t : motor[t]==q, pre[t,a]==i, post[t,b]==j}``.
+      Exact: every cell is at most T < 2^31.
+
+    Raises:
+      ValueError: for wrong shapes or dtypes, and for out-of-range states or motors.
+    """
+    n_states = tuple(int(n) for n in n_states)
+    validate_transitions(pre, post, motor, n_states=n_states, n_motors=n_motors)
+    backend = _resolve(backend)
+    s = sum(n_states)
+    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, int(n_motors), backend)
+    return jnp.asarray(out)
+
+
+# --------------------------------------------------------------------- accumulation
+class CountsState(NamedTuple):
+    """Running totals of transition counts over many batches.
+
+    low: (Q, S, S) int32, the totals modulo 2^30 since the last carry (a NumPy array on
+      the numba backend, a JAX array otherwise).
+    high: (Q, S, S) int32 multiples of 2^30, or None until the first carry.
+    since_carry: saccades added to ``low`` since its last carry; it bounds every cell.
+    n_seen: saccades counted in all.
+    backend: the resolved kernel name.
+    n_states: the per-RF numbers of states (A ints).
+    """
+
+    low: Any
+    high: Any
+    since_carry: int
+    n_seen: int
+    backend: str
+    n_states: tuple[int, ...]
+
+
+def counts_init(n_states: Sequence[int], n_motors: int, *, backend: str = "auto") -> CountsState:
+    """Zero totals for RFs with ``n_states`` states and ``n_motors`` saccades."""
+    n_states = tuple(int(n) for n in n_states)
+    backend = _resolve(backend)
+    s = sum(n_states)
+    return CountsState(_zeros((int(n_motors), s, s), backend), None, 0, 0, backend, n_states)
+
+
+def counts_update(
+    state: CountsState, pre: Array, post: Array, motor: Array, *, validate: bool = True
+) -> CountsState:
+    """Add a batch of transitions to the totals.
+
+    The state's buffers are consumed (donated): do not reuse ``state`` afterwards.
+
+    Args:
+      state: from :func:`counts_init` or a previous update.
+      pre, post: (T, A) integer states; motor: (T,) integer saccades.
+      validate: check shapes and ranges first (skip only for trusted, internal data).
+
+    Returns:
+      The new :class:`CountsState`.
+    """
+    n_motors = state.low.shape[0]
+    if validate:
+        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors)
+    t = int(pre.shape[0])
+    if t >= _CARRY_LIMIT:
+        raise ValueError(f"at most 2^30 - 1 transitions per update; got {t}.")
+    if state.since_carry + t >= _CARRY_LIMIT:
+        state = _carry(state)
+    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend)
+    return state._replace(low=low, since_carry=state.since_carry + t, n_seen=state.n_seen + t)
+
+
+def _carry(state: CountsState) -> CountsState:
+    xp = np if isinstance(state.low, np.ndarray) else jnp
+    high = xp.zeros_like(state.low) if state.high is None else state.high
+    high = high + (state.low >> _CARRY_BITS)
+    return state._replace(low=state.low & (_CARRY_LIMIT - 1), high=high, since_carry=0)
+
+
+def counts_total(state: CountsState) -> np.ndarray:
+    """The exact totals as a (Q, S, S) int64 NumPy array."""
+    total = np.asarray(state.low).astype(np.int64)
+    if state.high is not None:
+        total += np.asarray(state.high).astype(np.int64) << _CARRY_BITS
+    return total
+
+
+def counts_from_total(total: np.ndarray, n_states: Sequence[int], *, backend: str = "auto") -> CountsState:
+    """A :class:`CountsState` holding given (Q, S, S) int64 totals (to resume a run)."""
+    total = np.asarray(total, np.int64)
+    backend = _resolve(backend)
+    low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)
+    high = (total >> _CARRY_BITS).astype(np.int32)
+    if backend != "numba":
+        low, high = jnp.asarray(low), jnp.asarray(high)
+    return CountsState(low, high if high.any() else None, 0, 0, backend, tuple(int(n) for n in n_states))

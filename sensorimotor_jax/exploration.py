@@ -1,0 +1,281 @@
+"""Motor babbling: random saccades over environments, encoded and quantised to states.
+
+The work is split into fixed-size chunks; each chunk is one jitted call that draws
+positions and saccades, reads only the sampled pixels, encodes them and finds each
+RF's nearest prototype. The transitions are then added to a :class:`CountsState`.
+Only one chunk of views exists at a time. Chunk ``c`` of environment ``e`` uses the
+key ``fold_in(fold_in(key, e), c)``, so a run can resume at any chunk boundary and
+get the same counts.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
+
+from sensorimotor_jax.counts import CountsState, counts_update
+from sensorimotor_jax.kmeans import nearest_prototype
+from sensorimotor_jax.retina import RetinaLayout
+from sensorimotor_jax.sensor import Readout, sense
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "Transitions",
+    "quantise",
+    "position_range",
+    "sample_positions",
+    "uniform_view_map",
+    "sample_sensory_vectors",
+    "explore_chunk",
+    "explore",
+]
+
+
+class Transitions(NamedTuple):
+    """One chunk of saccades.
+
+    pre, post: (T, A) int32 states of every RF before and after each saccade.
+    motor: (T,) int32 saccade index.
+    n_uniform: () int32 views (pre and post) in which every pixel is equal.
+    """
+
+    pre: Int[Array, "t rf"]
+    post: Int[Array, "t rf"]
+    motor: Int[Array, " t"]
+    n_uniform: Int[Array, ""]
+
+
+def quantise(
+    sensed: tuple[Float[Array, "rf t d"], ...],
+    centroids: tuple[Float[Array, "rf k d"], ...],
+    layout: RetinaLayout,
+) -> Int[Array, "t a"]:
+    """Nearest-prototype state of every RF, in retina order.
+
+    Args:
+      sensed: per layer, (A_l, T, d_l) sensory vectors.
+      centroids: per layer, (A_l, N_l, d_l) prototypes.
+      layout: the retina.
+
+    Returns:
+      (T, A) int32 states.
+    """
+    labels = jnp.concatenate([nearest_prototype(x, c) for x, c in zip(sensed, centroids)], axis=0)
+    inverse = np.argsort(np.concatenate(layout.rfs_of_layer))
+    return labels[inverse].T
+
+
+def position_range(env_size: int, layout: RetinaLayout, margin: int) -> tuple[int, int]:
+    """Inclusive range of the retina's top-left coordinate that keeps every saccade inside.
+
+    Raises:
+      ValueError: when the environment is too small for the retina plus a saccade.
+    """
+    lo, hi = margin, env_size - layout.size_px - margin
+    if hi < lo:
+        raise ValueError(
+            f"the environment ({env_size}px) is too small for a {layout.size_px}px retina plus saccades of "
+            f"up to {margin}px each way: it needs at least {layout.size_px + 2 * margin}px per side."
+        )
+    return lo, hi
+
+
+def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi: int) -> Int[Array, "n 2"]:
+    """(n, 2) int32 positions drawn uniformly and independently from [lo, hi]^2."""
+    return jax.random.randint(key, (n, 2), lo, hi + 1).astype(jnp.int32)
+
+
+def uniform_view_map(env: UInt8[Array, "h w"], size: int) -> Array:
+    """(H - size + 1, W - size + 1) bool: whether the size x size view at each corner is uniform."""
+    x = env.astype(jnp.int32)
+    win = (size, size)
+    hi = jax.lax.reduce_window(x, jnp.iinfo(jnp.int32).min, jax.lax.max, win, (1, 1), "VALID")
+    lo = jax.lax.reduce_window(x, jnp.iinfo(jnp.int32).max, jax.lax.min, win, (1, 1), "VALID")
+    return hi == lo
+
+
+def sample_sensory_vectors(
+    key: PRNGKeyArray,
+    envs: UInt8[Array, "e h w"],
+    readout: Readout,
+    *,
+    n_samples: int,
+    lo: int,
+    hi: int,
+) -> tuple[Float[Array, "rf n d"], ...]:
+    """Sensory vectors at random positions in random environments, for K-means.
+
+    Args:
+      key: PRNG key.
+      envs: (E, H, W) environments.
+      readout: sensor tables.
+      n_samples: number of views.
+      lo, hi: inclusive position range.
+
+    Returns:
+      Per layer, (A_l, n_samples, d_l) float32.
+    """
+    k_env, k_pos = jax.random.split(key)
+    env_index = jax.random.randint(k_env, (n_samples,), 0, envs.shape[0])
+    return sense(readout, envs, env_index, sample_positions(k_pos, n_samples, lo, hi))
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "chunk_size", "lo", "hi"))
+def explore_chunk(
+    key: PRNGKeyArray,
+    envs: UInt8[Array, "e h w"],
+    env_index: Int[Array, ""],
+    uniform_map: Array,
+    readout: Readout,
+    centroids: tuple[Float[Array, "rf k d"], ...],
+    shifts_px: Int[Array, "q 2"],
+    n_valid: Int[Array, ""],
+    *,
+    layout: RetinaLayout,
+    chunk_size: int,
+    lo: int,
+    hi: int,
+) -> Transitions:
+    """One chunk of random saccades in environment ``env_index``.
+
+    Pre-saccadic positions are independent uniform draws over [lo, hi]^2 (not a random
+    walk), saccades are uniform over the Q saccades, and the post-saccadic position is
+    the pre-saccadic one plus ``shifts_px[q]``.
+
+    Args:
+      key: PRNG key of this chunk.
+      envs: (E, H, W) environments.
+      env_index: () int, the environment explored.
+      uniform_map: (H - R + 1, W - R + 1) bool, from :func:`uniform_view_map` of that environment.
+      readout: sensor tables.
+      centroids: per layer, (A_l, N_l, d_l) prototypes.
+      shifts_px: (Q, 2) int32 sensor displacement of each saccade in pixels.
+      n_valid: () int, saccades of the chunk that count; the others get motor = Q
+        (which the counting kernels ignore) and are left out of ``n_uniform``.
+      layout, chunk_size, lo, hi: static.
+
+    Returns:
+      :class:`Transitions` with T = chunk_size.
+    """
+    k_pos, k_mot = jax.random.split(key)
+    motor = jax.random.randint(k_mot, (chunk_size,), 0, shifts_px.shape[0]).astype(jnp.int32)
+    pos = sample_positions(k_pos, chunk_size, lo, hi)
+    post_pos = pos + shifts_px[motor]
+    e = jnp.full((chunk_size,), env_index, jnp.int32)
+    pre = quantise(sense(readout, envs, e, pos), centroids, layout)
+    post = quantise(sense(readout, envs, e, post_pos), centroids, layout)
+    valid = jnp.arange(chunk_size) < n_valid
+    motor = jnp.where(valid, motor, shifts_px.shape[0])
+    uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
+    return Transitions(pre, post, motor, jnp.sum(jnp.where(valid, uniform, 0)))
+
+
+class Progress(NamedTuple):
+    """Where an exploration stands: next environment and chunk, and what was counted."""
+
+    env: int
+    chunk: int
+    counts: CountsState
+    n_uniform: int
+    n_views: int
+
+
+def _chunk_key(key, env, chunk):
+    return jax.random.fold_in(jax.random.fold_in(key, env), chunk)
+
+
+def explore(
+    key: PRNGKeyArray,
+    envs: UInt8[Array, "e h w"],
+    readout: Readout,
+    centroids: tuple[Float[Array, "rf k d"], ...],
+    shifts_px: np.ndarray,
+    layout: RetinaLayout,
+    counts: CountsState,
+    *,
+    n_saccades: int,
+    chunk_size: int,
+    margin: int,
+    start: tuple[int, int] = (0, 0),
+    n_uniform: int = 0,
+    n_views: int = 0,
+    on_chunk: Callable[[Progress, bool], None] | None = None,
+    progress_bar: bool | None = None,
+) -> Progress:
+    """Explore every environment for ``n_saccades`` saccades and count the transitions.
+
+    A thin host driver over :func:`explore_chunk`: the next chunk is dispatched before
+    the current one is counted, so the device computes while the host counts.
+
+    Args:
+      key: PRNG key of the exploration.
+      envs: (E, H, W) environments, explored one after the other.
+      readout, centroids, layout: the sensor tables, prototypes and retina.
+      shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
+      counts: the :class:`CountsState` to add to (consumed).
+      n_saccades: saccades per environment.
+      chunk_size: saccades per jitted chunk (static shape; the last chunk is masked).
+      margin: pixels kept free around the retina for the saccades.
+      start: (env, chunk) to resume from; earlier chunks are taken as already counted.
+      n_uniform, n_views: uniform-view tally so far (when resuming).
+      on_chunk: called as ``on_chunk(progress, env_done)`` after every chunk.
+      progress_bar: show a bar (None: only when stderr is a terminal).
+
+    Returns:
+      The final :class:`Progress`.
+    """
+    from tqdm.auto import tqdm
+
+    if n_saccades < 1:
+        raise ValueError(f"exploration.n_saccades must be >= 1; got {n_saccades}.")
+    if chunk_size < 1:
+        raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
+    n_env, size = envs.shape[0], envs.shape[1]
+    lo, hi = position_range(size, layout, margin)
+    n_chunks = -(-n_saccades // chunk_size)
+    shifts = jnp.asarray(shifts_px, jnp.int32)
+    tasks = [(e, c) for e in range(n_env) for c in range(n_chunks) if (e, c) >= tuple(start)]
+    maps = {}
+
+    def n_valid(c):
+        return min(chunk_size, n_saccades - c * chunk_size)
+
+    def launch(e, c):
+        if e not in maps:
+            maps.clear()
+            maps[e] = uniform_view_map(envs[e], layout.size_px)
+        return explore_chunk(
+            _chunk_key(key, e, c), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
+            jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi,
+        )
+
+    bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",
+               desc="exploration", disable=(not progress_bar) if progress_bar is not None else None)
+    state = Progress(*start, counts, n_uniform, n_views)
+    pending = launch(*tasks[0]) if tasks else None
+    for i, (e, c) in enumerate(tasks):
+        current = pending
+        pending = launch(*tasks[i + 1]) if i + 1 < len(tasks) else None
+        valid = n_valid(c)
+        pre, post, motor = current.pre, current.post, current.motor
+        if valid < chunk_size and state.counts.backend == "numba":  # host kernel: just slice
+            pre, post, motor = pre[:valid], post[:valid], motor[:valid]
+        new_counts = counts_update(state.counts, pre, post, motor, validate=False)
+        env_done = c == n_chunks - 1
+        nxt = (e + 1, 0) if env_done else (e, c + 1)
+        state = Progress(*nxt, new_counts, state.n_uniform + int(current.n_uniform), state.n_views + 2 * valid)
+        bar.update(1)
+        if env_done:
+            log.info("environment %d/%d explored (%d saccades)", e + 1, n_env, n_saccades)
+        if on_chunk is not None:
+            on_chunk(state, env_done)
+    bar.close()
+    return state

@@ -1,0 +1,114 @@
+"""Predictive model P(s^b | s^a, m_q) and normalised mutual information, from counts.
+
+All functions take the (Q, S, S) counts of :func:`sensorimotor_jax.transition_counts`
+and the per-RF numbers of states, and are jittable with ``n_states`` static.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+__all__ = [
+    "normalized_mutual_information",
+    "predictive_model",
+    "predictive_block",
+    "membership",
+]
+
+
+def membership(n_states: Sequence[int]) -> np.ndarray:
+    """(S, A) float32 0/1 matrix: which RF each global state belongs to."""
+    n_states = tuple(int(n) for n in n_states)
+    rf = np.repeat(np.arange(len(n_states)), n_states)
+    return (rf[:, None] == np.arange(len(n_states))[None, :]).astype(np.float32)
+
+
+def _check_counts(counts, n_states):
+    s = int(sum(n_states))
+    if getattr(counts, "ndim", None) != 3 or counts.shape[1:] != (s, s):
+        raise ValueError(
+            f"counts must have shape (Q, S, S) with S = sum(n_states) = {s}; "
+            f"got {getattr(counts, 'shape', type(counts).__name__)}."
+        )
+
+
+def normalized_mutual_information(
+    counts: Int[Array, "q s s"], *, n_states: Sequence[int]
+) -> Float[Array, "q rf rf"]:
+    """Normalised mutual information of every block (q, a, b).
+
+    ``mi[q, a, b] = (H(S^b | m_q) - H(S^b | S^a, m_q)) / H(S^b | m_q)``, with every
+    probability estimated from the counts of saccade q (plug-in estimates, natural log;
+    the ratio does not depend on the base). It is 0 where H(S^b | m_q) = 0 (RF b never
+    changes under q) and for saccades never performed. Never NaN.
+
+    Computed as sum_ij p_ij log(p_ij / (p_i p_j)) term by term, with the ratio formed
+    before the log, which keeps float32 accurate to about 1e-7.
+
+    Args:
+      counts: (Q, S, S) non-negative integer counts.
+      n_states: A ints (static under jit).
+
+    Returns:
+      (Q, A, A) float32.
+    """
+    n_states = tuple(int(n) for n in n_states)
+    _check_counts(counts, n_states)
+    member = jnp.asarray(membership(n_states))  # (S, A)
+    n = counts.astype(jnp.float32)
+    first = n_states[0]
+    # Marginals: every RF has exactly one state per saccade, so any block gives them.
+    row = jnp.sum(n[:, :, :first], axis=2)  # (Q, S): n_i
+    col = jnp.sum(n[:, :first, :], axis=1)  # (Q, S): n_j
+    total = jnp.sum(row[:, :first], axis=1)  # (Q,)
+    safe_total = jnp.maximum(total, 1.0)
+    ratio = (n / jnp.maximum(row, 1.0)[:, :, None]) * (safe_total[:, None, None] / jnp.maximum(col, 1.0)[:, None, :])
+    terms = jnp.where(n > 0, n * jnp.log(jnp.where(n > 0, ratio, 1.0)), 0.0)
+    mi = jnp.einsum("sa,qst,tb->qab", member, terms, member) / safe_total[:, None, None]
+    p_col = col / safe_total[:, None]
+    h_col = -jnp.where(col > 0, p_col * jnp.log(jnp.where(col > 0, p_col, 1.0)), 0.0)
+    h_b = h_col @ member  # (Q, A)
+    h_b = jnp.where(h_b > 1e-12, h_b, 0.0)
+    out = jnp.where(h_b[:, None, :] > 0, mi / jnp.where(h_b > 0, h_b, 1.0)[:, None, :], 0.0)
+    return jnp.clip(out, 0.0, 1.0)
+
+
+def predictive_model(counts: Int[Array, "q s s"], *, n_states: Sequence[int]) -> Float[Array, "q s s"]:
+    """P(s^b_j | s^a_i, m_q) for every block, rows normalised within each block.
+
+    A row never observed (state i of RF a never seen before saccade q) has no estimate;
+    it holds the uniform distribution 1 / N^b over RF b's states (maximum entropy), so
+    every row of every block sums to 1 and nothing is NaN.
+
+    Args:
+      counts: (Q, S, S) non-negative integer counts.
+      n_states: A ints (static under jit).
+
+    Returns:
+      (Q, S, S) float32 conditional probabilities.
+    """
+    n_states = tuple(int(n) for n in n_states)
+    _check_counts(counts, n_states)
+    n = counts.astype(jnp.float32)
+    row = jnp.sum(n[:, :, : n_states[0]], axis=2, keepdims=True)  # (Q, S, 1)
+    uniform = jnp.asarray(np.repeat(1.0 / np.asarray(n_states, np.float32), n_states))  # (S,)
+    return jnp.where(row > 0, n / jnp.maximum(row, 1.0), uniform[None, None, :])
+
+
+def predictive_block(
+    counts: Int[Array, "q s s"], q: int, a: int, b: int, *, n_states: Sequence[int]
+) -> Float[Array, "na nb"]:
+    """Block (q, a, b) of :func:`predictive_model`: an (N^a, N^b) row-stochastic matrix."""
+    n_states = tuple(int(n) for n in n_states)
+    off = np.concatenate([[0], np.cumsum(n_states)])
+    block = jnp.asarray(counts[q, off[a] : off[a + 1], off[b] : off[b + 1]], jnp.float32)
+    row = jnp.sum(block, axis=1, keepdims=True)
+    return jnp.where(row > 0, block / jnp.maximum(row, 1.0), 1.0 / n_states[b])
+
+
+predictive_model_jit = jax.jit(predictive_model, static_argnames="n_states")

@@ -1,0 +1,210 @@
+"""Lloyd's K-means with greedy k-means++ seeding, in JAX, batched over the RFs of a layer.
+
+One RF's problem is written for one data matrix and ``vmap``-ed over the RFs of a
+layer (they share k and d), so no RF is padded to another layer's size.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int, PRNGKeyArray
+
+from sensorimotor_jax.retina import RetinaLayout
+
+__all__ = [
+    "KMeansState",
+    "kmeans_init",
+    "kmeans_update",
+    "kmeans_fit",
+    "fit_prototypes",
+    "nearest_prototype",
+]
+
+
+class KMeansState(NamedTuple):
+    """K-means state for one data matrix (leading batch axes are added by ``vmap``).
+
+    centroids: (k, d) float32 cluster centres.
+    counts: (k,) int32 points assigned to each centre.
+    inertia: () float32 sum of squared distances of points to their centre.
+    shift: () float32 squared movement of the centres in the last update.
+    """
+
+    centroids: Float[Array, "k d"]
+    counts: Int[Array, " k"]
+    inertia: Float[Array, ""]
+    shift: Float[Array, ""]
+
+
+def _sq_distances(x: Array, x_sq: Array, c: Array) -> Array:
+    """(n, k) squared Euclidean distances, clipped at 0."""
+    c_sq = jnp.sum(c * c, axis=-1)
+    return jnp.maximum(x_sq[:, None] - 2.0 * (x @ c.T) + c_sq[None, :], 0.0)
+
+
+def kmeans_init(key: PRNGKeyArray, x: Float[Array, "n d"], k: int) -> KMeansState:
+    """Greedy k-means++ seeding (as in scikit-learn: 2 + floor(ln k) trials per centre).
+
+    When every point already coincides with a centre (fewer distinct points than k),
+    later centres are drawn uniformly, so duplicates appear instead of NaNs.
+
+    Args:
+      key: PRNG key.
+      x: (n, d) data.
+      k: number of clusters (static).
+
+    Returns:
+      A :class:`KMeansState` with the seeds; counts and inertia are for those seeds.
+    """
+    n, d = x.shape
+    n_trials = 2 + int(math.log(k))
+    x_sq = jnp.sum(x * x, axis=-1)
+    k_first, k_rest = jax.random.split(key)
+    first = jax.random.randint(k_first, (), 0, n)
+    centroids = jnp.zeros((k, d), x.dtype).at[0].set(x[first])
+    d2 = _sq_distances(x, x_sq, x[first][None])[:, 0]
+
+    def add_centre(i, carry):
+        centroids, d2 = carry
+        total = jnp.sum(d2)
+        logits = jnp.where(total > 0, jnp.log(d2), jnp.zeros_like(d2))
+        cand = jax.random.categorical(jax.random.fold_in(k_rest, i), logits, shape=(n_trials,))
+        cand_d2 = jnp.minimum(d2[None, :], _sq_distances(x[cand], x_sq[cand], x).astype(d2.dtype))
+        best = jnp.argmin(jnp.sum(cand_d2, axis=1))
+        return centroids.at[i].set(x[cand[best]]), cand_d2[best]
+
+    centroids, d2 = jax.lax.fori_loop(1, k, add_centre, (centroids, d2))
+    return _assign(x, x_sq, centroids, shift=jnp.asarray(jnp.inf, x.dtype))
+
+
+def _assign(x, x_sq, centroids, shift) -> KMeansState:
+    dist = _sq_distances(x, x_sq, centroids)
+    labels = jnp.argmin(dist, axis=1)
+    counts = jnp.zeros(centroids.shape[0], jnp.int32).at[labels].add(1)
+    inertia = jnp.sum(jnp.min(dist, axis=1))
+    return KMeansState(centroids, counts, inertia, shift)
+
+
+def kmeans_update(state: KMeansState, x: Float[Array, "n d"]) -> KMeansState:
+    """One Lloyd iteration: assign points, move centres to their means.
+
+    An empty cluster is moved onto the point that lies farthest from its own centre
+    (the i-th empty cluster onto the i-th farthest point), as scikit-learn does.
+
+    Args:
+      state: current state.
+      x: (n, d) data.
+
+    Returns:
+      The new state; ``inertia`` and ``counts`` refer to the *new* centres.
+    """
+    k = state.centroids.shape[0]
+    x_sq = jnp.sum(x * x, axis=-1)
+    dist = _sq_distances(x, x_sq, state.centroids)
+    labels = jnp.argmin(dist, axis=1)
+    one_hot = jax.nn.one_hot(labels, k, dtype=x.dtype)  # (n, k)
+    sums = one_hot.T @ x
+    counts = jnp.sum(one_hot, axis=0)
+    means = sums / jnp.maximum(counts, 1.0)[:, None]
+    empty = counts == 0
+    _, far = jax.lax.top_k(jnp.min(dist, axis=1), k)
+    rank = jnp.cumsum(empty) - 1
+    new = jnp.where(empty[:, None], x[far[jnp.clip(rank, 0, k - 1)]], means)
+    shift = jnp.sum((new - state.centroids) ** 2)
+    return _assign(x, x_sq, new, shift)
+
+
+def kmeans_fit(
+    key: PRNGKeyArray,
+    x: Float[Array, "n d"],
+    *,
+    k: int,
+    max_iter: int = 100,
+    tol: float = 1e-4,
+) -> KMeansState:
+    """K-means++ seeding, then Lloyd iterations until the centres stop moving.
+
+    Stops when the squared centre shift is at most ``tol`` times the mean per-feature
+    variance of ``x`` (scikit-learn's criterion) or after ``max_iter`` iterations.
+
+    Args:
+      key: PRNG key.
+      x: (n, d) data.
+      k: number of clusters (static).
+      max_iter: maximum number of Lloyd iterations (static).
+      tol: relative tolerance on the centre shift.
+
+    Returns:
+      The final :class:`KMeansState`.
+    """
+    threshold = tol * jnp.mean(jnp.var(x, axis=0))
+
+    def cond(carry):
+        i, state = carry
+        return (i < max_iter) & (state.shift > threshold)
+
+    def body(carry):
+        i, state = carry
+        return i + 1, kmeans_update(state, x)
+
+    _, state = jax.lax.while_loop(cond, body, (0, kmeans_init(key, x, k)))
+    return state
+
+
+def fit_prototypes(
+    key: PRNGKeyArray,
+    samples: tuple[Float[Array, "rf n d"], ...],
+    layout: RetinaLayout,
+    *,
+    max_iter: int = 100,
+    tol: float = 1e-4,
+) -> tuple[KMeansState, ...]:
+    """Cluster every RF's samples into that RF's states, layer by layer.
+
+    Jittable with ``layout`` and ``max_iter`` static.
+
+    Args:
+      key: PRNG key.
+      samples: per layer, (A_l, n, d_l) sensory vectors (RF axis first).
+      layout: the retina (gives k per layer).
+      max_iter, tol: see :func:`kmeans_fit`.
+
+    Returns:
+      Per layer, a :class:`KMeansState` with leading axis A_l
+      (centroids (A_l, N_l, d_l)).
+    """
+    if len(samples) != layout.n_layers:
+        raise ValueError(f"need samples for {layout.n_layers} layers; got {len(samples)}.")
+    out = []
+    for layer, (x, k_layer) in enumerate(zip(samples, jax.random.split(key, layout.n_layers))):
+        n_rf = len(layout.rfs_of_layer[layer])
+        expected = (n_rf, layout.layer_dim(layer))
+        if x.ndim != 3 or (x.shape[0], x.shape[2]) != expected:
+            raise ValueError(
+                f"samples[{layer}] must have shape (A_l, n, d_l) = ({expected[0]}, n, {expected[1]}); "
+                f"got {tuple(x.shape)}."
+            )
+        fit = jax.vmap(lambda kk, xx: kmeans_fit(kk, xx, k=layout.n_states[layer], max_iter=max_iter, tol=tol))
+        out.append(fit(jax.random.split(k_layer, n_rf), x))
+    return tuple(out)
+
+
+def nearest_prototype(
+    x: Float[Array, "rf t d"], centroids: Float[Array, "rf k d"]
+) -> Int[Array, "rf t"]:
+    """Index of the nearest centre for each vector, batched over RFs (RF axis first).
+
+    Args:
+      x: (A_l, T, d) vectors.
+      centroids: (A_l, k, d) centres.
+
+    Returns:
+      (A_l, T) int32 labels.
+    """
+    c_sq = jnp.sum(centroids * centroids, axis=-1)  # (A_l, k)
+    score = c_sq[:, None, :] - 2.0 * jnp.einsum("atd,akd->atk", x, centroids)
+    return jnp.argmin(score, axis=-1).astype(jnp.int32)

@@ -1,0 +1,209 @@
+"""A whole experiment as one function: ``run(config, key) -> RunResult``.
+
+Stages: sensor and environments, K-means prototypes, exploration and counts, mutual
+information, visual search in a fresh environment, metrics. Nothing here touches the
+disk; the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sensorimotor_jax.counts import BACKENDS, CountsState, counts_init, counts_total
+from sensorimotor_jax.environment import make_environments, squares_environment
+from sensorimotor_jax.exploration import Progress, explore, position_range, sample_sensory_vectors
+from sensorimotor_jax.information import normalized_mutual_information
+from sensorimotor_jax.kmeans import fit_prototypes
+from sensorimotor_jax.metrics import search_metrics, structure_metrics
+from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, saccade_set
+from sensorimotor_jax.search import SearchTrials, run_search, search_policy
+from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ExperimentConfig", "RunResult", "run", "check_config", "saccade_shifts_px"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything a run needs besides its key.
+
+    layout: the retina.
+    environment: ``key -> (H, W) uint8`` generator (e.g. a partial of
+      :func:`~sensorimotor_jax.environment.squares_environment`).
+    saccades: ``"layer1"`` (the paper's 8) or ``"all"`` (Q = A - 1).
+    n_environments: environments explored, one after the other.
+    n_saccades: saccades per environment.
+    chunk_size: saccades per jitted exploration chunk.
+    kmeans_samples: sensory vectors collected for K-means (shared by all RFs).
+    kmeans_max_iter, kmeans_tol: Lloyd iteration limit and tolerance.
+    search_trials: visual-search trials in a fresh environment.
+    counts_backend: one of :data:`~sensorimotor_jax.counts.BACKENDS`.
+    """
+
+    layout: RetinaLayout = RetinaLayout()
+    environment: Callable[[Any], Any] = squares_environment
+    saccades: str = "layer1"
+    n_environments: int = 10
+    n_saccades: int = 100_000
+    chunk_size: int = 20_000
+    kmeans_samples: int = 25_000
+    kmeans_max_iter: int = 100
+    kmeans_tol: float = 1e-4
+    search_trials: int = 1000
+    counts_backend: str = "auto"
+
+
+class RunResult(NamedTuple):
+    """What a run learned and measured.
+
+    config: the :class:`ExperimentConfig`.
+    saccades: (Q, 2) content displacements.
+    sensor: the :class:`~sensorimotor_jax.sensor.Sensor`.
+    prototypes: per layer, (A_l, N_l, d_l) K-means centres.
+    counts: (Q, S, S) int64 transition counts.
+    mutual_information: (Q, A, A) float32.
+    search: the :class:`~sensorimotor_jax.search.SearchTrials`.
+    metrics: scalar metrics (see README).
+    timings: seconds per stage.
+    envs: (E, H, W) uint8 explored environments.
+    """
+
+    config: ExperimentConfig
+    saccades: np.ndarray
+    sensor: Sensor
+    prototypes: tuple[np.ndarray, ...]
+    counts: np.ndarray
+    mutual_information: np.ndarray
+    search: SearchTrials
+    metrics: dict
+    timings: dict
+    envs: np.ndarray
+
+
+def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
+    """(Q, 2) sensor displacement in pixels: content moves by +d RFs, the sensor by -d."""
+    return (-np.asarray(saccades) * layout.rf_size).astype(np.int32)
+
+
+def check_config(config: ExperimentConfig) -> None:
+    """Fail fast, before any heavy work, on a configuration that cannot run.
+
+    Raises:
+      ValueError: with one line saying what to change.
+    """
+    if config.saccades not in SACCADE_SETS:
+        raise ValueError(f"saccades must be one of {SACCADE_SETS}; got {config.saccades!r}.")
+    for name in ("n_environments", "n_saccades", "chunk_size", "kmeans_samples", "search_trials", "kmeans_max_iter"):
+        if int(getattr(config, name)) < 1:
+            raise ValueError(f"{name} must be >= 1; got {getattr(config, name)}.")
+    if config.counts_backend not in BACKENDS:
+        raise ValueError(f"counts_backend must be one of {BACKENDS}; got {config.counts_backend!r}.")
+    if config.kmeans_samples < max(config.layout.n_states):
+        raise ValueError(
+            f"kmeans.n_samples = {config.kmeans_samples} is fewer than the {max(config.layout.n_states)} states "
+            f"of the largest RF: K-means needs at least as many samples as states."
+        )
+    shape = jax.eval_shape(config.environment, jax.random.key(0)).shape
+    if len(shape) != 2 or shape[0] != shape[1]:
+        raise ValueError(f"the environment must be a square (H, W) image; the generator gives shape {shape}.")
+    saccades = saccade_set(config.layout, config.saccades)
+    position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
+
+
+def run(
+    config: ExperimentConfig,
+    key: jax.Array,
+    *,
+    resume: Progress | None = None,
+    on_chunk: Callable[[Progress, bool], None] | None = None,
+    progress_bar: bool | None = None,
+) -> RunResult:
+    """Run the whole experiment.
+
+    Args:
+      config: the :class:`ExperimentConfig`.
+      key: PRNG key; split once here into one key per stage.
+      resume: exploration progress to continue from (see :mod:`sensorimotor_jax.checkpoint`).
+      on_chunk: called after every exploration chunk, e.g. to write checkpoints.
+      progress_bar: show the exploration bar (None: only on a terminal).
+
+    Returns:
+      A :class:`RunResult`.
+    """
+    check_config(config)
+    layout = config.layout
+    timings: dict[str, float] = {}
+    k_sensor, k_envs, k_samples, k_kmeans, k_explore, k_search_env, k_search = jax.random.split(key, 7)
+    saccades = saccade_set(layout, config.saccades)
+    shifts = saccade_shifts_px(layout, saccades)
+    margin = int(np.abs(shifts).max())
+
+    t0 = time.perf_counter()
+    sensor = init_sensor(k_sensor, layout)
+    readout = readout_tables(sensor, layout)
+    envs = make_environments(k_envs, config.environment, config.n_environments)
+    envs.block_until_ready()
+    lo, hi = position_range(envs.shape[1], layout, margin)
+    timings["environments"] = time.perf_counter() - t0
+    log.info("retina %s; %d saccades; %d environments of %s", layout.describe(), len(saccades),
+             config.n_environments, tuple(envs.shape[1:]))
+
+    t0 = time.perf_counter()
+    samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
+    fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
+    states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
+    centroids = tuple(s.centroids for s in states)
+    jax.block_until_ready(centroids)
+    timings["kmeans"] = time.perf_counter() - t0
+    log.info("k-means done in %.1fs (inertia per layer: %s)", timings["kmeans"],
+             [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
+
+    t0 = time.perf_counter()
+    if resume is None:
+        resume = Progress(0, 0, counts_init(layout.rf_n_states, len(saccades), backend=config.counts_backend), 0, 0)
+    progress = explore(
+        k_explore, envs, readout, centroids, shifts, layout, resume.counts,
+        n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,
+        start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
+        on_chunk=on_chunk, progress_bar=progress_bar,
+    )
+    counts = counts_total(progress.counts)
+    timings["exploration"] = time.perf_counter() - t0
+    log.info("exploration done in %.1fs: %d transitions counted", timings["exploration"],
+             int(counts.sum()))
+
+    t0 = time.perf_counter()
+    mi_fn = jax.jit(functools.partial(normalized_mutual_information, n_states=layout.rf_n_states))
+    mi = np.asarray(mi_fn(counts.astype(np.float32)))
+    timings["information"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    search_env = config.environment(k_search_env)
+    policy = search_policy(mi, counts, layout, saccades)
+    trials = run_search(k_search, search_env, readout, centroids, jnp.asarray(shifts), policy,
+                        layout=layout, n_trials=config.search_trials, lo=lo, hi=hi)
+    trials = jax.tree.map(np.asarray, trials)
+    timings["search"] = time.perf_counter() - t0
+
+    metrics = {
+        **structure_metrics(mi, layout, saccades),
+        **search_metrics(trials),
+        "uniform_view_fraction": progress.n_uniform / max(progress.n_views, 1),
+        "n_transitions": int(counts.sum()),
+        "n_saccades_total": int(config.n_saccades * config.n_environments),
+    }
+    log.info("metrics: %s", {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
+    return RunResult(
+        config, saccades, sensor, tuple(np.asarray(c) for c in centroids), counts, mi, trials,
+        metrics, timings, np.asarray(envs),
+    )

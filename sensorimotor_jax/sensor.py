@@ -1,0 +1,180 @@
+"""The sensor: per-pixel affine excitation and per-RF scrambling of the retina's pixels.
+
+Each retina pixel has a fixed affine map g(x) = alpha * x + beta with
+beta ~ U[0, 255] and alpha ~ U[-beta/255, 1 - beta/255], so g([0, 255]) stays inside
+[0, 255]. Inside each RF the kept (decimated) pixels are put in a fixed random order
+before they form the RF's sensory vector. Everything is grouped by layer, because the
+RFs of one layer share their dimension d.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray
+
+from sensorimotor_jax.retina import RetinaLayout
+
+__all__ = [
+    "Sensor",
+    "Readout",
+    "init_sensor",
+    "readout_tables",
+    "sense",
+    "sense_views",
+    "decode_vector",
+]
+
+
+class Sensor(NamedTuple):
+    """Fixed sensor parameters.
+
+    alpha, beta: (R, R) float32 per-pixel affine maps, R = retina side in pixels.
+    perm: per layer, (A_l, d_l) int32; RF vector entry j is the RF's raster pixel perm[j].
+    """
+
+    alpha: Float[Array, "r r"]
+    beta: Float[Array, "r r"]
+    perm: tuple[Int[Array, "rf d"], ...]
+
+
+class Readout(NamedTuple):
+    """Per-layer tables that turn an image into sensory vectors; build once per run.
+
+    rows, cols: per layer, (A_l, d_l) int32 retina coordinates, in vector order.
+    alpha, beta: per layer, (A_l, d_l) float32 affine maps of those pixels.
+    """
+
+    rows: tuple[Int[Array, "rf d"], ...]
+    cols: tuple[Int[Array, "rf d"], ...]
+    alpha: tuple[Float[Array, "rf d"], ...]
+    beta: tuple[Float[Array, "rf d"], ...]
+
+
+def init_sensor(key: PRNGKeyArray, layout: RetinaLayout) -> Sensor:
+    """Draw the affine maps and the per-RF pixel orders.
+
+    Args:
+      key: PRNG key.
+      layout: the retina.
+
+    Returns:
+      A :class:`Sensor`.
+    """
+    k_beta, k_alpha, k_perm = jax.random.split(key, 3)
+    r = layout.size_px
+    beta = jax.random.uniform(k_beta, (r, r), minval=0.0, maxval=255.0)
+    u = jax.random.uniform(k_alpha, (r, r))
+    alpha = -beta / 255.0 + u  # U[-beta/255, 1 - beta/255]
+    perms = []
+    for layer, k in zip(range(layout.n_layers), jax.random.split(k_perm, layout.n_layers)):
+        n_rf, d = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
+        keys = jax.random.split(k, n_rf)
+        perms.append(jax.vmap(lambda kk: jax.random.permutation(kk, d))(keys).astype(jnp.int32))
+    return Sensor(alpha, beta, tuple(perms))
+
+
+def readout_tables(sensor: Sensor, layout: RetinaLayout) -> Readout:
+    """Fold the sensor's scrambling and affine maps into per-layer gather tables.
+
+    Args:
+      sensor: the sensor.
+      layout: the retina.
+
+    Returns:
+      A :class:`Readout`; ``rows[l][a, j]``, ``cols[l][a, j]`` is the retina pixel that
+      feeds entry j of the vector of the a-th RF of layer l.
+    """
+    rows, cols, alpha, beta = [], [], [], []
+    for layer in range(layout.n_layers):
+        px = jnp.asarray(layout.sample_pixels(layer), jnp.int32)  # (A_l, d_l, 2)
+        px = jnp.take_along_axis(px, sensor.perm[layer][..., None], axis=1)
+        r, c = px[..., 0], px[..., 1]
+        rows.append(r)
+        cols.append(c)
+        alpha.append(sensor.alpha[r, c])
+        beta.append(sensor.beta[r, c])
+    return Readout(tuple(rows), tuple(cols), tuple(alpha), tuple(beta))
+
+
+def sense(
+    readout: Readout,
+    envs: Array,
+    env_index: Int[Array, " t"],
+    position: Int[Array, "t 2"],
+) -> tuple[Float[Array, "rf t d"], ...]:
+    """Sensory vectors of all RFs for retinas placed in environments, RF axis first.
+
+    Only the pixels the retina samples are read from the environments.
+
+    Args:
+      readout: from :func:`readout_tables`.
+      envs: (E, H, W) environments.
+      env_index: (T,) int, which environment each view is in.
+      position: (T, 2) int, the retina's top-left pixel (row, col) in that environment.
+
+    Returns:
+      Per layer, (A_l, T, d_l) float32 sensory vectors.
+    """
+    _, h, w = envs.shape
+    flat = envs.reshape(-1)
+    base = env_index * (h * w) + position[:, 0] * w + position[:, 1]  # (T,)
+    out = []
+    for rows, cols, alpha, beta in zip(*readout):
+        idx = base[None, :, None] + (rows * w + cols)[:, None, :]
+        x = flat[idx].astype(jnp.float32)
+        out.append(alpha[:, None, :] * x + beta[:, None, :])
+    return tuple(out)
+
+
+def sense_views(readout: Readout, views: Float[Array, "t r r"]) -> tuple[Float[Array, "rf t d"], ...]:
+    """Sensory vectors of all RFs from whole retina images, RF axis first.
+
+    Args:
+      readout: from :func:`readout_tables`.
+      views: (T, R, R) ground-truth retina images, values in [0, 255].
+
+    Returns:
+      Per layer, (A_l, T, d_l) float32 sensory vectors.
+    """
+    views = jnp.asarray(views, jnp.float32)
+    out = []
+    for rows, cols, alpha, beta in zip(*readout):
+        x = jnp.moveaxis(views[:, rows, cols], 0, 1)  # (A_l, T, d_l)
+        out.append(alpha[:, None, :] * x + beta[:, None, :])
+    return tuple(out)
+
+
+def decode_vector(
+    sensor: Sensor, layout: RetinaLayout, rf: int, vector: np.ndarray, *, min_abs_alpha: float = 0.05
+) -> np.ndarray:
+    """Invert an RF's encoding: the 2-D visual feature a sensory vector stands for.
+
+    Undoes the pixel order and the affine maps, clips to [0, 255] (where |alpha| is
+    below ``min_abs_alpha`` the inversion is ill-posed; alpha is then replaced by
+    ``sign(alpha) * min_abs_alpha`` before clipping) and upsamples to rf_size x rf_size.
+
+    Args:
+      sensor: the sensor.
+      layout: the retina.
+      rf: 0-based RF index.
+      vector: (d,) sensory vector of that RF (a K-means prototype, say).
+
+    Returns:
+      (rf_size, rf_size) float64 image in [0, 255].
+    """
+    layer = int(layout.layer_of_rf[rf])
+    pos = int(np.searchsorted(layout.rfs_of_layer[layer], rf))
+    readout = readout_tables(sensor, layout)
+    alpha = np.asarray(readout.alpha[layer][pos], np.float64)
+    beta = np.asarray(readout.beta[layer][pos], np.float64)
+    perm = np.asarray(sensor.perm[layer][pos])
+    safe = np.where(np.abs(alpha) < min_abs_alpha, np.copysign(min_abs_alpha, alpha), alpha)
+    raw = np.empty_like(alpha)
+    raw[perm] = np.clip((np.asarray(vector, np.float64) - beta) / safe, 0.0, 255.0)
+    k = layout.decimation[layer]
+    side = layout.rf_size // k
+    return np.kron(raw.reshape(side, side), np.ones((k, k)))
