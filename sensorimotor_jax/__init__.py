@@ -1,0 +1,63 @@
+"""sensorimotor_jax: sensorimotor grounding of a scrambled, foveated visual field, in JAX."""
+
+from sensorimotor_jax.counts import (
+    BACKENDS,
+    CountsState,
+    counts_init,
+    counts_total,
+    counts_update,
+    transition_counts,
+)
+from sensorimotor_jax.environment import make_environments, noise_environment, squares_environment
+from sensorimotor_jax.exploration import explore, explore_chunk, quantise
+from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
+from sensorimotor_jax.kmeans import KMeansState, fit_prototypes, kmeans_fit, kmeans_init, kmeans_update
+from sensorimotor_jax.metrics import search_metrics, structure_metrics
+from sensorimotor_jax.pipeline import ExperimentConfig, RunResult, run
+from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set
+from sensorimotor_jax.search import SearchPolicy, SearchTrials, run_search, search_policy
+from sensorimotor_jax.sensor import Readout, Sensor, decode_vector, init_sensor, readout_tables, sense, sense_views
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BACKENDS",
+    "CountsState",
+    "ExperimentConfig",
+    "KMeansState",
+    "Readout",
+    "RetinaLayout",
+    "RunResult",
+    "SearchPolicy",
+    "SearchTrials",
+    "Sensor",
+    "counts_init",
+    "counts_total",
+    "counts_update",
+    "coupled_targets",
+    "decode_vector",
+    "explore",
+    "explore_chunk",
+    "fit_prototypes",
+    "init_sensor",
+    "kmeans_fit",
+    "kmeans_init",
+    "kmeans_update",
+    "make_environments",
+    "noise_environment",
+    "normalized_mutual_information",
+    "predictive_block",
+    "predictive_model",
+    "quantise",
+    "readout_tables",
+    "run",
+    "run_search",
+    "saccade_set",
+    "search_metrics",
+    "search_policy",
+    "sense",
+    "sense_views",
+    "squares_environment",
+    "structure_metrics",
+    "transition_counts",
+]
