@@ -125,7 +125,8 @@ def run(
     key: jax.Array,
     *,
     resume: Progress | None = None,
-    on_chunk: Callable[[Progress, bool], None] | None = None,
+    prototypes: tuple | None = None,
+    on_chunk: Callable[[Progress, bool, tuple], None] | None = None,
     progress_bar: bool | None = None,
 ) -> RunResult:
     """Run the whole experiment.
@@ -134,7 +135,10 @@ def run(
       config: the :class:`ExperimentConfig`.
       key: PRNG key; split once here into one key per stage.
       resume: exploration progress to continue from (see :mod:`sensorimotor_jax.checkpoint`).
-      on_chunk: called after every exploration chunk, e.g. to write checkpoints.
+      prototypes: per layer (A_l, N_l, d_l) K-means centres to use instead of fitting
+        them (e.g. from a checkpoint).
+      on_chunk: called as ``on_chunk(progress, env_done, prototypes)`` after every
+        exploration chunk, e.g. to write checkpoints.
       progress_bar: show the exploration bar (None: only on a terminal).
 
     Returns:
@@ -159,14 +163,18 @@ def run(
              config.n_environments, tuple(envs.shape[1:]))
 
     t0 = time.perf_counter()
-    samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
-    fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
-    states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
-    centroids = tuple(s.centroids for s in states)
-    jax.block_until_ready(centroids)
+    if prototypes is None:
+        samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
+        fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
+        states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
+        centroids = tuple(s.centroids for s in states)
+        jax.block_until_ready(centroids)
+        log.info("k-means done in %.1fs (inertia per layer: %s)", time.perf_counter() - t0,
+                 [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
+    else:
+        centroids = tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
+    centroids_np = tuple(np.asarray(c) for c in centroids)
     timings["kmeans"] = time.perf_counter() - t0
-    log.info("k-means done in %.1fs (inertia per layer: %s)", timings["kmeans"],
-             [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
 
     t0 = time.perf_counter()
     if resume is None:
@@ -175,7 +183,8 @@ def run(
         k_explore, envs, readout, centroids, shifts, layout, resume.counts,
         n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,
         start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
-        on_chunk=on_chunk, progress_bar=progress_bar,
+        on_chunk=None if on_chunk is None else (lambda p, done: on_chunk(p, done, centroids_np)),
+        progress_bar=progress_bar,
     )
     counts = counts_total(progress.counts)
     timings["exploration"] = time.perf_counter() - t0
@@ -204,6 +213,6 @@ def run(
     }
     log.info("metrics: %s", {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
     return RunResult(
-        config, saccades, sensor, tuple(np.asarray(c) for c in centroids), counts, mi, trials,
+        config, saccades, sensor, centroids_np, counts, mi, trials,
         metrics, timings, np.asarray(envs),
     )

@@ -1,0 +1,42 @@
+# Defaults reproduce the paper (Laflaquiere): 7x7 retina, 8 saccades, 10 squares
+# environments x 1e5 saccades, 2.5e4 K-means samples, 1000 search trials.
+defaults:
+  - retina: paper
+  - env: squares
+  - _self_
+
+seed: 0
+# layer1: the paper's 8 saccades (the fovea swaps with each RF of layer 1);
+# all: the fovea swaps with every RF (Q = A - 1).
+saccades: layer1
+
+exploration:
+  n_environments: 10
+  n_saccades: 100000     # per environment
+  chunk_size: 20000      # saccades per jitted chunk (one chunk of views in memory)
+  checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
+  progress_bar: null     # null: only on a terminal
+
+kmeans:
+  n_samples: 25000
+  max_iter: 100
+  tol: 1.0e-4
+
+search:
+  n_trials: 1000
+
+counts:
+  backend: auto          # auto | numba | onehot | scatter
+
+output:
+  figures: true
+
+hydra:
+  job:
+    name: run
+    chdir: false
+  run:
+    dir: outputs/${env.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

@@ -1,0 +1,10 @@
+# White squares on black. The paper leaves size, count and side range open; these
+# defaults give diverse views (about 10% uniform) and >= 95% search success.
+name: squares
+generator:
+  _target_: sensorimotor_jax.environment.squares_environment
+  _partial_: true
+  size: 256
+  n_squares: 24
+  min_side: 6
+  max_side: 36

@@ -1,0 +1,4 @@
+from sensorimotor_jax.app import main
+
+if __name__ == "__main__":
+    main()

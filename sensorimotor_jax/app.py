@@ -1,0 +1,140 @@
+"""The Hydra app: ``python -m sensorimotor_jax [overrides]``.
+
+A thin layer over :func:`sensorimotor_jax.pipeline.run`: it builds the config, resumes
+from a checkpoint in the run dir if there is one, runs, and writes ``results.json``,
+``model.npz``, ``fig3.png`` and ``fig4.png`` (the log is written by Hydra).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import jax
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointMismatch, load_checkpoint, save_checkpoint
+from sensorimotor_jax.model_file import Model, ModelFileError, save_model
+from sensorimotor_jax.pipeline import ExperimentConfig, RunResult, check_config, run
+
+log = logging.getLogger(__name__)
+
+CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+# Keys that steer how a run is executed, not what it computes; a checkpoint written
+# under other values of these still resumes.
+RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar")
+
+
+def experiment_config(cfg: DictConfig) -> ExperimentConfig:
+    """Build the library's :class:`ExperimentConfig` from the Hydra config."""
+    return ExperimentConfig(
+        layout=instantiate(cfg.retina),
+        environment=instantiate(cfg.env.generator),
+        saccades=str(cfg.saccades),
+        n_environments=int(cfg.exploration.n_environments),
+        n_saccades=int(cfg.exploration.n_saccades),
+        chunk_size=int(cfg.exploration.chunk_size),
+        kmeans_samples=int(cfg.kmeans.n_samples),
+        kmeans_max_iter=int(cfg.kmeans.max_iter),
+        kmeans_tol=float(cfg.kmeans.tol),
+        search_trials=int(cfg.search.n_trials),
+        counts_backend=str(cfg.counts.backend),
+    )
+
+
+def computed_config(cfg: DictConfig) -> dict:
+    """The part of the config that determines the results (for checkpoint fingerprints)."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    for dotted in RUN_CONTROL_KEYS:
+        *parents, leaf = dotted.split(".")
+        node = c
+        for p in parents:
+            node = node.get(p, {})
+        node.pop(leaf, None)
+    return c
+
+
+def save_results(result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True) -> dict:
+    """Write results.json, model.npz and the figures into ``out_dir``; return the JSON dict."""
+    model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
+                  result.mutual_information)
+    save_model(out_dir / "model.npz", model)
+    timings = dict(result.timings)
+    if figures:
+        from sensorimotor_jax import plots
+
+        t0 = time.perf_counter()
+        plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment")
+        plots.plot_fig4(result, out_dir / "fig4.png")
+        timings["figures"] = time.perf_counter() - t0
+    payload = {
+        "metrics": result.metrics,
+        "timings": timings,
+        "env": str(cfg.env.name),
+        "seed": int(cfg.seed),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "system": {
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()],
+            "python": platform.python_version(),
+            "counts_backend": result.config.counts_backend,
+        },
+    }
+    (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
+    return payload
+
+
+def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
+    """Run one experiment described by ``cfg`` and write its outputs into ``out_dir``.
+
+    Resumes from ``out_dir/checkpoint.npz`` when it exists and was written by the same
+    configuration. Returns the results.json payload.
+    """
+    t_start = time.perf_counter()
+    config = experiment_config(cfg)
+    check_config(config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint_cfg = computed_config(cfg)
+    every = int(cfg.exploration.checkpoint_every)
+    restored = load_checkpoint(out_dir, fingerprint_cfg, backend=config.counts_backend)
+    resume, prototypes = restored if restored is not None else (None, None)
+    chunks_since = [0]
+
+    def on_chunk(progress, env_done, protos):
+        chunks_since[0] += 1
+        if env_done or (every > 0 and chunks_since[0] >= every):
+            save_checkpoint(out_dir, progress, protos, fingerprint_cfg)
+            chunks_since[0] = 0
+
+    result = run(config, jax.random.key(int(cfg.seed)), resume=resume, prototypes=prototypes,
+                 on_chunk=on_chunk if every >= 0 else None, progress_bar=cfg.exploration.progress_bar)
+    payload = save_results(result, cfg, out_dir, figures=bool(cfg.output.figures))
+    payload["timings"]["total"] = time.perf_counter() - t_start
+    (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
+    (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
+    log.info("wrote %s", out_dir)
+    return payload
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Hydra entry point; returns ``structure_recovery`` (for sweepers)."""
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        payload = run_from_config(cfg, out_dir)
+    except (ValueError, CheckpointMismatch, ModelFileError) as e:
+        log.error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    m = payload["metrics"]
+    log.info("structure_recovery=%.4f search_success_rate=%.4f uncoupled_mi_mean=%.4f",
+             m["structure_recovery"], m["search_success_rate"], m["uncoupled_mi_mean"])
+    return float(m["structure_recovery"])

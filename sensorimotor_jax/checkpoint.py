@@ -1,0 +1,102 @@
+"""Exploration checkpoints: counts, progress and prototypes, written atomically.
+
+A checkpoint is ``checkpoint.npz`` in the run dir, holding the exploration
+:class:`~sensorimotor_jax.exploration.Progress` (next environment and chunk, the int64
+count totals, the uniform-view tally), the K-means prototypes, and a fingerprint of
+the configuration. Resuming with another configuration is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from sensorimotor_jax.counts import counts_from_total, counts_total
+from sensorimotor_jax.exploration import Progress
+from sensorimotor_jax.model_file import ModelFileError, _read_npz, atomic_savez
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CHECKPOINT_NAME", "CheckpointMismatch", "fingerprint", "save_checkpoint", "load_checkpoint"]
+
+CHECKPOINT_NAME = "checkpoint.npz"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint in the run dir was written by a run with another configuration."""
+
+
+def fingerprint(config: dict) -> str:
+    """A stable hash of a JSON-serialisable configuration."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def save_checkpoint(run_dir: str | os.PathLike, progress: Progress, prototypes, config: dict) -> Path:
+    """Write the exploration state atomically (temporary file, fsync, rename)."""
+    arrays = {
+        "checkpoint_version": np.int64(CHECKPOINT_VERSION),
+        "config_json": np.asarray(json.dumps(config, sort_keys=True, default=str)),
+        "fingerprint": np.asarray(fingerprint(config)),
+        "env": np.int64(progress.env),
+        "chunk": np.int64(progress.chunk),
+        "n_uniform": np.int64(progress.n_uniform),
+        "n_views": np.int64(progress.n_views),
+        "n_states": np.asarray(progress.counts.n_states, np.int64),
+        "counts": counts_total(progress.counts),
+    }
+    for layer, p in enumerate(prototypes):
+        arrays[f"prototypes_{layer}"] = np.asarray(p)
+    return atomic_savez(Path(run_dir) / CHECKPOINT_NAME, arrays)
+
+
+def _diff(old: dict, new: dict, prefix: str = "") -> list[str]:
+    keys = sorted(set(old) | set(new))
+    out = []
+    for k in keys:
+        a, b = old.get(k, "<missing>"), new.get(k, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
+    return out
+
+
+def load_checkpoint(run_dir: str | os.PathLike, config: dict, *, backend: str = "auto"):
+    """Read the checkpoint of ``run_dir`` if there is one.
+
+    Args:
+      run_dir: the run directory.
+      config: the current run's configuration (must match the checkpoint's).
+      backend: counts kernel for the restored :class:`~sensorimotor_jax.counts.CountsState`.
+
+    Returns:
+      ``(progress, prototypes)``, or None when there is no checkpoint.
+
+    Raises:
+      CheckpointMismatch: the checkpoint was written with another configuration.
+      ModelFileError: the file is unreadable.
+    """
+    path = Path(run_dir) / CHECKPOINT_NAME
+    if not path.exists():
+        return None
+    z = _read_npz(path)
+    if int(z.get("checkpoint_version", -1)) != CHECKPOINT_VERSION:
+        raise ModelFileError(f"{path}: unknown checkpoint version; delete it to start over.")
+    if str(z["fingerprint"]) != fingerprint(config):
+        changes = _diff(json.loads(str(z["config_json"])), json.loads(json.dumps(config, default=str)))
+        raise CheckpointMismatch(
+            f"{path} was written by a run with another configuration ({'; '.join(changes) or 'unknown change'}). "
+            f"Use another hydra.run.dir, or delete the checkpoint to start over."
+        )
+    n_layers = sum(1 for k in z if k.startswith("prototypes_"))
+    prototypes = tuple(z[f"prototypes_{l}"] for l in range(n_layers))
+    counts = counts_from_total(z["counts"], tuple(int(n) for n in z["n_states"]), backend=backend)
+    progress = Progress(int(z["env"]), int(z["chunk"]), counts, int(z["n_uniform"]), int(z["n_views"]))
+    log.info("resuming from %s at environment %d, chunk %d", path, progress.env, progress.chunk)
+    return progress, prototypes
