@@ -73,7 +73,10 @@ def normalized_mutual_information(
     p_col = col / safe_total[:, None]
     h_col = -jnp.where(col > 0, p_col * jnp.log(jnp.where(col > 0, p_col, 1.0)), 0.0)
     h_b = h_col @ member  # (Q, A)
-    h_b = jnp.where(h_b > 1e-12, h_b, 0.0)
+    # H(S^b | m_q) is exactly 0 when only one state of b occurs; test that on the counts,
+    # because float32 rounding of large counts leaves a spurious ~1e-7 entropy there.
+    n_seen = (col > 0).astype(jnp.float32) @ member  # (Q, A): states of b seen after q
+    h_b = jnp.where((n_seen > 1) & (h_b > 1e-12), h_b, 0.0)
     out = jnp.where(h_b[:, None, :] > 0, mi / jnp.where(h_b > 0, h_b, 1.0)[:, None, :], 0.0)
     return jnp.clip(out, 0.0, 1.0)
 

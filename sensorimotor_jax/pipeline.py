@@ -155,7 +155,7 @@ def run(
     t0 = time.perf_counter()
     sensor = init_sensor(k_sensor, layout)
     readout = readout_tables(sensor, layout)
-    envs = make_environments(k_envs, config.environment, config.n_environments)
+    envs = jax.jit(make_environments, static_argnums=(1, 2))(k_envs, config.environment, config.n_environments)
     envs.block_until_ready()
     lo, hi = position_range(envs.shape[1], layout, margin)
     timings["environments"] = time.perf_counter() - t0

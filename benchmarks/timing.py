@@ -1,0 +1,97 @@
+"""Timing helpers: first call (compile included) versus steady state, in one process."""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+
+def sync(out: Any) -> Any:
+    """Wait for every JAX array in ``out`` (NumPy values pass through)."""
+    return jax.block_until_ready(out)
+
+
+def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    out = sync(fn())
+    return out, time.perf_counter() - t0
+
+
+def measure(fn: Callable[[], Any], *, repeats: int = 2) -> dict:
+    """Time ``fn()`` once cold and ``repeats`` times warm.
+
+    Returns:
+      dict with ``first_s`` (first call, compile included), ``steady_s`` (the fastest warm
+      call: other processes on a shared machine only ever add time), ``compile_s``
+      (first minus steady, at least 0), ``times`` (all warm calls) and ``out`` (the last
+      result; removed before saving).
+    """
+    out, first = timed(fn)
+    times = []
+    for _ in range(max(repeats, 0)):
+        out, t = timed(fn)
+        times.append(t)
+    steady = min(times) if times else first
+    return {"first_s": first, "steady_s": steady, "compile_s": max(first - steady, 0.0), "times": times, "out": out}
+
+
+def from_loop(first: float, rest: list[float]) -> dict:
+    """A measurement from a loop of equal steps: the first step and the others."""
+    steady = sorted(rest)[len(rest) // 2] if rest else first  # median step
+    return {"first_s": first, "steady_s": steady, "compile_s": max(first - steady, 0.0), "times": rest}
+
+
+def scaled(m: dict, factor: float) -> dict:
+    """Multiply the steady-state figures of a measurement (compile time is not scaled)."""
+    out = dict(m)
+    out["steady_s"] = m["steady_s"] * factor
+    out["first_s"] = out["steady_s"] + m["compile_s"]
+    out["times"] = [t * factor for t in m.get("times", [])]
+    out["scale"] = factor
+    return out
+
+
+def run_subprocess(cmd: list[str], *, log_path: str, env: dict | None = None, timeout: float | None = None) -> dict:
+    """Run ``cmd``; return its wall time, exit status and peak resident memory (MiB)."""
+    with open(log_path, "w") as log:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        try:
+            _, status, usage = _wait4(proc, timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, status, usage = os.wait4(proc.pid, 0)
+            status = -9
+        wall = time.perf_counter() - t0
+    code = os.waitstatus_to_exitcode(status) if status >= 0 else status
+    proc.returncode = code
+    return {"wall_s": wall, "returncode": code, "maxrss_mib": usage.ru_maxrss / 1024.0, "log": log_path,
+            "command": " ".join(cmd)}
+
+
+def _wait4(proc: subprocess.Popen, timeout: float | None):
+    if timeout is None:
+        return os.wait4(proc.pid, 0)
+    deadline = time.monotonic() + timeout
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            return pid, status, usage
+        if time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired(proc.args, timeout)
+        time.sleep(0.05)
+
+
+def maxrss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def python() -> str:
+    return sys.executable

@@ -1,0 +1,70 @@
+"""Checkpoints: a run killed with SIGKILL resumes and gives the counts of an uninterrupted run."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sensorimotor_jax.model_file import load_model
+
+ARGS = ["+experiment=tiny", "env=squares_small", "output.figures=false", "exploration.n_saccades=30000",
+        "exploration.chunk_size=250", "exploration.checkpoint_every=1"]
+
+
+def _cmd(run_dir, *extra):
+    return [sys.executable, "-m", "sensorimotor_jax", *ARGS, *extra, f"hydra.run.dir={run_dir}"]
+
+
+def _env():
+    return dict(os.environ, MPLBACKEND="Agg")
+
+
+def test_kill_and_resume_gives_identical_counts(tmp_path):
+    full = tmp_path / "full"
+    subprocess.run(_cmd(full), check=True, env=_env(), capture_output=True, timeout=600)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_cmd(killed), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = killed / "checkpoint.npz"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            with np.load(ckpt) as z:
+                if int(z["env"]) >= 1 or int(z["chunk"]) >= 20:
+                    break
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "results.json").exists()
+    with np.load(ckpt) as z:
+        progress = (int(z["env"]), int(z["chunk"]))
+    assert progress < (2, 0)  # really interrupted mid-exploration
+
+    resumed = subprocess.run(_cmd(killed), env=_env(), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming from" in (killed / "run.log").read_text()
+    a, b = load_model(full / "model.npz"), load_model(killed / "model.npz")
+    np.testing.assert_array_equal(a.counts, b.counts)
+    np.testing.assert_array_equal(a.mutual_information, b.mutual_information)
+
+
+def test_checkpoint_of_another_config_is_refused(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(_cmd(run_dir), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = run_dir / "checkpoint.npz"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not ckpt.exists():
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if not ckpt.exists():
+        pytest.fail("no checkpoint was written before the run ended")
+    other = subprocess.run(_cmd(run_dir, "seed=5"), env=_env(), capture_output=True, text=True, timeout=300)
+    assert other.returncode != 0
+    last = other.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "another configuration" in last and "seed" in last

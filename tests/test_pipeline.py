@@ -1,0 +1,90 @@
+"""End-to-end: a small run recovers the structure, and runs are reproducible."""
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, squares_environment
+from sensorimotor_jax.pipeline import check_config
+
+TINY = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
+
+
+def tiny_config(**kw):
+    base = dict(
+        layout=TINY,
+        environment=functools.partial(squares_environment, size=128, n_squares=32, min_side=2, max_side=10),
+        n_environments=2,
+        n_saccades=4000,
+        chunk_size=1000,
+        kmeans_samples=2000,
+        search_trials=200,
+    )
+    base.update(kw)
+    return ExperimentConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def tiny_result():
+    return run(tiny_config(), jax.random.key(0), progress_bar=False)
+
+
+def test_small_run_recovers_structure(tiny_result):
+    m = tiny_result.metrics
+    assert m["structure_recovery"] == 1.0
+    assert m["coupled_mi_mean"] > 3 * m["uncoupled_mi_mean"]
+    assert m["search_success_rate"] > 0.8
+    assert 0.0 <= m["uniform_view_fraction"] < 0.5
+    q, s, _ = tiny_result.counts.shape
+    assert (q, s) == (8, TINY.total_states)
+    # Each saccade contributes A * A transitions.
+    assert tiny_result.counts.sum() == 2 * 4000 * TINY.n_rf**2
+    assert np.isfinite(tiny_result.mutual_information).all()
+
+
+def test_same_seed_same_results(tiny_result):
+    again = run(tiny_config(), jax.random.key(0), progress_bar=False)
+    np.testing.assert_array_equal(again.counts, tiny_result.counts)
+    np.testing.assert_array_equal(again.mutual_information, tiny_result.mutual_information)
+    assert again.metrics == tiny_result.metrics
+
+
+def test_chunking_does_not_change_counts(tiny_result):
+    # Same prototypes, other chunk size: the saccades drawn differ (keys are per chunk),
+    # but the total number of transitions and the learned structure do not.
+    other = run(tiny_config(chunk_size=700), jax.random.key(0), prototypes=tiny_result.prototypes,
+                progress_bar=False)
+    assert other.counts.sum() == tiny_result.counts.sum()
+    assert other.metrics["structure_recovery"] == 1.0
+
+
+def test_backends_agree(tiny_result):
+    other = run(tiny_config(counts_backend="scatter"), jax.random.key(0), prototypes=tiny_result.prototypes,
+                progress_bar=False)
+    np.testing.assert_array_equal(other.counts, tiny_result.counts)
+
+
+def test_all_saccades_search_uses_every_rf():
+    res = run(tiny_config(saccades="all", n_saccades=24000, chunk_size=4000), jax.random.key(1), progress_bar=False)
+    assert res.saccades.shape == (TINY.n_rf - 1, 2)
+    # At this toy scale a few long-range pairs lose to neighbours of b* (squares are
+    # larger than the 6px RFs); the paper-scale check is in the slow tests.
+    assert res.metrics["structure_recovery"] >= 0.95
+    assert set(np.unique(res.search.target_rf)) == set(range(TINY.n_rf)) - {TINY.fovea}
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(n_saccades=0), "n_saccades"),
+        (dict(kmeans_samples=5), "kmeans.n_samples"),
+        (dict(environment=functools.partial(squares_environment, size=32)), "too small"),
+        (dict(saccades="diagonal"), "saccades"),
+        (dict(counts_backend="cuda"), "counts_backend"),
+    ],
+)
+def test_impossible_configs_fail_fast(kw, match):
+    with pytest.raises(ValueError, match=match):
+        check_config(tiny_config(**kw))

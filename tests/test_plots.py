@@ -1,0 +1,257 @@
+"""Figures: each function writes a readable PNG of a plausible size, and rejects bad input.
+
+The module-scoped results are built without :func:`run` (whose cold JIT compilation alone
+takes longer than these tests may): a real sensor and layout, random prototypes, and
+counts from simulated views in which every RF's content lands, for each saccade, on its
+coupled RF b* (with a little noise), so the coupled blocks are sharp and the MI shows the
+ground-truth stripes. One slow test does go through :func:`run`.
+"""
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import functools  # noqa: E402
+
+import jax  # noqa: E402
+import matplotlib.image as mpimg  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from sensorimotor_jax import plots  # noqa: E402
+from sensorimotor_jax.information import normalized_mutual_information  # noqa: E402
+from sensorimotor_jax.pipeline import ExperimentConfig, RunResult  # noqa: E402
+from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set  # noqa: E402
+from sensorimotor_jax.sensor import init_sensor  # noqa: E402
+
+LAYOUT = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
+
+
+def _synthetic_result(layout: RetinaLayout, kind: str, *, n_views: int = 400, seed: int = 0) -> RunResult:
+    rng = np.random.default_rng(seed)
+    saccades = saccade_set(layout, kind)
+    n_q, n_rf, s = len(saccades), layout.n_rf, layout.total_states
+    n_states = np.asarray(layout.rf_n_states)
+    off = layout.state_offsets
+    target = coupled_targets(layout, saccades)
+    counts = np.zeros((n_q, s, s), np.int64)
+    for q in range(n_q):
+        # Skewed state frequencies (state 0, "black", is the most common).
+        pre = (rng.power(0.4, (n_views, n_rf)) * n_states).astype(np.int64)
+        post = (rng.random((n_views, n_rf)) * n_states).astype(np.int64)
+        a, b = np.nonzero(target[q][:, None] == np.arange(n_rf)[None, :])
+        mapped = pre[:, a] * n_states[b] // n_states[a]
+        keep = rng.random(mapped.shape) < 0.9
+        post[:, b] = np.where(keep, mapped, post[:, b])
+        g_pre, g_post = pre + off, post + off
+        pair = g_pre[:, :, None] * s + g_post[:, None, :]
+        counts[q] = np.bincount(pair.ravel(), minlength=s * s).reshape(s, s)
+    mi = np.asarray(normalized_mutual_information(counts, n_states=layout.rf_n_states))
+    prototypes = tuple(
+        rng.uniform(0.0, 255.0, (len(layout.rfs_of_layer[l]), layout.n_states[l], layout.layer_dim(l)))
+        for l in range(layout.n_layers)
+    )
+    sensor = init_sensor(jax.random.key(seed), layout)
+    config = ExperimentConfig(layout=layout, saccades=kind)
+    return RunResult(config, saccades, sensor, prototypes, counts, mi, None, {}, {}, np.zeros((1, 8, 8), np.uint8))
+
+
+@pytest.fixture(scope="module")
+def result8() -> RunResult:
+    return _synthetic_result(LAYOUT, "layer1")
+
+
+@pytest.fixture(scope="module")
+def result_all() -> RunResult:
+    return _synthetic_result(LAYOUT, "all", n_views=200, seed=1)
+
+
+def _read_png(path, min_h: int, min_w: int) -> np.ndarray:
+    assert os.path.getsize(path) > 1000
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[2] in (3, 4)
+    h, w = img.shape[:2]
+    assert h >= min_h and w >= min_w, (h, w)
+    assert h <= 4000 and w <= 4000, (h, w)
+    assert float(img[..., :3].std()) > 0.05  # not blank
+    return img
+
+
+def _no_pyplot_figures():
+    import sys
+
+    plt = sys.modules.get("matplotlib.pyplot")
+    return plt is None or plt.get_fignums() == []
+
+
+# --------------------------------------------------------------------------- fixture sanity
+def test_synthetic_result_has_coupled_structure(result8):
+    target = coupled_targets(LAYOUT, result8.saccades)
+    q, a = np.nonzero(target >= 0)
+    assert np.mean(np.argmax(result8.mutual_information[q, a], axis=1) == target[q, a]) > 0.95
+
+
+# --------------------------------------------------------------------------- Fig. 3
+@pytest.mark.parametrize("which", ["result8", "result_all"])
+def test_fig3_writes_png(which, request, tmp_path):
+    res = request.getfixturevalue(which)
+    out = plots.plot_fig3(res, tmp_path / "sub" / "fig3.png", title="test")
+    assert out == tmp_path / "sub" / "fig3.png"
+    img = _read_png(out, 400, 700)
+    n_q = len(res.saccades)
+    if n_q > 8:  # more MI panels make a wider figure
+        small = mpimg.imread(plots.plot_fig3(request.getfixturevalue("result8"), tmp_path / "small.png"))
+        assert img.shape[1] > small.shape[1]
+    assert _no_pyplot_figures()
+
+
+def test_fig3_custom_blocks_and_sorting(result8, tmp_path):
+    out = plots.plot_fig3(result8, str(tmp_path / "f.png"), blocks=[(12, 11, 0)], sort_rows=True, tick_every=5)
+    _read_png(out, 300, 500)
+
+
+def test_default_fig3_blocks_paper_layout():
+    layout = RetinaLayout()
+    assert plots.default_fig3_blocks(layout, saccade_set(layout, "layer1")) == [(24, 23, 0), (24, 48, 4), (12, 24, 0)]
+    assert plots.default_fig3_blocks(layout, saccade_set(layout, "all")) == [(24, 23, 0), (24, 48, 4), (12, 24, 0)]
+
+
+def test_default_fig3_blocks_small_layout(result8):
+    blocks = plots.default_fig3_blocks(LAYOUT, result8.saccades)
+    target = coupled_targets(LAYOUT, result8.saccades)
+    (a0, b0, q0), (a1, b1, q1), (a2, b2, q2) = blocks
+    assert a0 == LAYOUT.fovea and target[q0, a0] == b0
+    assert b1 == LAYOUT.n_rf - 1 and target[q1, a1] != b1
+    assert LAYOUT.layer_of_rf[a2] == 2 and b2 == LAYOUT.fovea
+
+
+@pytest.mark.parametrize(
+    "blocks, match",
+    [([(25, 0, 0)], "not an RF"), ([(0, -1, 0)], "not an RF"), ([(0, 1, 8)], "not a saccade"), ([(0, 1)], "triple")],
+)
+def test_fig3_bad_blocks(result8, tmp_path, blocks, match):
+    with pytest.raises(ValueError, match=match):
+        plots.plot_fig3(result8, tmp_path / "f.png", blocks=blocks)
+
+
+def test_fig3_inconsistent_result(result8, tmp_path):
+    bad = result8._replace(mutual_information=result8.mutual_information[:, :-1])
+    with pytest.raises(ValueError, match="mutual_information"):
+        plots.plot_fig3(bad, tmp_path / "f.png")
+    bad = result8._replace(counts=result8.counts[:3])
+    with pytest.raises(ValueError, match="counts"):
+        plots.plot_fig3(bad, tmp_path / "f.png")
+
+
+# --------------------------------------------------------------------------- Fig. 4
+def test_default_key_states(result8):
+    states = plots.default_key_states(result8, 4)
+    assert states == plots.default_key_states(result8, 4)  # deterministic
+    assert len(states) == 4 and len(set(states)) == 4
+    rfs = [a for a, _ in states]
+    assert rfs[0] == LAYOUT.fovea
+    assert [int(LAYOUT.layer_of_rf[a]) for a in rfs] == [0, 1, 1, 2]
+    for a, i in states:
+        assert 0 <= i < LAYOUT.rf_n_states[a]
+    more = plots.default_key_states(result8, 6)
+    assert more[:4] == states and len(set(more)) == 6
+
+
+@pytest.mark.parametrize("which", ["result8", "result_all"])
+def test_fig4_writes_png(which, request, tmp_path):
+    res = request.getfixturevalue(which)
+    out = plots.plot_fig4(res, tmp_path / "fig4.png")
+    _read_png(out, 250, 800)
+    assert _no_pyplot_figures()
+
+
+def test_fig4_explicit_states(result8, tmp_path):
+    one = _read_png(plots.plot_fig4(result8, tmp_path / "one.png", key_states=[(12, 0)]), 150, 250)
+    two = _read_png(plots.plot_fig4(result8, tmp_path / "two.png", key_states=[(12, 0), (6, 1)]), 150, 250)
+    assert two.shape[1] > 1.5 * one.shape[1]
+
+
+@pytest.mark.parametrize("states, match", [([(25, 0)], "not an RF"), ([(0, 4)], "does not exist"), ([], "at least")])
+def test_fig4_bad_states(result8, tmp_path, states, match):
+    with pytest.raises(ValueError, match=match):
+        plots.plot_fig4(result8, tmp_path / "f.png", key_states=states)
+
+
+# --------------------------------------------------------------------------- MI comparison
+def test_mi_comparison_arrays_and_results(result8, tmp_path):
+    mi = result8.mutual_information
+    noise = np.clip(mi * 0.3, 0, 1)
+    out = plots.plot_mi_comparison(mi, noise, tmp_path / "cmp.png", layout=LAYOUT)
+    full = _read_png(out, 300, 1000)
+    out = plots.plot_mi_comparison(result8, result8, tmp_path / "cmp_res.png", q=[0, 3])
+    part = _read_png(out, 300, 300)
+    assert part.shape[1] < full.shape[1]
+
+
+def test_mi_comparison_wraps_many_saccades(result_all, tmp_path):
+    mi = result_all.mutual_information
+    out = plots.plot_mi_comparison(mi, mi, tmp_path / "all.png", q=range(len(mi)), max_columns=8)
+    img = _read_png(out, 1000, 1000)
+    assert img.shape[0] > img.shape[1] / 3  # 3 pairs of rows, not one very wide strip
+
+
+def test_mi_comparison_bad_input(result8, result_all, tmp_path):
+    mi = result8.mutual_information
+    with pytest.raises(ValueError, match="same shape"):
+        plots.plot_mi_comparison(mi, result_all.mutual_information, tmp_path / "f.png")
+    with pytest.raises(ValueError, match="same shape"):
+        plots.plot_mi_comparison(mi, mi[:, :-1, :-1], tmp_path / "f.png")
+    with pytest.raises(ValueError, match=r"\(Q, A, A\)"):
+        plots.plot_mi_comparison(mi[0], mi[0], tmp_path / "f.png")
+    with pytest.raises(ValueError, match="out of range"):
+        plots.plot_mi_comparison(mi, mi, tmp_path / "f.png", q=[0, 8])
+    with pytest.raises(ValueError, match="layout has 49 RFs"):
+        plots.plot_mi_comparison(mi, mi, tmp_path / "f.png", layout=RetinaLayout())
+    assert not (tmp_path / "f.png").exists()
+
+
+# --------------------------------------------------------------------------- sweeps
+def test_plot_sweep_groups_and_repeats(tmp_path):
+    rows = [
+        {"n": n, "seed": s, "env": env, "acc": 0.5 + 0.1 * k + 0.01 * s, "mi": 0.2 * k}
+        for k, n in enumerate([10, 100, 1000])
+        for s in range(3)
+        for env in ("squares", "noise")
+    ]
+    rows.append({"n": 10, "env": "squares"})  # missing metrics: skipped
+    rows.append({"n": 10, "env": "noise", "acc": float("nan")})
+    out = plots.plot_sweep(rows, tmp_path / "sweep.png", x="n", series=["acc", "mi"], group="env", title="t")
+    two = _read_png(out, 200, 600)
+    out = plots.plot_sweep(rows, tmp_path / "one.png", x="n", series="acc")
+    one = _read_png(out, 200, 300)
+    assert two.shape[1] > 1.5 * one.shape[1]
+
+
+def test_plot_sweep_categorical_x(tmp_path):
+    rows = [{"backend": b, "time": t} for b, t in [("numba", 1.0), ("onehot", 3.0), ("scatter", 2.0)]]
+    _read_png(plots.plot_sweep(rows, tmp_path / "cat.png", x="backend", series=["time"]), 200, 300)
+
+
+def test_plot_sweep_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="at least one row"):
+        plots.plot_sweep([], tmp_path / "f.png", x="n", series=["a"])
+    with pytest.raises(ValueError, match="x key 'n'"):
+        plots.plot_sweep([{"m": 1, "a": 2}], tmp_path / "f.png", x="n", series=["a"])
+    with pytest.raises(ValueError, match="numeric value"):
+        plots.plot_sweep([{"n": 1, "a": "x"}], tmp_path / "f.png", x="n", series=["a", "b"])
+
+
+# --------------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_figures_from_a_real_run(tmp_path):
+    from sensorimotor_jax.environment import squares_environment
+    from sensorimotor_jax.pipeline import run
+
+    cfg = ExperimentConfig(
+        layout=LAYOUT, n_environments=1, n_saccades=2000, chunk_size=1000, kmeans_samples=500, kmeans_max_iter=20,
+        search_trials=16,
+        environment=functools.partial(squares_environment, size=96, n_squares=12, min_side=4, max_side=16),
+    )
+    res = run(cfg, jax.random.key(0), progress_bar=False)
+    _read_png(plots.plot_fig3(res, tmp_path / "fig3.png"), 400, 700)
+    _read_png(plots.plot_fig4(res, tmp_path / "fig4.png"), 250, 800)
