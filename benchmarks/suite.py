@@ -407,8 +407,8 @@ def bench_exploration(ctx: Context) -> list[dict]:
     base_quant = measure(lambda: np.concatenate([lean.quantise(b, centroids_np, ctx.lean_layout) for b in blocks]),
                          repeats=s.repeats)
     agree = float(np.mean(np.asarray(ours_quant["out"]) == base_quant["out"]))
-    sensed_np = np.concatenate([np.concatenate([b[layer] for b in blocks], axis=1) for layer in range(4)], axis=0)
-    sensed_ours = np.concatenate([np.asarray(x) for x in sensed], axis=0)
+    sense_diff = max(float(np.abs(np.concatenate([b[layer] for b in blocks], axis=1) - np.asarray(x)).max())
+                     for layer, x in enumerate(sensed))
     f = 1e6 / s.chunk_size
     rows = [
         make_row("exploration", f"explore_chunk (render+encode+quantise), per 1e6 saccades ({ctx.n_chunks} chunks of "
@@ -417,7 +417,7 @@ def bench_exploration(ctx: Context) -> list[dict]:
                  note="compile = first chunk minus the median chunk"),
         make_row("exploration", "  sense only (gather + affine), per 1e6 saccades", scaled(ours_sense, f),
                  scaled(base_sense, f), baseline="NumPy gather of the 784 sampled pixels",
-                 checks={"max_abs_diff_vs_numpy": float(np.abs(sensed_np - sensed_ours).max())}),
+                 checks={"max_abs_diff_vs_numpy": sense_diff}),
         make_row("exploration", "  nearest prototype only (quantise), per 1e6 saccades", scaled(ours_quant, f),
                  scaled(base_quant, f), baseline="NumPy batched matmul per layer",
                  checks={"state_agreement_vs_numpy": agree}),

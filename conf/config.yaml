@@ -28,6 +28,10 @@ search:
 counts:
   backend: auto          # auto | numba | onehot | scatter
 
+# Devices to split exploration and counting over: 1 = no sharding, 0 = all local
+# devices (all hosts' devices under jax.distributed).
+devices: 1
+
 output:
   figures: true
 

@@ -46,6 +46,7 @@ def experiment_config(cfg: DictConfig) -> ExperimentConfig:
         kmeans_tol=float(cfg.kmeans.tol),
         search_trials=int(cfg.search.n_trials),
         counts_backend=str(cfg.counts.backend),
+        devices=int(cfg.devices),
     )
 
 

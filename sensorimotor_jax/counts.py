@@ -36,6 +36,7 @@ __all__ = [
     "counts_update",
     "counts_total",
     "default_backend",
+    "device_mesh",
     "transition_counts",
     "validate_transitions",
 ]
@@ -127,9 +128,14 @@ def default_backend() -> str:
     return "onehot"
 
 
-def _resolve(backend: str) -> str:
+def _resolve(backend: str, mesh=None) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}.")
+    if mesh is not None and mesh.size > 1:
+        if backend == "numba":
+            raise ValueError("the numba backend counts on the host and cannot be sharded; use onehot or scatter.")
+        if backend == "auto":
+            return "onehot" if jax.default_backend() != "cpu" else "scatter"
     return default_backend() if backend == "auto" else backend
 
 
@@ -177,8 +183,47 @@ def _onehot_add(low, pre, post, motor, *, n_states, n_motors):
     return low + counts.astype(jnp.int32)
 
 
-def _add_batch(low, pre, post, motor, n_states, n_motors, backend):
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "backend", "mesh"), donate_argnums=0)
+def _sharded_add(low, pre, post, motor, *, n_states, n_motors, backend, mesh):
+    """low + counts, each device counting its slice of saccades, then a psum."""
+    from jax.sharding import PartitionSpec as P
+
+    kernel = _onehot_add if backend == "onehot" else _scatter_add
+    s = sum(n_states)
+    axis = mesh.axis_names[0]
+
+    def local(p, q, m):
+        part = kernel(jnp.zeros((n_motors, s, s), jnp.int32), p, q, m, n_states=n_states, n_motors=n_motors)
+        return jax.lax.psum(part, axis)
+
+    counts = jax.shard_map(local, mesh=mesh, in_specs=(P(axis),) * 3, out_specs=P(), check_vma=False)(pre, post, motor)
+    return low + counts
+
+
+def device_mesh(n_devices: int | None = None):
+    """A 1-D mesh named ``"devices"`` over the first ``n_devices`` devices (None: all).
+
+    With ``jax.distributed.initialize()`` this spans every host's devices.
+    """
+    devices = jax.devices()
+    n = len(devices) if n_devices in (None, 0) else int(n_devices)
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"asked for {n_devices} devices, but {len(devices)} are available: {devices}.")
+    return jax.sharding.Mesh(np.asarray(devices[:n]), ("devices",))
+
+
+def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None):
     """low + counts of one batch with the chosen kernel; consumes ``low``."""
+    if mesh is not None and mesh.size > 1 and backend != "numba":
+        n_dev = mesh.size
+        t = pre.shape[0]
+        pad = (-t) % n_dev
+        if pad:  # padded saccades get motor = n_motors, which every kernel ignores
+            pre = jnp.pad(jnp.asarray(pre), ((0, pad), (0, 0)))
+            post = jnp.pad(jnp.asarray(post), ((0, pad), (0, 0)))
+            motor = jnp.pad(jnp.asarray(motor), (0, pad), constant_values=n_motors)
+        return _sharded_add(jnp.asarray(low), pre, post, motor, n_states=n_states, n_motors=n_motors,
+                            backend=backend, mesh=mesh)
     if backend == "numba":
         off = _offsets(n_states)
         rows = np.ascontiguousarray(np.asarray(pre, np.int32) + off[None])
@@ -207,6 +252,7 @@ def transition_counts(
     n_states: Sequence[int],
     n_motors: int,
     backend: str = "auto",
+    mesh: jax.sharding.Mesh | None = None,
 ) -> Int[Array, "q s s"]:
     """Count transitions (s^a_i, m_q -> s^b_j) for every pair of RFs.
 
@@ -217,6 +263,9 @@ def transition_counts(
       n_states: A ints, the number of states of each RF.
       n_motors: number of saccades Q.
       backend: one of :data:`BACKENDS`.
+      mesh: a 1-D device mesh (see :func:`device_mesh`) to split the saccades over its
+        devices, each counting its share, summed with a psum (not with ``"numba"``,
+        which runs on the host).
 
     Returns:
       (Q, S, S) int32 array, S = sum(n_states), with
@@ -228,9 +277,9 @@ def transition_counts(
     """
     n_states = tuple(int(n) for n in n_states)
     validate_transitions(pre, post, motor, n_states=n_states, n_motors=n_motors)
-    backend = _resolve(backend)
+    backend = _resolve(backend, mesh)
     s = sum(n_states)
-    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, int(n_motors), backend)
+    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, int(n_motors), backend, mesh)
     return jnp.asarray(out)
 
 
@@ -245,6 +294,7 @@ class CountsState(NamedTuple):
     n_seen: saccades counted in all.
     backend: the resolved kernel name.
     n_states: the per-RF numbers of states (A ints).
+    mesh: the device mesh the counting is split over, or None.
     """
 
     low: Any
@@ -253,14 +303,20 @@ class CountsState(NamedTuple):
     n_seen: int
     backend: str
     n_states: tuple[int, ...]
+    mesh: Any = None
 
 
-def counts_init(n_states: Sequence[int], n_motors: int, *, backend: str = "auto") -> CountsState:
-    """Zero totals for RFs with ``n_states`` states and ``n_motors`` saccades."""
+def counts_init(
+    n_states: Sequence[int], n_motors: int, *, backend: str = "auto", mesh: jax.sharding.Mesh | None = None
+) -> CountsState:
+    """Zero totals for RFs with ``n_states`` states and ``n_motors`` saccades.
+
+    ``mesh`` (see :func:`device_mesh`) splits every batch's saccades over its devices.
+    """
     n_states = tuple(int(n) for n in n_states)
-    backend = _resolve(backend)
+    backend = _resolve(backend, mesh)
     s = sum(n_states)
-    return CountsState(_zeros((int(n_motors), s, s), backend), None, 0, 0, backend, n_states)
+    return CountsState(_zeros((int(n_motors), s, s), backend), None, 0, 0, backend, n_states, mesh)
 
 
 def counts_update(
@@ -286,7 +342,7 @@ def counts_update(
         raise ValueError(f"at most 2^30 - 1 transitions per update; got {t}.")
     if state.since_carry + t >= _CARRY_LIMIT:
         state = _carry(state)
-    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend)
+    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend, state.mesh)
     return state._replace(low=low, since_carry=state.since_carry + t, n_seen=state.n_seen + t)
 
 
@@ -305,12 +361,14 @@ def counts_total(state: CountsState) -> np.ndarray:
     return total
 
 
-def counts_from_total(total: np.ndarray, n_states: Sequence[int], *, backend: str = "auto") -> CountsState:
+def counts_from_total(
+    total: np.ndarray, n_states: Sequence[int], *, backend: str = "auto", mesh: jax.sharding.Mesh | None = None
+) -> CountsState:
     """A :class:`CountsState` holding given (Q, S, S) int64 totals (to resume a run)."""
     total = np.asarray(total, np.int64)
-    backend = _resolve(backend)
+    backend = _resolve(backend, mesh)
     low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)
     high = (total >> _CARRY_BITS).astype(np.int32)
     if backend != "numba":
         low, high = jnp.asarray(low), jnp.asarray(high)
-    return CountsState(low, high if high.any() else None, 0, 0, backend, tuple(int(n) for n in n_states))
+    return CountsState(low, high if high.any() else None, 0, 0, backend, tuple(int(n) for n in n_states), mesh)

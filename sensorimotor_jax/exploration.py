@@ -128,7 +128,7 @@ def sample_sensory_vectors(
     return sense(readout, envs, env_index, sample_positions(k_pos, n_samples, lo, hi))
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "chunk_size", "lo", "hi"))
+@functools.partial(jax.jit, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
 def explore_chunk(
     key: PRNGKeyArray,
     envs: UInt8[Array, "e h w"],
@@ -143,6 +143,7 @@ def explore_chunk(
     chunk_size: int,
     lo: int,
     hi: int,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> Transitions:
     """One chunk of random saccades in environment ``env_index``.
 
@@ -161,6 +162,8 @@ def explore_chunk(
       n_valid: () int, saccades of the chunk that count; the others get motor = Q
         (which the counting kernels ignore) and are left out of ``n_uniform``.
       layout, chunk_size, lo, hi: static.
+      mesh: optional 1-D device mesh; the chunk's saccades are split over its devices
+        (chunk_size must be a multiple of the number of devices).
 
     Returns:
       :class:`Transitions` with T = chunk_size.
@@ -168,6 +171,10 @@ def explore_chunk(
     k_pos, k_mot = jax.random.split(key)
     motor = jax.random.randint(k_mot, (chunk_size,), 0, shifts_px.shape[0]).astype(jnp.int32)
     pos = sample_positions(k_pos, chunk_size, lo, hi)
+    if mesh is not None:
+        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
+        pos = jax.lax.with_sharding_constraint(pos, jax.sharding.NamedSharding(mesh, spec))
+        motor = jax.lax.with_sharding_constraint(motor, jax.sharding.NamedSharding(mesh, spec))
     post_pos = pos + shifts_px[motor]
     e = jnp.full((chunk_size,), env_index, jnp.int32)
     pre = quantise(sense(readout, envs, e, pos), centroids, layout)
@@ -254,7 +261,7 @@ def explore(
             maps[e] = uniform_view_map(envs[e], layout.size_px)
         return explore_chunk(
             _chunk_key(key, e, c), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
-            jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi,
+            jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
 
     bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",

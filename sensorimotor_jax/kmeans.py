@@ -179,15 +179,16 @@ def fit_prototypes(
     """
     if len(samples) != layout.n_layers:
         raise ValueError(f"need samples for {layout.n_layers} layers; got {len(samples)}.")
-    out = []
-    for layer, (x, k_layer) in enumerate(zip(samples, jax.random.split(key, layout.n_layers))):
-        n_rf = len(layout.rfs_of_layer[layer])
-        expected = (n_rf, layout.layer_dim(layer))
+    for layer, x in enumerate(samples):  # check every layer before fitting any
+        expected = (len(layout.rfs_of_layer[layer]), layout.layer_dim(layer))
         if x.ndim != 3 or (x.shape[0], x.shape[2]) != expected:
             raise ValueError(
                 f"samples[{layer}] must have shape (A_l, n, d_l) = ({expected[0]}, n, {expected[1]}); "
                 f"got {tuple(x.shape)}."
             )
+    out = []
+    for layer, (x, k_layer) in enumerate(zip(samples, jax.random.split(key, layout.n_layers))):
+        n_rf = len(layout.rfs_of_layer[layer])
         fit = jax.vmap(lambda kk, xx: kmeans_fit(kk, xx, k=layout.n_states[layer], max_iter=max_iter, tol=tol))
         out.append(fit(jax.random.split(k_layer, n_rf), x))
     return tuple(out)

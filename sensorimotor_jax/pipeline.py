@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensorimotor_jax.counts import BACKENDS, CountsState, counts_init, counts_total
+from sensorimotor_jax.counts import BACKENDS, counts_from_total, counts_init, counts_total, device_mesh
 from sensorimotor_jax.environment import make_environments, squares_environment
 from sensorimotor_jax.exploration import Progress, explore, position_range, sample_sensory_vectors
 from sensorimotor_jax.information import normalized_mutual_information
@@ -48,6 +48,8 @@ class ExperimentConfig:
     kmeans_max_iter, kmeans_tol: Lloyd iteration limit and tolerance.
     search_trials: visual-search trials in a fresh environment.
     counts_backend: one of :data:`~sensorimotor_jax.counts.BACKENDS`.
+    devices: local devices to split exploration and counting over (0: all of them;
+      1: no sharding). Under ``jax.distributed`` this spans every host's devices.
     """
 
     layout: RetinaLayout = RetinaLayout()
@@ -61,6 +63,7 @@ class ExperimentConfig:
     kmeans_tol: float = 1e-4
     search_trials: int = 1000
     counts_backend: str = "auto"
+    devices: int = 1
 
 
 class RunResult(NamedTuple):
@@ -108,6 +111,13 @@ def check_config(config: ExperimentConfig) -> None:
             raise ValueError(f"{name} must be >= 1; got {getattr(config, name)}.")
     if config.counts_backend not in BACKENDS:
         raise ValueError(f"counts_backend must be one of {BACKENDS}; got {config.counts_backend!r}.")
+    n_dev = len(jax.devices()) if config.devices == 0 else config.devices
+    if not 1 <= n_dev <= len(jax.devices()):
+        raise ValueError(f"devices = {config.devices}, but {len(jax.devices())} devices are available.")
+    if config.chunk_size % n_dev:
+        raise ValueError(f"exploration.chunk_size = {config.chunk_size} must be a multiple of the {n_dev} devices.")
+    if n_dev > 1 and config.counts_backend == "numba":
+        raise ValueError("counts.backend=numba counts on the host and cannot be sharded over devices; use auto.")
     if config.kmeans_samples < max(config.layout.n_states):
         raise ValueError(
             f"kmeans.n_samples = {config.kmeans_samples} is fewer than the {max(config.layout.n_states)} states "
@@ -151,6 +161,7 @@ def run(
     saccades = saccade_set(layout, config.saccades)
     shifts = saccade_shifts_px(layout, saccades)
     margin = int(np.abs(shifts).max())
+    mesh = device_mesh(config.devices) if config.devices != 1 else None
 
     t0 = time.perf_counter()
     sensor = init_sensor(k_sensor, layout)
@@ -178,7 +189,12 @@ def run(
 
     t0 = time.perf_counter()
     if resume is None:
-        resume = Progress(0, 0, counts_init(layout.rf_n_states, len(saccades), backend=config.counts_backend), 0, 0)
+        resume = Progress(0, 0, counts_init(layout.rf_n_states, len(saccades), backend=config.counts_backend,
+                                            mesh=mesh), 0, 0)
+    else:  # re-home the restored totals on this run's kernel and devices
+        restored = counts_from_total(counts_total(resume.counts), layout.rf_n_states,
+                                     backend=config.counts_backend, mesh=mesh)
+        resume = resume._replace(counts=restored)
     progress = explore(
         k_explore, envs, readout, centroids, shifts, layout, resume.counts,
         n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,

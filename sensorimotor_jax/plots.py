@@ -24,7 +24,6 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
-from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
 
@@ -102,7 +101,16 @@ class _Decoder:
 
 
 def _block(counts: np.ndarray, layout: RetinaLayout, q: int, a: int, b: int) -> np.ndarray:
-    return np.asarray(predictive_block(counts, int(q), int(a), int(b), n_states=layout.rf_n_states), np.float64)
+    """Block (q, a, b) of the predictive model, (N^a, N^b), rows summing to 1.
+
+    The same estimate as :func:`~sensorimotor_jax.information.predictive_block` (unseen rows
+    hold the uniform 1 / N^b), in NumPy: eager JAX would compile once per block shape, which
+    costs seconds on a CPU for a figure that needs a dozen shapes.
+    """
+    off, n = layout.state_offsets, layout.rf_n_states
+    block = np.asarray(counts[q, off[a] : off[a] + n[a], off[b] : off[b] + n[b]], np.float64)
+    row = block.sum(axis=1, keepdims=True)
+    return np.where(row > 0, block / np.maximum(row, 1.0), 1.0 / n[b])
 
 
 def _state_frequency(counts: np.ndarray, layout: RetinaLayout, rf: int) -> np.ndarray:
@@ -133,7 +141,9 @@ def _mi_ticks(ax, n_rf: int, every: int, *, left: bool, bottom: bool, fontsize: 
 def _check_rf(layout: RetinaLayout, rf: int, what: str) -> int:
     rf = int(rf)
     if not 0 <= rf < layout.n_rf:
-        raise ValueError(f"{what} = {rf} is not an RF of this {layout.grid}x{layout.grid} retina (0..{layout.n_rf - 1}).")
+        raise ValueError(
+            f"{what} = {rf} is not an RF of this {layout.grid}x{layout.grid} retina (0..{layout.n_rf - 1})."
+        )
     return rf
 
 
@@ -217,7 +227,7 @@ def plot_fig3(
     if blocks:
         axes = left.subplots(len(blocks), 1, squeeze=False)[:, 0]
         im = None
-        for ax, (a, b, q) in zip(axes, blocks):
+        for ax, (a, b, q) in zip(axes, blocks, strict=True):
             block = _block(counts, layout, q, a, b)
             if sort_rows:
                 block = block[np.lexsort((-block.max(axis=1), block.argmax(axis=1)))]
@@ -295,10 +305,10 @@ def default_key_states(result, n: int = 4) -> list[tuple[int, int]]:
 
     RFs, in order: the fovea; its upper-left neighbour (RF 16 for 7x7, the paper's 17),
     whose state is the frequent non-uniform one whose prediction into the fovea is the most
-    evenly split between two foveal states (like the paper's s^17_30: p ~ 0.52 vs 0.48); the fovea's left neighbour; the upper-left
-    corner of layer 2. For each, the most frequent state whose decoded feature is neither
-    all dark nor all bright. Beyond these, the next-ranked states of the same RFs, in turn.
-    Deterministic: it depends on the counts and prototypes only.
+    evenly split between two foveal states (like the paper's s^17_30: p ~ 0.52 vs 0.48);
+    the fovea's left neighbour; the upper-left corner of layer 2. For the others, the most
+    frequent state whose decoded feature is neither all dark nor all bright. Beyond these,
+    the next-ranked states of the same RFs, in turn. Deterministic: it depends on the counts and prototypes only.
     """
     layout, _, counts, mi = _result_parts(result)
     g, f = layout.grid, layout.fovea
@@ -373,7 +383,9 @@ def plot_fig4(
     for a, i in key_states:
         _check_rf(layout, a, "key state RF a")
         if not 0 <= i < layout.rf_n_states[a]:
-            raise ValueError(f"state i = {i} does not exist: RF {a} (paper {_pn(a)}) has {layout.rf_n_states[a]} states.")
+            raise ValueError(
+                f"state i = {i} does not exist: RF {a} (paper {_pn(a)}) has {layout.rf_n_states[a]} states."
+            )
     decoder = _Decoder(result, layout)
 
     reach = int(np.abs(saccades).max())
@@ -389,12 +401,13 @@ def plot_fig4(
     inch = panel_w / width  # inches per data unit
     tile_pt = tile * inch * 72
     fs = float(np.clip(0.3 * tile_pt, 4.0, 8.0))
-    fig = Figure(figsize=(cols * panel_w + 0.2, rows * (0.95 * height * inch + 0.3) + 0.25), dpi=DPI, layout="constrained")
+    fig_h = rows * (0.95 * height * inch + 0.3) + 0.25
+    fig = Figure(figsize=(cols * panel_w + 0.2, fig_h), dpi=DPI, layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.ravel()[n_panels:]:
         ax.set_axis_off()
 
-    for ax, (a, i) in zip(axes.ravel(), key_states):
+    for ax, (a, i) in zip(axes.ravel()[:n_panels], key_states, strict=True):
         ax.set_axis_off()
         ax.set_xlim(-tile * 0.3, width)
         ax.set_ylim(height, -tile * 0.1)
@@ -609,7 +622,7 @@ def plot_sweep(
             continue
         gk = groups[k]
         drawn = False
-        for name, color in zip(names, colors):
+        for name, color in zip(names, colors, strict=True):
             pts = data.get((gk, name))
             if not pts:
                 continue

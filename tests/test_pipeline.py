@@ -88,3 +88,31 @@ def test_all_saccades_search_uses_every_rf():
 def test_impossible_configs_fail_fast(kw, match):
     with pytest.raises(ValueError, match=match):
         check_config(tiny_config(**kw))
+
+
+SHARDED_SCRIPT = """
+import functools, sys, jax, numpy as np
+sys.path.insert(0, {tests!r})
+from test_pipeline import tiny_config
+from sensorimotor_jax import run
+assert len(jax.devices()) == 2, jax.devices()
+one = run(tiny_config(counts_backend="scatter"), jax.random.key(0), progress_bar=False)
+two = run(tiny_config(devices=2), jax.random.key(0), progress_bar=False)
+np.testing.assert_array_equal(one.counts, two.counts)
+np.testing.assert_array_equal(one.mutual_information, two.mutual_information)
+assert one.metrics == two.metrics
+print("IDENTICAL", one.counts.sum())
+"""
+
+
+def test_two_devices_give_identical_counts(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    script = SHARDED_SCRIPT.format(tests=str(Path(__file__).parent))
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "IDENTICAL" in proc.stdout

@@ -19,12 +19,17 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from sensorimotor_jax import plots  # noqa: E402
-from sensorimotor_jax.information import normalized_mutual_information  # noqa: E402
+from sensorimotor_jax.information import normalized_mutual_information, predictive_block  # noqa: E402
 from sensorimotor_jax.pipeline import ExperimentConfig, RunResult  # noqa: E402
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set  # noqa: E402
-from sensorimotor_jax.sensor import init_sensor  # noqa: E402
+from sensorimotor_jax.sensor import Sensor  # noqa: E402
 
 LAYOUT = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
+
+
+@functools.cache
+def _mi_jit(n_states):
+    return jax.jit(functools.partial(normalized_mutual_information, n_states=n_states))
 
 
 def _synthetic_result(layout: RetinaLayout, kind: str, *, n_views: int = 400, seed: int = 0) -> RunResult:
@@ -46,12 +51,20 @@ def _synthetic_result(layout: RetinaLayout, kind: str, *, n_views: int = 400, se
         g_pre, g_post = pre + off, post + off
         pair = g_pre[:, :, None] * s + g_post[:, None, :]
         counts[q] = np.bincount(pair.ravel(), minlength=s * s).reshape(s, s)
-    mi = np.asarray(normalized_mutual_information(counts, n_states=layout.rf_n_states))
+    mi = np.asarray(_mi_jit(layout.rf_n_states)(counts))
     prototypes = tuple(
         rng.uniform(0.0, 255.0, (len(layout.rfs_of_layer[l]), layout.n_states[l], layout.layer_dim(l)))
         for l in range(layout.n_layers)
     )
-    sensor = init_sensor(jax.random.key(seed), layout)
+    # The sensor's distributions (see init_sensor), drawn with NumPy: eager JAX compiles slowly on a CPU.
+    r = layout.size_px
+    beta = rng.uniform(0.0, 255.0, (r, r)).astype(np.float32)
+    alpha = (-beta / 255.0 + rng.uniform(0.0, 1.0, (r, r))).astype(np.float32)
+    perm = tuple(
+        np.stack([rng.permutation(layout.layer_dim(l)) for _ in layout.rfs_of_layer[l]]).astype(np.int32)
+        for l in range(layout.n_layers)
+    )
+    sensor = Sensor(alpha, beta, perm)
     config = ExperimentConfig(layout=layout, saccades=kind)
     return RunResult(config, saccades, sensor, prototypes, counts, mi, None, {}, {}, np.zeros((1, 8, 8), np.uint8))
 
@@ -91,22 +104,28 @@ def test_synthetic_result_has_coupled_structure(result8):
     assert np.mean(np.argmax(result8.mutual_information[q, a], axis=1) == target[q, a]) > 0.95
 
 
+def test_blocks_match_predictive_block(result8):
+    counts = result8.counts.copy()
+    off = LAYOUT.state_offsets
+    counts[2, off[12] + 3, :] = 0  # an unseen row: uniform in both
+    for q, a, b in [(2, 12, 0), (2, 12, 7)]:
+        ref = np.asarray(predictive_block(counts, q, a, b, n_states=LAYOUT.rf_n_states))
+        np.testing.assert_allclose(plots._block(counts, LAYOUT, q, a, b), ref, rtol=1e-6)
+
+
 # --------------------------------------------------------------------------- Fig. 3
-@pytest.mark.parametrize("which", ["result8", "result_all"])
-def test_fig3_writes_png(which, request, tmp_path):
-    res = request.getfixturevalue(which)
-    out = plots.plot_fig3(res, tmp_path / "sub" / "fig3.png", title="test")
+def test_fig3_writes_png(result8, result_all, tmp_path):
+    out = plots.plot_fig3(result8, tmp_path / "sub" / "fig3.png", title="test")
     assert out == tmp_path / "sub" / "fig3.png"
-    img = _read_png(out, 400, 700)
-    n_q = len(res.saccades)
-    if n_q > 8:  # more MI panels make a wider figure
-        small = mpimg.imread(plots.plot_fig3(request.getfixturevalue("result8"), tmp_path / "small.png"))
-        assert img.shape[1] > small.shape[1]
+    small = _read_png(out, 400, 700)
+    out = plots.plot_fig3(result_all, str(tmp_path / "fig3_all.png"))  # Q = 24: a 4 x 7 grid of MI panels
+    big = _read_png(out, 400, 700)
+    assert big.shape[0] > small.shape[0] and big.shape[1] > small.shape[1]
     assert _no_pyplot_figures()
 
 
 def test_fig3_custom_blocks_and_sorting(result8, tmp_path):
-    out = plots.plot_fig3(result8, str(tmp_path / "f.png"), blocks=[(12, 11, 0)], sort_rows=True, tick_every=5)
+    out = plots.plot_fig3(result8, tmp_path / "f.png", blocks=[(12, 11, 0)], sort_rows=True, tick_every=5)
     _read_png(out, 300, 500)
 
 
@@ -190,9 +209,9 @@ def test_mi_comparison_arrays_and_results(result8, tmp_path):
 
 def test_mi_comparison_wraps_many_saccades(result_all, tmp_path):
     mi = result_all.mutual_information
-    out = plots.plot_mi_comparison(mi, mi, tmp_path / "all.png", q=range(len(mi)), max_columns=8)
-    img = _read_png(out, 1000, 1000)
-    assert img.shape[0] > img.shape[1] / 3  # 3 pairs of rows, not one very wide strip
+    out = plots.plot_mi_comparison(mi, mi, tmp_path / "all.png", q=range(12), max_columns=4)
+    img = _read_png(out, 1000, 700)
+    assert img.shape[0] > img.shape[1]  # 3 pairs of rows of 4, not one strip of 12
 
 
 def test_mi_comparison_bad_input(result8, result_all, tmp_path):
