@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import lean_numpy_pipeline as lean
-from benchmarks.timing import from_loop, maxrss_mib, measure, run_subprocess, scaled, timed
+from benchmarks.timing import from_loop, maxrss_mib, measure, measure_pair, run_subprocess, scaled, timed
 from sensorimotor_jax.counts import counts_init, counts_total, counts_update, transition_counts, validate_transitions
 from sensorimotor_jax.environment import make_environments, squares_environment
 from sensorimotor_jax.exploration import (
@@ -284,10 +284,11 @@ class Context:
 # ----------------------------------------------------------------------------- stages
 def bench_environments(ctx: Context) -> list[dict]:
     s = ctx.sizes
-    ours = measure(lambda: make_environments(ctx.k_envs, squares_environment, s.n_environments), repeats=s.repeats)
+    ours, base = measure_pair(lambda: make_environments(ctx.k_envs, squares_environment, s.n_environments),
+                              lambda: lean.make_environments(np.random.default_rng(0), s.n_environments),
+                              repeats=s.repeats)
     jitted = jax.jit(make_environments, static_argnums=(1, 2))
     ours_jit = measure(lambda: jitted(ctx.k_envs, squares_environment, s.n_environments), repeats=s.repeats)
-    base = measure(lambda: lean.make_environments(np.random.default_rng(0), s.n_environments), repeats=s.repeats)
     ctx._envs = ours["out"]
     frac_white = float(np.mean(np.asarray(ours["out"]) == 255))
     frac_white_np = float(np.mean(base["out"] == 255))
@@ -306,7 +307,6 @@ def bench_kmeans(ctx: Context) -> list[dict]:
     # The K-means views, sampled as pipeline.run does (eager) and jitted, vs NumPy.
     sample = functools.partial(sample_sensory_vectors, ctx.k_samples, ctx.envs(), ctx.readout,
                                n_samples=s.kmeans_samples, lo=lo, hi=hi)
-    ours_s = measure(sample, repeats=s.repeats)
     jit_sample = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
     ours_sj = measure(lambda: jit_sample(ctx.k_samples, ctx.envs(), ctx.readout, n_samples=s.kmeans_samples,
                                          lo=lo, hi=hi), repeats=s.repeats)
@@ -317,7 +317,7 @@ def bench_kmeans(ctx: Context) -> list[dict]:
         pos = rng.integers(lo, hi + 1, (s.kmeans_samples, 2))
         return lean.sense(ctx.lean_readout, ctx.envs_flat, ctx.env_size, env_index, pos)
 
-    base_s = measure(lean_samples, repeats=s.repeats)
+    ours_s, base_s = measure_pair(sample, lean_samples, repeats=s.repeats)
     ctx._samples = ours_s["out"]
     name = f"sample {s.kmeans_samples} K-means views"
     rows.append(make_row("kmeans", name + " (eager, as pipeline.run)", ours_s, base_s, baseline="NumPy gather"))
@@ -325,20 +325,15 @@ def bench_kmeans(ctx: Context) -> list[dict]:
 
     samples = ctx.samples()
     fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
-    ours = measure(lambda: fit(ctx.k_kmeans, samples, ctx.layout, max_iter=s.kmeans_max_iter, tol=s.kmeans_tol),
-                   repeats=s.heavy_repeats)
+    np_samples = [np.asarray(x) for x in samples]
+    ours, base = measure_pair(
+        lambda: fit(ctx.k_kmeans, samples, ctx.layout, max_iter=s.kmeans_max_iter, tol=s.kmeans_tol),
+        lambda: lean.fit_kmeans_sklearn(np_samples, ctx.lean_layout, max_iter=s.kmeans_max_iter, tol=s.kmeans_tol,
+                                        seed=0),
+        repeats=s.heavy_repeats)
     states = ours["out"]
     ctx._centroids = tuple(st.centroids for st in states)
-    np_samples = [np.asarray(x) for x in samples]
-    sk = {}
-
-    def sklearn_fit():
-        sk["out"] = lean.fit_kmeans_sklearn(np_samples, ctx.lean_layout, max_iter=s.kmeans_max_iter,
-                                            tol=s.kmeans_tol, seed=0)
-        return sk["out"]
-
-    base = measure(sklearn_fit, repeats=s.heavy_repeats)
-    _, sk_inertia, sk_iter = sk["out"]
+    _, sk_inertia, sk_iter = base["out"]
     our_inertia = np.concatenate([np.asarray(st.inertia, np.float64) for st in states])
     rel = our_inertia / np.maximum(sk_inertia, 1e-12)
     checks = {
@@ -359,28 +354,24 @@ def bench_exploration(ctx: Context) -> list[dict]:
     lo, hi = ctx.range
     ctx.centroids()
     ctx.uniform_maps  # noqa: B018  (built once per environment by explore(); not timed here)
+    centroids_np = [np.asarray(c) for c in ctx.centroids()]
+    rng = np.random.default_rng(2)
     pre, post, motor = [], [], []
-    times = []
-    for i in range(ctx.n_chunks):
+    times, btimes = [], []
+    for i in range(ctx.n_chunks):  # ours and the lean chunk alternate, so both see the same load
         t, dt = timed(lambda i=i: ctx.explore(i))
         times.append(dt)
         pre.append(np.asarray(t.pre, np.uint8))
         post.append(np.asarray(t.post, np.uint8))
         motor.append(np.asarray(t.motor, np.uint8))
-    ctx._states = (np.concatenate(pre).astype(np.int32), np.concatenate(post).astype(np.int32),
-                   np.concatenate(motor).astype(np.int32))
-    n_total = ctx.n_chunks * s.chunk_size
-    ours = from_loop(times[0], times[1:])
-    ours = scaled(ours, 1e6 / s.chunk_size)
-
-    centroids_np = [np.asarray(c) for c in ctx.centroids()]
-    rng = np.random.default_rng(2)
-    btimes = []
-    for i in range(ctx.n_chunks):
         _, dt = timed(lambda i=i: lean.explore_chunk(rng, ctx.lean_readout, centroids_np, ctx.lean_layout,
                                                      ctx.envs_flat, ctx.env_size, i % s.n_environments, ctx.shifts,
                                                      s.chunk_size, lo, hi))
         btimes.append(dt)
+    ctx._states = (np.concatenate(pre).astype(np.int32), np.concatenate(post).astype(np.int32),
+                   np.concatenate(motor).astype(np.int32))
+    n_total = ctx.n_chunks * s.chunk_size
+    ours = scaled(from_loop(times[0], times[1:]), 1e6 / s.chunk_size)
     base = scaled(from_loop(btimes[0], btimes[1:]), 1e6 / s.chunk_size)
 
     # The two halves alone, on one chunk's views (pre and post: 2 x chunk_size), and agreement.
@@ -391,9 +382,6 @@ def bench_exploration(ctx: Context) -> list[dict]:
     sense_jit = jax.jit(sense)
     quant_jit = jax.jit(quantise, static_argnames="layout")
     pos_j, env_j = jnp.asarray(pos), jnp.asarray(env_index)
-    ours_sense = measure(lambda: sense_jit(ctx.readout, ctx.envs(), env_j, pos_j), repeats=s.repeats)
-    sensed = ours_sense["out"]
-    ours_quant = measure(lambda: quant_jit(sensed, ctx.centroids(), layout=ctx.layout), repeats=s.repeats)
 
     def lean_sense():
         out = []
@@ -402,10 +390,13 @@ def bench_exploration(ctx: Context) -> list[dict]:
             out.append(lean.sense(ctx.lean_readout, ctx.envs_flat, ctx.env_size, env_index[sl], pos[sl]))
         return out
 
-    base_sense = measure(lean_sense, repeats=s.repeats)
-    blocks = base_sense["out"]
-    base_quant = measure(lambda: np.concatenate([lean.quantise(b, centroids_np, ctx.lean_layout) for b in blocks]),
-                         repeats=s.repeats)
+    ours_sense, base_sense = measure_pair(lambda: sense_jit(ctx.readout, ctx.envs(), env_j, pos_j), lean_sense,
+                                          repeats=s.repeats)
+    sensed, blocks = ours_sense["out"], base_sense["out"]
+    ours_quant, base_quant = measure_pair(
+        lambda: quant_jit(sensed, ctx.centroids(), layout=ctx.layout),
+        lambda: np.concatenate([lean.quantise(b, centroids_np, ctx.lean_layout) for b in blocks]),
+        repeats=s.repeats)
     agree = float(np.mean(np.asarray(ours_quant["out"]) == base_quant["out"]))
     sense_diff = max(float(np.abs(np.concatenate([b[layer] for b in blocks], axis=1) - np.asarray(x)).max())
                      for layer, x in enumerate(sensed))
@@ -432,14 +423,14 @@ def _count_variants(ctx: Context, label: str, pre, post, motor, *, realistic: bo
     f = 1e6 / t
     per = f"per 1e6 transitions, {label} states"
     rows = []
-    base = measure(lambda: lean.blocked_bincount_counts(pre, post, motor, n_states=n_states, n_motors=q),
-                   repeats=s.heavy_repeats)
+    ours, base = measure_pair(
+        lambda: transition_counts(pre, post, motor, n_states=n_states, n_motors=q),
+        lambda: lean.blocked_bincount_counts(pre, post, motor, n_states=n_states, n_motors=q),
+        repeats=s.heavy_repeats)
     ref = base["out"]
     if realistic:
         ctx._counts = ref
     bname = f"blocked np.bincount, one (a,.) row block per call, {lean.COUNT_BLOCK} saccades per block"
-    ours = measure(lambda: transition_counts(pre, post, motor, n_states=n_states, n_motors=q),
-                   repeats=s.heavy_repeats)
     exact = bool(np.array_equal(np.asarray(ours["out"], np.int64), ref))
     rows.append(make_row("counts", f"transition_counts(backend=auto), validated, one call, {per}",
                          scaled(ours, f), scaled(base, f), baseline=bname, checks={"exact": exact},
@@ -503,10 +494,11 @@ def bench_counts(ctx: Context) -> list[dict]:
         t_small = min(t_small, t)
         sl = slice(0, t_small)
         p, o, m = jnp.asarray(pre[sl]), jnp.asarray(post[sl]), jnp.asarray(motor[sl])
-        ours = measure(lambda p=p, o=o, m=m, backend=backend: transition_counts(
-            p, o, m, n_states=n_states, n_motors=q, backend=backend), repeats=1)
-        base = measure(lambda sl=sl: lean.blocked_bincount_counts(pre[sl], post[sl], motor[sl], n_states=n_states,
-                                                                  n_motors=q), repeats=1)
+        ours, base = measure_pair(
+            lambda p=p, o=o, m=m, backend=backend: transition_counts(p, o, m, n_states=n_states, n_motors=q,
+                                                                     backend=backend),
+            lambda sl=sl: lean.blocked_bincount_counts(pre[sl], post[sl], motor[sl], n_states=n_states, n_motors=q),
+            repeats=1)
         exact = bool(np.array_equal(np.asarray(ours["out"], np.int64), base["out"]))
         f = 1e6 / t_small
         rows.append(make_row("counts", f"  transition_counts(backend={backend!r}), measured at T={t_small}, "
@@ -519,13 +511,14 @@ def bench_information(ctx: Context) -> list[dict]:
     s = ctx.sizes
     counts = ctx.counts()
     mi_fn = jax.jit(functools.partial(normalized_mutual_information, n_states=ctx.n_states))
-    ours = measure(lambda: np.asarray(mi_fn(counts.astype(np.float32))), repeats=max(s.repeats, 3))
-    base = measure(lambda: lean.mutual_information(counts, ctx.n_states), repeats=max(s.repeats, 3))
+    ours, base = measure_pair(lambda: np.asarray(mi_fn(counts.astype(np.float32))),
+                              lambda: lean.mutual_information(counts, ctx.n_states), repeats=max(s.repeats, 3))
     ctx._mi = base["out"]
     diff = float(np.abs(ours["out"].astype(np.float64) - base["out"]).max())
-    q, a = len(ctx.saccades), ctx.layout.n_rf
-    return [make_row("information", f"normalised MI, all {q * a * a} blocks, counts of {int(counts[0, :60].sum())} "
-                     "saccades", ours, base, baseline="vectorised NumPy float64 (np.add.reduceat)",
+    q, a, n0 = len(ctx.saccades), ctx.layout.n_rf, ctx.n_states[0]
+    return [make_row("information", f"normalised MI, all {q * a * a} blocks, counts of "
+                     f"{int(counts[:, :n0, :n0].sum())} saccades", ours, base,
+                     baseline="vectorised NumPy float64 (np.add.reduceat)",
                      checks={"max_abs_diff_vs_float64": diff}, target=TARGETS["information"],
                      note="includes the float32 cast of the counts and the copy back, as pipeline.run does")]
 
@@ -544,7 +537,6 @@ def bench_search(ctx: Context) -> list[dict]:
                             n_trials=s.search_trials, lo=lo, hi=hi)
         return jax.tree.map(np.asarray, trials)
 
-    ours = measure(ours_fn, repeats=s.repeats)
     env_np, centroids_np = np.asarray(env), [np.asarray(c) for c in centroids]
 
     def lean_fn():
@@ -552,7 +544,7 @@ def bench_search(ctx: Context) -> list[dict]:
         return lean.search(np.random.default_rng(4), env_np, ctx.lean_readout, centroids_np, ctx.lean_layout,
                            ctx.saccades, policy, s.search_trials, lo, hi)
 
-    base = measure(lean_fn, repeats=s.repeats)
+    ours, base = measure_pair(ours_fn, lean_fn, repeats=s.repeats)
     succ = float(np.mean(ours["out"].success))
     return [make_row("search", f"visual search, {s.search_trials} trials (policy + trials)", ours, base,
                      baseline="NumPy (senses only layer 1 and the fovea)",

@@ -42,6 +42,27 @@ def measure(fn: Callable[[], Any], *, repeats: int = 2) -> dict:
     return {"first_s": first, "steady_s": steady, "compile_s": max(first - steady, 0.0), "times": times, "out": out}
 
 
+def measure_pair(ours: Callable[[], Any], base: Callable[[], Any], *, repeats: int = 2) -> tuple[dict, dict]:
+    """:func:`measure` for two functions, their warm calls alternated (ours, base, ours, ...).
+
+    On a shared machine the load drifts; alternating gives both sides the same conditions.
+    """
+    o_out, o_first = timed(ours)
+    b_out, b_first = timed(base)
+    o_times, b_times = [], []
+    for _ in range(max(repeats, 0)):
+        o_out, t = timed(ours)
+        o_times.append(t)
+        b_out, t = timed(base)
+        b_times.append(t)
+    return _result(o_first, o_times, o_out), _result(b_first, b_times, b_out)
+
+
+def _result(first: float, times: list[float], out: Any) -> dict:
+    steady = min(times) if times else first
+    return {"first_s": first, "steady_s": steady, "compile_s": max(first - steady, 0.0), "times": times, "out": out}
+
+
 def from_loop(first: float, rest: list[float]) -> dict:
     """A measurement from a loop of equal steps: the first step and the others."""
     steady = sorted(rest)[len(rest) // 2] if rest else first  # median step

@@ -35,6 +35,10 @@ devices: 1
 output:
   figures: true
 
+# Compiled XLA programs are kept here, so that every run after the first skips
+# compilation. null: no cache.
+compilation_cache: ~/.cache/sensorimotor_jax/xla
+
 hydra:
   job:
     name: run

@@ -20,14 +20,10 @@ from pathlib import Path
 import numpy as np
 from hydra import compose, initialize_config_dir
 
-from sensorimotor_jax.app import CONFIG_DIR, run_from_config
+from sensorimotor_jax.app import CONFIG_DIR, enable_compilation_cache, run_from_config
 from sensorimotor_jax.model_file import load_model
 from sensorimotor_jax.plots import plot_mi_comparison
 
-PAPER = {  # what the paper reports (Figs. 3-4, Sec. 5)
-    "structure_recovery": "1.0 (coupled pairs stand out, Fig. 3)",
-    "search_success_rate": "1.0 (1000/1000 trials)",
-}
 ROWS = [
     ("structure_recovery", "squares", "1.0 (Fig. 3)"),
     ("structure_recovery", "noise", "not reported"),
@@ -56,6 +52,7 @@ def main(argv=None) -> int:
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         for env in ("squares", "noise"):
             cfg = compose(config_name="config", overrides=[*args.overrides, f"env={env}"])
+            enable_compilation_cache(cfg.compilation_cache)
             try:
                 results[env] = run_from_config(cfg, out / env)
             except ValueError as e:

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 # Keys that steer how a run is executed, not what it computes; a checkpoint written
 # under other values of these still resumes.
-RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar")
+RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache")
 
 
 def experiment_config(cfg: DictConfig) -> ExperimentConfig:
@@ -125,10 +125,19 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     return payload
 
 
+def enable_compilation_cache(path: str | None) -> None:
+    """Keep compiled XLA programs on disk so later runs skip compilation (None: off)."""
+    if path:
+        jax.config.update("jax_compilation_cache_dir", str(Path(path).expanduser()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns ``structure_recovery`` (for sweepers)."""
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    enable_compilation_cache(cfg.compilation_cache)
     try:
         payload = run_from_config(cfg, out_dir)
     except (ValueError, CheckpointMismatch, ModelFileError) as e:

@@ -100,7 +100,10 @@ def kmeans_update(state: KMeansState, x: Float[Array, "n d"]) -> KMeansState:
       x: (n, d) data.
 
     Returns:
-      The new state; ``inertia`` and ``counts`` refer to the *new* centres.
+      The new state: moved centres, with ``counts`` and ``inertia`` of the assignment
+      that moved them (to the *previous* centres, as in scikit-learn's iteration log),
+      so one update costs one distance computation. :func:`kmeans_fit` reports the
+      inertia of its final centres.
     """
     k = state.centroids.shape[0]
     x_sq = jnp.sum(x * x, axis=-1)
@@ -115,7 +118,8 @@ def kmeans_update(state: KMeansState, x: Float[Array, "n d"]) -> KMeansState:
     rank = jnp.cumsum(empty) - 1
     new = jnp.where(empty[:, None], x[far[jnp.clip(rank, 0, k - 1)]], means)
     shift = jnp.sum((new - state.centroids) ** 2)
-    return _assign(x, x_sq, new, shift)
+    inertia = jnp.sum(jnp.min(dist, axis=1))
+    return KMeansState(new, counts.astype(jnp.int32), inertia, shift)
 
 
 def kmeans_fit(
@@ -152,7 +156,7 @@ def kmeans_fit(
         return i + 1, kmeans_update(state, x)
 
     _, state = jax.lax.while_loop(cond, body, (0, kmeans_init(key, x, k)))
-    return state
+    return _assign(x, jnp.sum(x * x, axis=-1), state.centroids, state.shift)
 
 
 def fit_prototypes(

@@ -30,7 +30,7 @@ from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ExperimentConfig", "RunResult", "run", "check_config", "saccade_shifts_px"]
+__all__ = ["ExperimentConfig", "RunResult", "run", "check_config", "check_distinct_samples", "saccade_shifts_px"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,6 +130,34 @@ def check_config(config: ExperimentConfig) -> None:
     position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
 
 
+def check_distinct_samples(samples, layout: RetinaLayout) -> None:
+    """Refuse K-means when an RF saw fewer distinct sensory vectors than it has states.
+
+    Args:
+      samples: per layer, (A_l, n, d_l) sensory vectors.
+      layout: the retina.
+
+    Raises:
+      ValueError: naming the first such RF (paper numbering) and what to change.
+    """
+    rng = np.random.default_rng(0)
+    for layer, x in enumerate(samples):
+        k = layout.n_states[layer]
+        x = np.asarray(x, np.float64)
+        # Distinct rows via a random projection (collisions have probability ~0), confirmed exactly if low.
+        h = np.sort(x @ rng.standard_normal(x.shape[-1]), axis=1)
+        n_hashed = 1 + np.count_nonzero(np.diff(h, axis=1), axis=1)
+        for pos in np.flatnonzero(n_hashed < k):
+            n_distinct = len(np.unique(x[pos], axis=0))
+            if n_distinct < k:
+                rf = layout.rfs_of_layer[layer][pos]
+                raise ValueError(
+                    f"RF {layout.paper_number(rf)} (layer {layer}) saw only {n_distinct} distinct sensory vectors in "
+                    f"{x.shape[1]} samples, fewer than its {k} states: lower retina.n_states[{layer}], raise "
+                    f"kmeans.n_samples, or use a richer environment."
+                )
+
+
 def run(
     config: ExperimentConfig,
     key: jax.Array,
@@ -176,6 +204,7 @@ def run(
     t0 = time.perf_counter()
     if prototypes is None:
         samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
+        check_distinct_samples(samples, layout)
         fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
         states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
         centroids = tuple(s.centroids for s in states)

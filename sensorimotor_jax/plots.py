@@ -555,8 +555,9 @@ def plot_sweep(
 
     Rows whose ``x`` or metric is missing or not a finite number are skipped for that
     metric. Rows that share an ``x`` (repeated seeds, or keys that vary but are not
-    ``group``) are all drawn as points and joined at their mean. Numeric ``x`` is sorted;
-    any other ``x`` is categorical, in order of first appearance.
+    ``group``) are all drawn as faint points and joined at their mean. Numeric ``x`` is
+    sorted and joined by lines; any other ``x`` is categorical, in order of first
+    appearance, drawn as markers only.
 
     Args:
       table_rows: dicts, e.g. one per run, with ``x``, the ``series`` keys and ``group``.
@@ -629,7 +630,8 @@ def plot_sweep(
             px, py = np.array(pts).T
             ux = np.unique(px)
             mean = np.array([py[px == u].mean() for u in ux])
-            ax.plot(ux, mean, "-o", color=color, ms=4, lw=1.5, label=name)
+            style = "-o" if categories is None else "o"  # no lines between unordered categories
+            ax.plot(ux, mean, style, color=color, ms=4 if categories is None else 6, lw=1.5, label=name)
             if len(ux) < len(px):
                 ax.scatter(px, py, s=10, color=color, alpha=0.35, lw=0)
             drawn = True

@@ -168,10 +168,11 @@ def decode_vector(
     """
     layer = int(layout.layer_of_rf[rf])
     pos = int(np.searchsorted(layout.rfs_of_layer[layer], rf))
-    readout = readout_tables(sensor, layout)
-    alpha = np.asarray(readout.alpha[layer][pos], np.float64)
-    beta = np.asarray(readout.beta[layer][pos], np.float64)
-    perm = np.asarray(sensor.perm[layer][pos])
+    # Host-side on purpose: indexing device arrays with Python ints compiles per RF.
+    perm = np.asarray(sensor.perm[layer])[pos]
+    px = layout.sample_pixels(layer)[pos][perm]  # (d, 2) retina pixels in vector order
+    alpha = np.asarray(sensor.alpha, np.float64)[px[:, 0], px[:, 1]]
+    beta = np.asarray(sensor.beta, np.float64)[px[:, 0], px[:, 1]]
     safe = np.where(np.abs(alpha) < min_abs_alpha, np.copysign(min_abs_alpha, alpha), alpha)
     raw = np.empty_like(alpha)
     raw[perm] = np.clip((np.asarray(vector, np.float64) - beta) / safe, 0.0, 255.0)
