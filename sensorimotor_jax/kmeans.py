@@ -6,6 +6,7 @@ layer (they share k and d), so no RF is padded to another layer's size.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -193,7 +194,7 @@ def fit_prototypes(
     out = []
     for layer, (x, k_layer) in enumerate(zip(samples, jax.random.split(key, layout.n_layers))):
         n_rf = len(layout.rfs_of_layer[layer])
-        fit = jax.vmap(lambda kk, xx: kmeans_fit(kk, xx, k=layout.n_states[layer], max_iter=max_iter, tol=tol))
+        fit = jax.vmap(functools.partial(kmeans_fit, k=layout.n_states[layer], max_iter=max_iter, tol=tol))
         out.append(fit(jax.random.split(k_layer, n_rf), x))
     return tuple(out)
 

@@ -73,7 +73,7 @@ def init_sensor(key: PRNGKeyArray, layout: RetinaLayout) -> Sensor:
     for layer, k in zip(range(layout.n_layers), jax.random.split(k_perm, layout.n_layers)):
         n_rf, d = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
         keys = jax.random.split(k, n_rf)
-        perms.append(jax.vmap(lambda kk: jax.random.permutation(kk, d))(keys).astype(jnp.int32))
+        perms.append(jax.vmap(lambda kk, d=d: jax.random.permutation(kk, d))(keys).astype(jnp.int32))
     return Sensor(alpha, beta, tuple(perms))
 
 

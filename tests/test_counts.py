@@ -158,11 +158,12 @@ def test_transition_counts_under_jit(backend, t, n_states, n_motors, rng):
 
 
 @pytest.mark.parametrize("backend", JITTABLE)
+@pytest.mark.filterwarnings("ignore:Some donated buffers were not usable")
 def test_vmap_over_batches(backend, rng):
     """Kernels are pure: vmapping over independent batches gives each batch's counts."""
     n_states, q = (3, 2), 2
     batches = [random_transitions(rng, 64, n_states, q) for _ in range(3)]
-    pre, post, motor = (jnp.asarray(np.stack(x)) for x in zip(*batches))
+    pre, post, motor = (jnp.asarray(np.stack(x)) for x in zip(*batches, strict=True))
     fn = jax.vmap(lambda p, o, m: transition_counts(p, o, m, n_states=n_states, n_motors=q, backend=backend))
     out = np.asarray(fn(pre, post, motor))
     for i, (p, o, m) in enumerate(batches):
@@ -391,7 +392,7 @@ def test_cell_past_2_24_is_exact(backend):
 
 @pytest.mark.slow
 def test_total_past_2_31_numba():
-    """T * A * A > 2^31 counted transitions in one call and in a CountsState (about 45 s)."""
+    """T * A * A > 2^31 counted transitions in one call and in a CountsState (about 30 s)."""
     a = 12
     pre = np.zeros((T_BIG, a), np.int32)
     pre[:, 0] = 1

@@ -230,7 +230,7 @@ def ref_predictive(counts, n_states):
     sl = blocks(n_states)
     out = np.zeros_like(counts)
     for q in range(counts.shape[0]):
-        for a, sa in enumerate(sl):
+        for sa in sl:
             for b, sb in enumerate(sl):
                 block = counts[q, sa, sb]
                 for i in range(block.shape[0]):
@@ -252,7 +252,7 @@ def test_predictive_model(n_states, n_motors, rng):
     sl = blocks(n_states)
     for b, sb in enumerate(sl):
         np.testing.assert_allclose(model[:, :, sb].sum(axis=2), 1.0, atol=1e-6)
-        for a, sa in enumerate(sl):
+        for sa in sl:
             unseen = counts[:, sa, sb].sum(axis=2) == 0  # (Q, N^a)
             np.testing.assert_allclose(model[:, sa, sb][unseen], 1.0 / n_states[b], atol=1e-7)
     if n_states[0] > 1:  # the unseen state of RF 0 has uniform rows in every block
