@@ -693,6 +693,19 @@ def main(argv=None) -> dict:
     ctx = Context(sizes)
     rows, extra = [], {}
     t_suite = time.perf_counter()
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{tag}.json"
+
+    def save(partial: bool) -> dict:
+        meta["suite_wall_s"] = time.perf_counter() - t_suite
+        meta["suite_maxrss_mib"] = maxrss_mib()
+        meta["loadavg_at_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
+        meta["partial"] = partial
+        result = {"meta": meta, "rows": rows, **extra}
+        path.write_text(json.dumps(result, indent=1, default=_json_default))
+        return result
+
     with tempfile.TemporaryDirectory(prefix="smj-bench-") as tmp:
         for stage in stages:
             t0 = time.perf_counter()
@@ -702,20 +715,14 @@ def main(argv=None) -> dict:
                 stage_rows = globals()[f"bench_{stage}"](ctx)
             rows += stage_rows
             print_rows(stage_rows, f"{stage}  ({time.perf_counter() - t0:.0f} s)")
+            save(partial=True)  # a run cut short still leaves its finished stages
         if "end_to_end" in extra:
             keep = Path(args.out_dir) / f"{tag}-logs"
             shutil.rmtree(keep, ignore_errors=True)
             keep.mkdir(parents=True, exist_ok=True)
             for log in Path(tmp).glob("*.log"):
                 shutil.copy(log, keep / log.name)
-    meta["suite_wall_s"] = time.perf_counter() - t_suite
-    meta["suite_maxrss_mib"] = maxrss_mib()
-    meta["loadavg_at_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
-    result = {"meta": meta, "rows": rows, **extra}
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{tag}.json"
-    path.write_text(json.dumps(result, indent=1, default=_json_default))
+    result = save(partial=False)
     print(f"\n[bench] wrote {path}")
     if not args.no_plot:
         from benchmarks.plot import plot_results

@@ -50,7 +50,7 @@ def collect_runs(sweep_dir: str | os.PathLike) -> list[dict]:
     for res_path in sorted(sweep_dir.glob("**/results.json")):
         job = res_path.parent
         res = json.loads(res_path.read_text())
-        row = {"job": str(job.relative_to(sweep_dir)), "env": res.get("env"), "seed": res.get("seed")}
+        row = {"job": str(job.relative_to(sweep_dir)), "env_name": res.get("env"), "seed": res.get("seed")}
         row.update(_parse_overrides(job))
         row.update(res["metrics"])
         row.update({f"time_{k}": v for k, v in res.get("timings", {}).items()})

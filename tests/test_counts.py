@@ -378,15 +378,16 @@ T_BIG = 2**24 + 3
 def test_cell_past_2_24_is_exact(backend):
     """float32 accumulation would stop at 2^24; the kernels must not."""
     pre = np.ones((T_BIG, 1), np.int32)
-    pre[:2] = 0
+    pre[0] = 0
     post = np.zeros((T_BIG, 1), np.int32)
     post[-1] = 1
     motor = np.zeros(T_BIG, np.int32)
     out = np.asarray(transition_counts(pre, post, motor, n_states=[2], n_motors=2, backend=backend))
     expected = np.zeros((2, 2, 2), np.int64)
-    expected[0, 0, 0] = 2
-    expected[0, 1, 0] = T_BIG - 3
+    expected[0, 0, 0] = 1
+    expected[0, 1, 0] = T_BIG - 2  # 2^24 + 1: not a float32
     expected[0, 1, 1] = 1
+    assert float(np.float32(expected[0, 1, 0])) != expected[0, 1, 0]
     np.testing.assert_array_equal(out, expected)
 
 
