@@ -71,9 +71,14 @@ def kmeans_init(key: PRNGKeyArray, x: Float[Array, "n d"], k: int) -> KMeansStat
 
     def add_centre(i, carry):
         centroids, d2 = carry
-        total = jnp.sum(d2)
-        logits = jnp.where(total > 0, jnp.log(d2), jnp.zeros_like(d2))
-        cand = jax.random.categorical(jax.random.fold_in(k_rest, i), logits, shape=(n_trials,))
+        # Draw candidates with probability proportional to d2 by inverting its CDF
+        # (uniform draws when every point already sits on a centre).
+        cdf = jnp.cumsum(d2)
+        total = cdf[-1]
+        k_u, k_fallback = jax.random.split(jax.random.fold_in(k_rest, i))
+        u = jax.random.uniform(k_u, (n_trials,), dtype=cdf.dtype) * total
+        by_cdf = jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, n - 1)
+        cand = jnp.where(total > 0, by_cdf, jax.random.randint(k_fallback, (n_trials,), 0, n))
         cand_d2 = jnp.minimum(d2[None, :], _sq_distances(x[cand], x_sq[cand], x).astype(d2.dtype))
         best = jnp.argmin(jnp.sum(cand_d2, axis=1))
         return centroids.at[i].set(x[cand[best]]), cand_d2[best]
@@ -110,9 +115,9 @@ def kmeans_update(state: KMeansState, x: Float[Array, "n d"]) -> KMeansState:
     x_sq = jnp.sum(x * x, axis=-1)
     dist = _sq_distances(x, x_sq, state.centroids)
     labels = jnp.argmin(dist, axis=1)
-    one_hot = jax.nn.one_hot(labels, k, dtype=x.dtype)  # (n, k)
-    sums = one_hot.T @ x
-    counts = jnp.sum(one_hot, axis=0)
+    # Segment sums cost O(n d), a one-hot product O(n k d).
+    sums = jax.ops.segment_sum(x, labels, num_segments=k)
+    counts = jax.ops.segment_sum(jnp.ones_like(x_sq), labels, num_segments=k)
     means = sums / jnp.maximum(counts, 1.0)[:, None]
     empty = counts == 0
     _, far = jax.lax.top_k(jnp.min(dist, axis=1), k)
