@@ -36,7 +36,7 @@ def plot_results(result: dict, path: str | Path) -> Path:
             ax.text(1.02, v, f"{r['ratio']:.2f}x", transform=ax.get_yaxis_transform(), va="center", color=colour,
                     fontsize=8)
     ax.set_yticks(y)
-    ax.set_yticklabels([r["name"][:70] for r in rows], fontsize=7)
+    ax.set_yticklabels([r["name"][:64] for r in rows], fontsize=7)
     ax.set_xscale("log")
     ax.set_xlabel("seconds (per 1e6 saccades / transitions where the row says so)")
     meta = result.get("meta", {})

@@ -416,12 +416,12 @@ def bench_exploration(ctx: Context) -> list[dict]:
     return rows
 
 
-def _count_variants(ctx: Context, label: str, pre, post, motor, *, realistic: bool) -> list[dict]:
+def _count_variants(ctx: Context, pre, post, motor, *, realistic: bool) -> list[dict]:
     s = ctx.sizes
     n_states, q = ctx.n_states, len(ctx.saccades)
     t = pre.shape[0]
     f = 1e6 / t
-    per = f"per 1e6 transitions, {label} states"
+    tag = "[realistic]" if realistic else "[random]"
     rows = []
     ours, base = measure_pair(
         lambda: transition_counts(pre, post, motor, n_states=n_states, n_motors=q),
@@ -432,7 +432,7 @@ def _count_variants(ctx: Context, label: str, pre, post, motor, *, realistic: bo
         ctx._counts = ref
     bname = f"blocked np.bincount, one (a,.) row block per call, {lean.COUNT_BLOCK} saccades per block"
     exact = bool(np.array_equal(np.asarray(ours["out"], np.int64), ref))
-    rows.append(make_row("counts", f"transition_counts(backend=auto), validated, one call, {per}",
+    rows.append(make_row("counts", f"{tag} transition_counts(auto), validated, one call, per 1e6",
                          scaled(ours, f), scaled(base, f), baseline=bname, checks={"exact": exact},
                          target=TARGETS["counts"]))
 
@@ -444,13 +444,13 @@ def _count_variants(ctx: Context, label: str, pre, post, motor, *, realistic: bo
         return counts_total(state)
 
     ours_p = measure(pipeline_path, repeats=s.heavy_repeats)
-    rows.append(make_row("counts", f"  counts_update per {s.chunk_size}-chunk, no validation (pipeline path), {per}",
+    rows.append(make_row("counts", f"  {tag} counts_update per {s.chunk_size} chunk (pipeline path), per 1e6",
                          scaled(ours_p, f), scaled(base, f), baseline=bname,
                          checks={"exact": bool(np.array_equal(ours_p["out"], ref))}, target=TARGETS["counts"]))
     if realistic:
         v = measure(lambda: validate_transitions(pre, post, motor, n_states=n_states, n_motors=q),
                     repeats=s.heavy_repeats)
-        rows.append(make_row("counts", f"  validate_transitions alone, {per}", scaled(v, f), None,
+        rows.append(make_row("counts", f"  {tag} validate_transitions alone, per 1e6", scaled(v, f), None,
                              note="part of transition_counts"))
     try:
         from sensorimotor_jax._kernels.numba_counts import count_rows
@@ -465,7 +465,7 @@ def _count_variants(ctx: Context, label: str, pre, post, motor, *, realistic: bo
             return count_rows(rows_i, cols_i, motor, out)
 
         k = measure(kernel, repeats=s.heavy_repeats)
-        rows.append(make_row("counts", f"  numba count_rows kernel alone (indices pre-offset), {per}",
+        rows.append(make_row("counts", f"  {tag} numba count_rows kernel alone, per 1e6",
                              scaled(k, f), scaled(base, f), baseline=bname,
                              checks={"exact": bool(np.array_equal(k["out"], ref)),
                                      "ns_per_increment_per_core": k["steady_s"] / (t * 49 * 49) * 1e9 * os.cpu_count()},
@@ -480,14 +480,14 @@ def bench_counts(ctx: Context) -> list[dict]:
     s = ctx.sizes
     n_states, q = ctx.n_states, len(ctx.saccades)
     pre, post, motor = ctx.states()
-    rows = _count_variants(ctx, "realistic (exploration)", pre, post, motor, realistic=True)
+    rows = _count_variants(ctx, pre, post, motor, realistic=True)
     rng = np.random.default_rng(3)
     t = pre.shape[0]
     limits = np.asarray(n_states)
     rpre = (rng.random((t, len(n_states))) * limits).astype(np.int32)
     rpost = (rng.random((t, len(n_states))) * limits).astype(np.int32)
     rmot = rng.integers(0, q, t).astype(np.int32)
-    rows += _count_variants(ctx, "random", rpre, rpost, rmot, realistic=False)
+    rows += _count_variants(ctx, rpre, rpost, rmot, realistic=False)
     del rpre, rpost, rmot
     # The other backends on a slice of the realistic states.
     for backend, t_small in (("scatter", s.scatter_t), ("onehot", s.onehot_t)):
@@ -501,8 +501,8 @@ def bench_counts(ctx: Context) -> list[dict]:
             repeats=1)
         exact = bool(np.array_equal(np.asarray(ours["out"], np.int64), base["out"]))
         f = 1e6 / t_small
-        rows.append(make_row("counts", f"  transition_counts(backend={backend!r}), measured at T={t_small}, "
-                             "scaled to 1e6", scaled(ours, f), scaled(base, f), baseline="blocked np.bincount, same T",
+        rows.append(make_row("counts", f"  [realistic] transition_counts({backend}) at T={t_small}, scaled to 1e6",
+                             scaled(ours, f), scaled(base, f), baseline="blocked np.bincount, same T",
                              checks={"exact": exact}))
     return rows
 

@@ -147,7 +147,7 @@ def test_nmi_matches_references_on_dense_tables(n_states, n_motors, max_weight, 
     if max_weight > 1000:
         # Cells past 2^24 (inexact in float32) and totals past 2^31 (so the input is float32,
         # as in the pipeline). sklearn's int64 product of marginals would overflow here.
-        assert counts.max() > 2**24 and counts[0].sum() > 2**31
+        assert counts.max() > 2**24 and counts[0, : n_states[0], : n_states[0]].sum() > 2**31
     else:
         np.testing.assert_allclose(out, ref_nmi_sklearn(counts, n_states), atol=1e-6, rtol=0)
 
@@ -188,6 +188,22 @@ def test_nmi_zero_for_constant_rf_and_unperformed_saccade(rng):
     np.testing.assert_array_equal(out[2], 0.0)
     assert out[0].max() > 0.1  # the rest is not trivially zero
     np.testing.assert_allclose(out, ref_nmi_loop(counts, n_states), atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_nmi_zero_for_constant_rf_with_large_counts(seed):
+    """Regression: with counts past 2^24, float32 rounding of the marginals left a ~1e-7 entropy for
+    an RF that never changes, and the NMI of its column came out anywhere in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    n_states, q = (4, 1, 3, 5), 3  # RF 1 has a single state
+    pre, post, motor = dependent_transitions(rng, 3000, n_states, q, noise=0.8)
+    post[:, 2] = 1  # RF 2 has three states but never leaves state 1
+    counts = counts_from_transitions(pre, post, motor, n_states, q, rng.integers(1, 10**6, size=3000))
+    assert counts.max() > 2**24
+    out = np.asarray(nmi_jit(counts.astype(np.float32), n_states=n_states), np.float64)
+    np.testing.assert_array_equal(out[:, :, 1], 0.0)
+    np.testing.assert_array_equal(out[:, :, 2], 0.0)
+    np.testing.assert_allclose(out, ref_nmi_loop(counts, n_states), atol=1e-6, rtol=0)
 
 
 def test_nmi_all_zero_counts():

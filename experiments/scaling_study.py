@@ -1,0 +1,110 @@
+"""Scaling study: time and peak memory against retina size, saccade set, saccades and devices.
+
+    python experiments/scaling_study.py [--out DIR] [--quick]
+
+Each point is one run of the Hydra app in a fresh subprocess (so peak memory is that
+run's own), with the stage timings read from its results.json. Four series:
+
+* ``rfs``: retina 7x7, 9x9, 11x11, 15x15 (layer-1 saccades);
+* ``saccade_set``: layer1 against all, on 7x7 and 9x9;
+* ``saccades``: 7x7 with 2.5e3 to 4e4 saccades per environment;
+* ``devices``: 7x7 on 1 and 2 devices (forced host devices on a CPU).
+
+Writes DIR/scaling.csv, DIR/scaling.json and DIR/scaling_<series>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sensorimotor_jax.aggregate import write_table
+from sensorimotor_jax.plots import plot_sweep
+
+RETINAS = {7: "paper", 9: "r9", 11: "r11", 15: "r15"}
+STAGES = ("environments", "kmeans", "exploration", "information", "search")
+
+
+def measure(overrides: list[str], *, env_vars: dict | None = None) -> dict:
+    """Run the app once in a subprocess; return its timings, metrics and peak RSS (MiB)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "sensorimotor_jax", *overrides, "output.figures=false",
+               "exploration.checkpoint_every=-1", f"hydra.run.dir={tmp}"]
+        log_path = Path(tmp) / "stderr.txt"
+        t0 = time.perf_counter()
+        with open(log_path, "w") as log:
+            proc = subprocess.Popen(cmd, env={**os.environ, **(env_vars or {})}, stdout=subprocess.DEVNULL,
+                                    stderr=log)
+            _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak RSS
+        wall = time.perf_counter() - t0
+        if os.waitstatus_to_exitcode(status):
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{log_path.read_text()[-2000:]}")
+        res = json.loads((Path(tmp) / "results.json").read_text())
+        peak = usage.ru_maxrss  # KiB on Linux
+    row = {f"time_{k}": res["timings"].get(k) for k in STAGES}
+    row.update(wall_s=wall, peak_rss_mib=peak / 1024.0,
+               structure_recovery=res["metrics"]["structure_recovery"],
+               search_success_rate=res["metrics"]["search_success_rate"],
+               n_transitions=res["metrics"]["n_transitions"])
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="docs/scaling")
+    p.add_argument("--quick", action="store_true", help="fewer saccades and points (minutes, not tens of minutes)")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = 2000 if args.quick else 10_000
+    base = ["exploration.n_environments=2", f"exploration.n_saccades={n}", "exploration.chunk_size=2000",
+            "kmeans.n_samples=5000", "search.n_trials=200"]
+    grids = (7, 9) if args.quick else (7, 9, 11, 15)
+    plan = []
+    for g in grids:
+        plan.append(("rfs", {"grid": g, "n_rf": g * g, "saccades": "layer1"}, [f"retina={RETINAS[g]}"], None))
+    for g in (7,) if args.quick else (7, 9):
+        plan.append(("saccade_set", {"grid": g, "n_rf": g * g, "saccades": "all"},
+                     [f"retina={RETINAS[g]}", "saccades=all"], None))
+    for s in (1000, 2000, 4000) if args.quick else (2500, 5000, 10_000, 20_000, 40_000):
+        plan.append(("saccades", {"grid": 7, "n_saccades": s}, [f"exploration.n_saccades={s}"], None))
+    for d in (1, 2):
+        plan.append(("devices", {"grid": 7, "devices": d}, [f"devices={d}", "counts.backend=scatter"],
+                     {"XLA_FLAGS": f"--xla_force_host_platform_device_count={d}"}))
+    rows = []
+    for series, keys, overrides, env_vars in plan:
+        print(f"[{series}] {keys} ...", flush=True)
+        row = {"series": series, "n_saccades": n, "saccades": "layer1", **keys}
+        row.update(measure(base + overrides, env_vars=env_vars))
+        row["exploration_us_per_saccade"] = 1e6 * row["time_exploration"] / (2 * row["n_saccades"])
+        print("   ", {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
+        rows.append(row)
+    write_table(rows, out / "scaling.csv")
+    (out / "scaling.json").write_text(json.dumps(rows, indent=2))
+    def series_of(name):
+        return [r for r in rows if r["series"] == name or (name == "saccade_set" and
+                                  r["series"] == "rfs" and r["grid"] in (7, 9))]
+    stages = [f"time_{k}" for k in STAGES]
+    plot_sweep(series_of("rfs"), out / "scaling_rfs.png", x="n_rf", series=stages + ["wall_s"],
+               title="time vs number of RFs (layer-1 saccades)", ylabel="seconds")
+    plot_sweep(series_of("rfs"), out / "scaling_rfs_memory.png", x="n_rf", series=["peak_rss_mib"],
+               title="peak memory vs number of RFs", ylabel="MiB")
+    plot_sweep(series_of("saccade_set"), out / "scaling_saccade_set.png", x="n_rf",
+               series=["time_exploration", "wall_s", "peak_rss_mib"], group="saccades",
+               title="layer1 vs all saccades")
+    plot_sweep(series_of("saccades"), out / "scaling_saccades.png", x="n_saccades",
+               series=["time_exploration", "wall_s"], title="time vs saccades per environment", ylabel="seconds")
+    plot_sweep(series_of("devices"), out / "scaling_devices.png", x="devices",
+               series=["time_exploration", "wall_s"], title="time vs devices (CPU host devices)", ylabel="seconds")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
