@@ -27,6 +27,14 @@ from sensorimotor_jax.pipeline import ExperimentConfig, RunResult, check_config,
 log = logging.getLogger(__name__)
 
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def _area_scaled(n: int, size: int, reference: int = 256) -> int:
+    """``n`` items per ``reference``^2 pixels, scaled to a ``size``^2 image (for configs)."""
+    return max(1, round(int(n) * (int(size) / int(reference)) ** 2))
+
+
+OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 # Keys that steer how a run is executed, not what it computes; a checkpoint written
 # under other values of these still resumes.
 RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache")

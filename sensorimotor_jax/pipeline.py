@@ -130,12 +130,13 @@ def check_config(config: ExperimentConfig) -> None:
     position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
 
 
-def check_distinct_samples(samples, layout: RetinaLayout) -> None:
+def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | None = None) -> None:
     """Refuse K-means when an RF saw fewer distinct sensory vectors than it has states.
 
     Args:
       samples: per layer, (A_l, n, d_l) sensory vectors.
       layout: the retina.
+      n_positions: distinct retina positions the environment allows (for the message).
 
     Raises:
       ValueError: naming the first such RF (paper numbering) and what to change.
@@ -151,10 +152,11 @@ def check_distinct_samples(samples, layout: RetinaLayout) -> None:
             n_distinct = len(np.unique(x[pos], axis=0))
             if n_distinct < k:
                 rf = layout.rfs_of_layer[layer][pos]
+                where = f" (the environment allows only {n_positions} retina positions)" if n_positions else ""
                 raise ValueError(
                     f"RF {layout.paper_number(rf)} (layer {layer}) saw only {n_distinct} distinct sensory vectors in "
-                    f"{x.shape[1]} samples, fewer than its {k} states: lower retina.n_states[{layer}], raise "
-                    f"kmeans.n_samples, or use a richer environment."
+                    f"{x.shape[1]} samples{where}, fewer than its {k} states: lower retina.n_states[{layer}], raise "
+                    f"kmeans.n_samples, or use a larger or richer environment (env.generator.size)."
                 )
 
 
@@ -197,6 +199,9 @@ def run(
     envs = jax.jit(make_environments, static_argnums=(1, 2))(k_envs, config.environment, config.n_environments)
     envs.block_until_ready()
     lo, hi = position_range(envs.shape[1], layout, margin)
+    if (hi - lo + 1) ** 2 < 10_000:
+        log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
+                    "consider a larger env.generator.size", (hi - lo + 1) ** 2)
     timings["environments"] = time.perf_counter() - t0
     log.info("retina %s; %d saccades; %d environments of %s", layout.describe(), len(saccades),
              config.n_environments, tuple(envs.shape[1:]))
@@ -204,7 +209,7 @@ def run(
     t0 = time.perf_counter()
     if prototypes is None:
         samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
-        check_distinct_samples(samples, layout)
+        check_distinct_samples(samples, layout, (hi - lo + 1) ** 2)
         fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
         states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
         centroids = tuple(s.centroids for s in states)
