@@ -17,6 +17,7 @@ from pathlib import Path
 import hydra
 import jax
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -40,11 +41,22 @@ OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache")
 
 
+def _instantiate(node):
+    """``hydra.utils.instantiate``, re-raising a target's ValueError as itself (one clear line)."""
+    try:
+        return instantiate(node)
+    except InstantiationException as e:
+        cause = e.__cause__
+        if isinstance(cause, ValueError):
+            raise ValueError(str(cause)) from None
+        raise
+
+
 def experiment_config(cfg: DictConfig) -> ExperimentConfig:
     """Build the library's :class:`ExperimentConfig` from the Hydra config."""
     return ExperimentConfig(
-        layout=instantiate(cfg.retina),
-        environment=instantiate(cfg.env.generator),
+        layout=_instantiate(cfg.retina),
+        environment=_instantiate(cfg.env.generator),
         saccades=str(cfg.saccades),
         n_environments=int(cfg.exploration.n_environments),
         n_saccades=int(cfg.exploration.n_saccades),

@@ -3,9 +3,9 @@
 The work is split into fixed-size chunks; each chunk is one jitted call that draws
 positions and saccades, reads only the sampled pixels, encodes them and finds each
 RF's nearest prototype. The transitions are then added to a :class:`CountsState`.
-Only one chunk of views exists at a time. Chunk ``c`` of environment ``e`` uses the
-key ``fold_in(fold_in(key, e), c)``, so a run can resume at any chunk boundary and
-get the same counts.
+Only one chunk of views exists at a time. Saccade ``t`` of environment ``e`` is drawn
+from the key ``fold_in(fold_in(key, e), t)``, so the counts do not depend on the chunk
+size or the number of devices, and a run can resume at any chunk boundary.
 """
 
 from __future__ import annotations
@@ -137,6 +137,7 @@ def explore_chunk(
     readout: Readout,
     centroids: tuple[Float[Array, "rf k d"], ...],
     shifts_px: Int[Array, "q 2"],
+    start: Int[Array, ""],
     n_valid: Int[Array, ""],
     *,
     layout: RetinaLayout,
@@ -152,13 +153,14 @@ def explore_chunk(
     the pre-saccadic one plus ``shifts_px[q]``.
 
     Args:
-      key: PRNG key of this chunk.
+      key: PRNG key of the environment's exploration.
       envs: (E, H, W) environments.
       env_index: () int, the environment explored.
       uniform_map: (H - R + 1, W - R + 1) bool, from :func:`uniform_view_map` of that environment.
       readout: sensor tables.
       centroids: per layer, (A_l, N_l, d_l) prototypes.
       shifts_px: (Q, 2) int32 sensor displacement of each saccade in pixels.
+      start: () int, index of the chunk's first saccade within the environment.
       n_valid: () int, saccades of the chunk that count; the others get motor = Q
         (which the counting kernels ignore) and are left out of ``n_uniform``.
       layout, chunk_size, lo, hi: static.
@@ -168,9 +170,11 @@ def explore_chunk(
     Returns:
       :class:`Transitions` with T = chunk_size.
     """
-    k_pos, k_mot = jax.random.split(key)
-    motor = jax.random.randint(k_mot, (chunk_size,), 0, shifts_px.shape[0]).astype(jnp.int32)
-    pos = sample_positions(k_pos, chunk_size, lo, hi)
+    n_motors = shifts_px.shape[0]
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
+    low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, n_motors])
+    draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
+    pos, motor = draws[:, :2], draws[:, 2]
     if mesh is not None:
         spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
         pos = jax.lax.with_sharding_constraint(pos, jax.sharding.NamedSharding(mesh, spec))
@@ -180,7 +184,7 @@ def explore_chunk(
     pre = quantise(sense(readout, envs, e, pos), centroids, layout)
     post = quantise(sense(readout, envs, e, post_pos), centroids, layout)
     valid = jnp.arange(chunk_size) < n_valid
-    motor = jnp.where(valid, motor, shifts_px.shape[0])
+    motor = jnp.where(valid, motor, n_motors)
     uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
     return Transitions(pre, post, motor, jnp.sum(jnp.where(valid, uniform, 0)))
 
@@ -194,9 +198,6 @@ class Progress(NamedTuple):
     n_uniform: int
     n_views: int
 
-
-def _chunk_key(key, env, chunk):
-    return jax.random.fold_in(jax.random.fold_in(key, env), chunk)
 
 
 def explore(
@@ -260,8 +261,8 @@ def explore(
             maps.clear()
             maps[e] = uniform_view_map(envs[e], layout.size_px)
         return explore_chunk(
-            _chunk_key(key, e, c), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
-            jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
+            jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
+            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
 
     bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",

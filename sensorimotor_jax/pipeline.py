@@ -199,7 +199,7 @@ def run(
     envs = jax.jit(make_environments, static_argnums=(1, 2))(k_envs, config.environment, config.n_environments)
     envs.block_until_ready()
     lo, hi = position_range(envs.shape[1], layout, margin)
-    if (hi - lo + 1) ** 2 < 10_000:
+    if (hi - lo + 1) ** 2 < 2_000:
         log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
                     "consider a larger env.generator.size", (hi - lo + 1) ** 2)
     timings["environments"] = time.perf_counter() - t0

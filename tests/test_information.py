@@ -182,7 +182,7 @@ def test_nmi_zero_for_constant_rf_and_unperformed_saccade(rng):
     post[:, 1] = 2  # RF 1 never changes after a saccade: H(S^1 | m_q) = 0
     motor[motor == 2] = 0  # saccade 2 is never performed
     counts = counts_from_transitions(pre, post, motor, n_states, q)
-    out = np.asarray(normalized_mutual_information(counts, n_states=n_states))
+    out = np.asarray(nmi_jit(counts, n_states=n_states))
     assert not np.isnan(out).any()
     np.testing.assert_array_equal(out[:, :, 1], 0.0)
     np.testing.assert_array_equal(out[2], 0.0)

@@ -47,6 +47,9 @@ def fit_prototypes_jit(key, samples, layout, max_iter):
     return fit_prototypes(key, samples, layout, max_iter=max_iter)
 
 
+update_jit = jax.jit(kmeans_update)
+
+
 def sk_inertia(x, k, seed, max_iter=MAX_ITER):
     km = KMeans(n_clusters=k, n_init=1, init="k-means++", max_iter=max_iter, random_state=seed)
     with threadpool_limits(limits=1):  # OpenMP threads fight JAX's for 2 cores
@@ -250,7 +253,7 @@ def test_empty_clusters_are_relocated(rng):
         inertia=jnp.asarray(np.inf, jnp.float32),
         shift=jnp.asarray(np.inf, jnp.float32),
     )
-    new = kmeans_update(start, jnp.asarray(x))
+    new = update_jit(start, jnp.asarray(x))
     c = np.asarray(new.centroids)
     assert np.all(np.isfinite(c))
     d0 = ((x - x[0]) ** 2).sum(-1)
@@ -267,13 +270,14 @@ def test_empty_clusters_are_relocated(rng):
 
 def test_kmeans_update_moves_to_means(rng):
     """One Lloyd step against a NumPy Lloyd step."""
-    x = rng.normal(size=(150, 2)).astype(np.float32)
-    c0 = x[[0, 50, 100]]
-    state = KMeansState(jnp.asarray(c0), jnp.zeros(3, jnp.int32), jnp.asarray(0.0), jnp.asarray(0.0))
-    new = kmeans_update(state, jnp.asarray(x))
-    _, labels = np_inertia(x, c0)
-    expected = np.stack([x[labels == j].mean(axis=0) for j in range(3)])
+    x = rng.normal(size=(200, 3)).astype(np.float32)  # the shapes of the test above: one compilation
+    c0 = x[[0, 40, 80, 120, 160]]
+    state = KMeansState(jnp.asarray(c0), jnp.zeros(5, jnp.int32), jnp.asarray(0.0), jnp.asarray(0.0))
+    new = update_jit(state, jnp.asarray(x))
+    inertia, labels = np_inertia(x, c0)
+    expected = np.stack([x[labels == j].mean(axis=0) for j in range(5)])
     np.testing.assert_allclose(np.asarray(new.centroids), expected, rtol=1e-5, atol=1e-6)
+    assert float(new.inertia) == pytest.approx(inertia, rel=1e-5)
 
 
 def test_constant_data(key):

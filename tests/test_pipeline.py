@@ -17,8 +17,8 @@ def tiny_config(**kw):
         layout=TINY,
         environment=functools.partial(squares_environment, size=128, n_squares=32, min_side=2, max_side=10),
         n_environments=2,
-        n_saccades=4000,
-        chunk_size=1000,
+        n_saccades=8000,
+        chunk_size=2000,
         kmeans_samples=2000,
         search_trials=200,
     )
@@ -40,7 +40,7 @@ def test_small_run_recovers_structure(tiny_result):
     q, s, _ = tiny_result.counts.shape
     assert (q, s) == (8, TINY.total_states)
     # Each saccade contributes A * A transitions.
-    assert tiny_result.counts.sum() == 2 * 4000 * TINY.n_rf**2
+    assert tiny_result.counts.sum() == 2 * 8000 * TINY.n_rf**2
     assert np.isfinite(tiny_result.mutual_information).all()
 
 
@@ -52,12 +52,10 @@ def test_same_seed_same_results(tiny_result):
 
 
 def test_chunking_does_not_change_counts(tiny_result):
-    # Same prototypes, other chunk size: the saccades drawn differ (keys are per chunk),
-    # but the total number of transitions and the learned structure do not.
-    other = run(tiny_config(chunk_size=700), jax.random.key(0), prototypes=tiny_result.prototypes,
+    # Keys are per saccade, so another chunk size (with a ragged last chunk) draws the same saccades.
+    other = run(tiny_config(chunk_size=1500), jax.random.key(0), prototypes=tiny_result.prototypes,
                 progress_bar=False)
-    assert other.counts.sum() == tiny_result.counts.sum()
-    assert other.metrics["structure_recovery"] == 1.0
+    np.testing.assert_array_equal(other.counts, tiny_result.counts)
 
 
 def test_backends_agree(tiny_result):

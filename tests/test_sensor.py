@@ -6,17 +6,21 @@ import numpy as np
 import pytest
 
 from sensorimotor_jax.retina import RetinaLayout
-from sensorimotor_jax.sensor import Sensor, decode_vector, readout_tables, sense_views
-from sensorimotor_jax.sensor import init_sensor as _init_sensor  # jitted below
+from sensorimotor_jax.sensor import Sensor, decode_vector
+from sensorimotor_jax.sensor import init_sensor as _init_sensor
+from sensorimotor_jax.sensor import readout_tables as _readout_tables
 from sensorimotor_jax.sensor import sense as _sense
+from sensorimotor_jax.sensor import sense_views as _sense_views
 
 SMALL = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
 PAPER = RetinaLayout()
 LAYOUTS = [pytest.param(SMALL, id="5x5"), pytest.param(PAPER, id="paper")]
 
 # Eager JAX compiles each primitive per shape (seconds on this CPU); one jit per layout is cheaper.
+# (test_sense_matches_views_and_numpy also runs sense and sense_views eagerly.)
 init_sensor = jax.jit(_init_sensor, static_argnames="layout")
-sense = jax.jit(_sense)
+readout_tables = jax.jit(_readout_tables, static_argnames="layout")
+sense_views = jax.jit(_sense_views)
 
 
 def np_encode(sensor, layout, views):
@@ -104,7 +108,7 @@ def test_sense_matches_views_and_numpy(layout, key, rng):
     envs, env_index, position = random_scene(rng, layout)
     got = _sense(readout, jnp.asarray(envs), jnp.asarray(env_index), jnp.asarray(position))  # eager
     views = crop(envs, env_index, position, layout.size_px)
-    from_views = sense_views(readout, jnp.asarray(views))
+    from_views = _sense_views(readout, jnp.asarray(views))  # eager
     expected = np_encode(sensor, layout, views)
     assert len(got) == len(from_views) == layout.n_layers
     for layer in range(layout.n_layers):

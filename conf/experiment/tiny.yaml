@@ -8,8 +8,8 @@ retina:
   n_states: [8, 6, 4]
 exploration:
   n_environments: 2
-  n_saccades: 4000
-  chunk_size: 1000
+  n_saccades: 8000
+  chunk_size: 2000
 kmeans:
   n_samples: 2000
 search:
