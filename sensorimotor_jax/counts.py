@@ -53,7 +53,9 @@ def _offsets(n_states: Sequence[int]) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(np.int32)
 
 
-def validate_transitions(pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int) -> None:
+def validate_transitions(
+    pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int, allow_empty: bool = False
+) -> None:
     """Check shapes, dtypes and ranges of a batch of transitions; raise ``ValueError``.
 
     Args:
@@ -61,6 +63,7 @@ def validate_transitions(pre: Any, post: Any, motor: Any, *, n_states: Sequence[
       motor: (T,) integer saccade indices.
       n_states: A ints, the states of each RF.
       n_motors: number of saccades Q.
+      allow_empty: accept T = 0 (a no-op batch of a stream) instead of raising.
 
     Raises:
       ValueError: naming the argument and what is wrong with it.
@@ -81,6 +84,8 @@ def validate_transitions(pre: Any, post: Any, motor: Any, *, n_states: Sequence[
         raise ValueError(
             f"pre, post and motor must have the same length T; got {pre.shape[0]}, {post.shape[0]}, {motor.shape[0]}."
         )
+    if pre.shape[0] == 0 and not allow_empty:
+        raise ValueError("pre, post and motor are empty (T = 0): there are no transitions to count.")
     if pre.shape[0] >= 2**31 - 1:
         raise ValueError("at most 2^31 - 2 transitions per call; split the data and use counts_update.")
     for name, x in (("pre", pre), ("post", post), ("motor", motor)):
@@ -330,14 +335,17 @@ def counts_update(
       state: from :func:`counts_init` or a previous update.
       pre, post: (T, A) integer states; motor: (T,) integer saccades.
       validate: check shapes and ranges first (skip only for trusted, internal data).
+        An empty batch (T = 0) is a no-op here, unlike in :func:`transition_counts`.
 
     Returns:
       The new :class:`CountsState`.
     """
     n_motors = state.low.shape[0]
     if validate:
-        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors)
+        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors, allow_empty=True)
     t = int(pre.shape[0])
+    if t == 0:
+        return state
     if t >= _CARRY_LIMIT:
         raise ValueError(f"at most 2^30 - 1 transitions per update; got {t}.")
     if state.since_carry + t >= _CARRY_LIMIT:

@@ -236,15 +236,20 @@ def run(
         on_chunk=None if on_chunk is None else (lambda p, done: on_chunk(p, done, centroids_np)),
         progress_bar=progress_bar,
     )
-    counts = counts_total(progress.counts)
     timings["exploration"] = time.perf_counter() - t0
-    log.info("exploration done in %.1fs: %d transitions counted", timings["exploration"],
-             int(counts.sum()))
+    n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts
+    del progress
 
     t0 = time.perf_counter()
+    # MI straight from the int32 totals while no cell has passed 2^30 (no float64/int64 copy).
     mi_fn = jax.jit(functools.partial(normalized_mutual_information, n_states=layout.rf_n_states))
-    mi = np.asarray(mi_fn(counts.astype(np.float32)))
+    mi_input = totals.low if totals.high is None else counts_total(totals).astype(np.float32)
+    mi = np.asarray(mi_fn(mi_input))
+    del mi_input
     timings["information"] = time.perf_counter() - t0
+    counts = counts_total(totals)
+    del totals
+    log.info("exploration done in %.1fs: %d transitions counted", timings["exploration"], int(counts.sum()))
 
     t0 = time.perf_counter()
     search_env = config.environment(k_search_env)
@@ -257,7 +262,7 @@ def run(
     metrics = {
         **structure_metrics(mi, layout, saccades),
         **search_metrics(trials),
-        "uniform_view_fraction": progress.n_uniform / max(progress.n_views, 1),
+        "uniform_view_fraction": n_uniform / max(n_views, 1),
         "n_transitions": int(counts.sum()),
         "n_saccades_total": int(config.n_saccades * config.n_environments),
     }

@@ -139,13 +139,15 @@ def test_dependent_transitions(rng):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n_states, n_motors", [((1,), 1), ((3, 1, 2), 4)])
-def test_empty_batch_gives_zeros(backend, n_states, n_motors):
+def test_empty_batch_is_rejected_but_a_noop_in_a_stream(backend, n_states, n_motors):
     a = len(n_states)
     pre = np.zeros((0, a), np.int32)
-    out = transition_counts(pre, pre, np.zeros(0, np.int32), n_states=n_states, n_motors=n_motors, backend=backend)
+    with pytest.raises(ValueError, match="empty"):
+        transition_counts(pre, pre, np.zeros(0, np.int32), n_states=n_states, n_motors=n_motors, backend=backend)
+    state = counts_update(counts_init(n_states, n_motors, backend=backend), pre, pre, np.zeros(0, np.int32))
     s = sum(n_states)
-    assert out.shape == (n_motors, s, s)
-    assert not np.asarray(out).any()
+    assert counts_total(state).shape == (n_motors, s, s)
+    assert not counts_total(state).any()
 
 
 @pytest.mark.parametrize("backend", JITTABLE)

@@ -43,6 +43,10 @@ def transition_batches(draw, max_t=200):
 @given(batch=transition_batches())
 def test_transition_counts_property(backend, batch):
     n_states, n_motors, pre, post, motor = batch
+    if len(motor) == 0:  # empty input is refused with a clear error
+        with pytest.raises(ValueError, match="empty"):
+            transition_counts(pre, post, motor, n_states=n_states, n_motors=n_motors, backend=backend)
+        return
     out = transition_counts(pre, post, motor, n_states=n_states, n_motors=n_motors, backend=backend)
     expected = reference(pre.astype(np.int64), post.astype(np.int64), motor.astype(np.int64), n_states, n_motors)
     np.testing.assert_array_equal(np.asarray(out), expected)
