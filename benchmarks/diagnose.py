@@ -6,9 +6,8 @@ obvious. Sections:
 
 * ``cold``: the first (compiling) and second call of the one-off setup functions that
   ``pipeline.run`` calls eagerly (sensor, readout tables, environments, K-means views);
-* ``kmeans``: per layer, k-means++ seeding vs one Lloyd step, the number of Lloyd steps
-  each RF needs, and seeding with an inverse-CDF draw (cumsum + searchsorted, as
-  scikit-learn does) instead of ``jax.random.categorical``;
+* ``kmeans``: per layer, k-means++ seeding vs one Lloyd step, and the number of Lloyd
+  steps each RF needs (a vmapped ``while_loop`` runs until the slowest RF of the layer stops);
 * ``exploration``: ``explore_chunk`` against its parts (draws, gather+encode, quantise);
 * ``counts``: the numba kernel on 1 and on all threads, and a variant tiled over saccades.
 
@@ -67,32 +66,6 @@ def cold_section(key, layout, n_samples):
 
 
 # ----------------------------------------------------------------------------- k-means
-def _kmeanspp_inverse_cdf(key, x, k):
-    """The library's greedy k-means++ seeding, drawing candidates by inverse CDF."""
-    from sensorimotor_jax.kmeans import _assign, _sq_distances
-
-    n, d = x.shape
-    n_trials = 2 + int(math.log(k))
-    x_sq = jnp.sum(x * x, axis=-1)
-    k_first, k_rest = jax.random.split(key)
-    first = jax.random.randint(k_first, (), 0, n)
-    centroids = jnp.zeros((k, d), x.dtype).at[0].set(x[first])
-    d2 = _sq_distances(x, x_sq, x[first][None])[:, 0]
-
-    def add_centre(i, carry):
-        centroids, d2 = carry
-        cdf = jnp.cumsum(d2)
-        u = jax.random.uniform(jax.random.fold_in(k_rest, i), (n_trials,)) * cdf[-1]
-        cand = jnp.where(cdf[-1] > 0, jnp.clip(jnp.searchsorted(cdf, u), 0, n - 1),
-                         jax.random.randint(jax.random.fold_in(k_rest, -i), (n_trials,), 0, n))
-        cand_d2 = jnp.minimum(d2[None, :], _sq_distances(x[cand], x_sq[cand], x).astype(d2.dtype))
-        best = jnp.argmin(jnp.sum(cand_d2, axis=1))
-        return centroids.at[i].set(x[cand[best]]), cand_d2[best]
-
-    centroids, d2 = jax.lax.fori_loop(1, k, add_centre, (centroids, d2))
-    return _assign(x, x_sq, centroids, shift=jnp.asarray(jnp.inf, x.dtype))
-
-
 def _iterations(key, x, k, max_iter, tol):
     from sensorimotor_jax.kmeans import kmeans_init, kmeans_update
 
@@ -118,28 +91,21 @@ def kmeans_section(key, layout, samples, max_iter, tol):
         f_i, s_i, st = _t(lambda init=init, keys=keys, x=x: init(keys, x))
         upd = jax.jit(jax.vmap(kmeans_update))
         f_u, s_u, _ = _t(lambda upd=upd, st=st, x=x: upd(st, x))
-        alt = jax.jit(jax.vmap(functools.partial(_kmeanspp_inverse_cdf, k=k)))
-        f_a, s_a, st_a = _t(lambda alt=alt, keys=keys, x=x: alt(keys, x))
         its = jax.jit(jax.vmap(functools.partial(_iterations, k=k, max_iter=max_iter, tol=tol)))
         n_it = np.asarray(its(keys, x))
-        cat = jax.jit(jax.vmap(lambda kk, xx, k=k: jax.random.categorical(
-            kk, jnp.log(jnp.sum(xx * xx, axis=1) + 1.0), shape=(2 + int(math.log(k)),))))
-        _, s_c, _ = _t(lambda cat=cat, keys=keys, x=x: cat(keys, x))
         out.append({
             "layer": layer, "n_rf": int(x.shape[0]), "n": int(x.shape[1]), "d": int(x.shape[2]), "k": k,
             "init_steady_s": s_i, "init_compile_s": max(f_i - s_i, 0), "update_steady_s": s_u,
             "iterations_max": int(n_it.max()), "iterations_mean": float(n_it.mean()),
             "lloyd_estimate_s": s_u * int(n_it.max()),
-            "categorical_draw_x(k-1)_s": s_c * (k - 1),
-            "init_inverse_cdf_steady_s": s_a,
-            "init_inertia_ratio_inverse_cdf_vs_library": float(jnp.sum(st_a.inertia) / jnp.sum(st.inertia)),
         })
     return out
 
 
 # ----------------------------------------------------------------------------- exploration
 def exploration_section(key, layout, envs, readout, centroids, chunk, repeats):
-    from sensorimotor_jax.exploration import explore_chunk, quantise, sample_positions, uniform_view_map
+    from benchmarks.suite import call_explore_chunk
+    from sensorimotor_jax.exploration import quantise, sample_positions, uniform_view_map
     from sensorimotor_jax.pipeline import saccade_shifts_px
     from sensorimotor_jax.retina import saccade_set
     from sensorimotor_jax.sensor import sense
@@ -148,19 +114,28 @@ def exploration_section(key, layout, envs, readout, centroids, chunk, repeats):
     umap = uniform_view_map(envs[0], layout.size_px)
     lo, hi = 12, envs.shape[1] - layout.size_px - 12
     rows = {}
-    f, s, _ = _t(lambda: explore_chunk(key, envs, jnp.int32(0), umap, readout, centroids, shifts, jnp.int32(chunk),
-                                       layout=layout, chunk_size=chunk, lo=lo, hi=hi), repeats)
+    f, s, _ = _t(lambda: call_explore_chunk(key, envs, 0, umap, readout, centroids, shifts, 0, chunk, layout=layout,
+                                            chunk_size=chunk, lo=lo, hi=hi), repeats)
     rows["explore_chunk"] = (f, s)
 
     @jax.jit
-    def draws(key):
+    def draws(key):  # as explore_chunk draws them: one key per saccade (fold_in), 3 ints each
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(chunk))
+        low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, shifts.shape[0]])
+        d = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
+        return d[:, :2], d[:, :2] + shifts[d[:, 2]], d[:, 2]
+
+    @jax.jit
+    def draws_one_key(key):  # one key per chunk
         k_pos, k_mot = jax.random.split(key)
         motor = jax.random.randint(k_mot, (chunk,), 0, shifts.shape[0])
         pos = sample_positions(k_pos, chunk, lo, hi)
         return pos, pos + shifts[motor], motor
 
+    f, s, _ = _t(lambda: draws_one_key(key), repeats)
+    rows["random draws, one key per chunk"] = (f, s)
     f, s, (pos, post_pos, _) = _t(lambda: draws(key), repeats)
-    rows["random draws only"] = (f, s)
+    rows["random draws, one key per saccade (as explore_chunk)"] = (f, s)
     e = jnp.zeros((chunk,), jnp.int32)
     sense_j = jax.jit(sense)
     f, s, sensed = _t(lambda: (sense_j(readout, envs, e, pos), sense_j(readout, envs, e, post_pos)), repeats)
@@ -233,7 +208,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out-dir", default=str(HERE / "results"))
     args = parser.parse_args(argv)
-    from sensorimotor_jax.exploration import explore_chunk, uniform_view_map  # noqa: F401
+    from benchmarks.suite import call_explore_chunk
+    from sensorimotor_jax.exploration import uniform_view_map
     from sensorimotor_jax.retina import RetinaLayout
 
     layout = RetinaLayout()
@@ -257,9 +233,8 @@ def main(argv=None) -> dict:
     result["kmeans"] = km
     _print("k-means per layer", {
         f"layer {r['layer']} ({r['n_rf']} RFs, d={r['d']}, k={r['k']})":
-        f"init {r['init_steady_s']:.3f} s (inverse-CDF init {r['init_inverse_cdf_steady_s']:.3f} s), "
-        f"Lloyd step {r['update_steady_s']:.4f} s x {r['iterations_max']} steps (mean {r['iterations_mean']:.1f}); "
-        f"categorical draws {r['categorical_draw_x(k-1)_s']:.3f} s" for r in km})
+        f"k-means++ init {r['init_steady_s']:.3f} s, Lloyd step {r['update_steady_s']:.4f} s x "
+        f"{r['iterations_max']} steps (slowest RF; mean {r['iterations_mean']:.1f})" for r in km})
     fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
     states = fit(jax.random.fold_in(key, 3), samples, layout, max_iter=max_iter, tol=1e-4)
     centroids = tuple(s.centroids for s in states)
@@ -276,9 +251,9 @@ def main(argv=None) -> dict:
     pre, post, motor = [], [], []
     for i in range(t_counts // 20_000):
         e = i % 10
-        tr = explore_chunk(jax.random.fold_in(key, 100 + i), envs, jnp.int32(e), uniform_view_map(envs[e], 84),
-                           readout, centroids, shifts, jnp.int32(20_000), layout=layout, chunk_size=20_000, lo=12,
-                           hi=160)
+        tr = call_explore_chunk(jax.random.fold_in(key, 100 + e), envs, e, uniform_view_map(envs[e], 84), readout,
+                                centroids, shifts, (i // 10) * 20_000, 20_000, layout=layout, chunk_size=20_000,
+                                lo=12, hi=160)
         pre.append(np.asarray(tr.pre))
         post.append(np.asarray(tr.post))
         motor.append(np.asarray(tr.motor))

@@ -8,8 +8,9 @@ experiment (SPEC.md), written the way a careful NumPy programmer would write it:
   tables, so that only the 784 pixels the retina samples are read (never the 84x84 view);
 * K-means: scikit-learn ``KMeans(n_init=1, algorithm="lloyd")``, one RF at a time, with the
   same ``max_iter`` and ``tol``;
-* exploration: independent uniform positions and saccades, chunk by chunk; nearest
-  prototypes as one batched float32 matrix product per layer (RF axis first);
+* exploration: independent uniform positions and saccades, chunk by chunk, views in
+  cache-sized blocks; nearest prototypes as one batched float32 matrix product per layer
+  (RF axis first), with BLAS on one thread (the products are tiny);
 * counts: a blocked ``np.bincount``, one (a, .) row block of the (Q, S, S) table at a time;
 * MI: vectorised float64 NumPy (``np.add.reduceat`` over the blocks);
 * visual search: NumPy, sensing only the RFs the policy needs.
@@ -29,7 +30,9 @@ memory and the same summary metrics as the library (structure recovery, search s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import functools
 import json
 import os
 import resource
@@ -196,6 +199,26 @@ def sense(readout: LeanReadout, envs_flat: np.ndarray, env_size: int, env_index,
     return out
 
 
+@functools.cache
+def _blas_controller():
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        return None
+    return ThreadpoolController()
+
+
+def one_blas_thread():
+    """Context: NumPy's BLAS on one thread.
+
+    The nearest-prototype products are tiny (d <= 144, k <= 60, one per RF); OpenBLAS's
+    thread hand-off costs more than they do, and on a loaded 2-core machine a descheduled
+    BLAS thread stalls each call: 1 thread measured 3-8x faster there.
+    """
+    c = _blas_controller()
+    return contextlib.nullcontext() if c is None else c.limit(limits=1, user_api="blas")
+
+
 def quantise(sensed: list[np.ndarray], centroids: list[np.ndarray], layout: LeanLayout,
              layers=None) -> np.ndarray:
     """(T, A) int32 nearest-prototype state of every RF (retina order) of the given layers.
@@ -206,12 +229,13 @@ def quantise(sensed: list[np.ndarray], centroids: list[np.ndarray], layout: Lean
     layers = range(layout.n_layers) if layers is None else layers
     t = sensed[0].shape[1]
     out = np.zeros((t, layout.n_rf), np.int32)
-    for x, layer in zip(sensed, layers, strict=True):
-        c = centroids[layer]  # (A_l, k, d)
-        score = np.matmul(x, c.transpose(0, 2, 1))  # (A_l, T, k)
-        score *= -2.0
-        score += np.einsum("akd,akd->ak", c, c)[:, None, :]
-        out[:, layout.rfs[layer]] = score.argmin(axis=2).T
+    with one_blas_thread():
+        for x, layer in zip(sensed, layers, strict=True):
+            c = centroids[layer]  # (A_l, k, d)
+            score = np.matmul(x, c.transpose(0, 2, 1))  # (A_l, T, k)
+            score *= -2.0
+            score += np.einsum("akd,akd->ak", c, c)[:, None, :]
+            out[:, layout.rfs[layer]] = score.argmin(axis=2).T
     return out
 
 
@@ -375,6 +399,14 @@ def search(rng: np.random.Generator, env: np.ndarray, readout: LeanReadout, cent
 
 # ----------------------------------------------------------------------------- whole run
 def _maxrss_mib() -> float:
+    """Peak RSS of this process: VmHWM (getrusage would include a parent's peak across exec)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -21,7 +21,8 @@ def plot_results(result: dict, path: str | Path) -> Path:
     fig, ax = plt.subplots(figsize=(13, 0.42 * n + 1.6))
     y = list(range(n))[::-1]
     ours = [max(r["ours"]["steady_s"], 1e-5) for r in rows]
-    comp = [r["ours"].get("compile_s", 0.0) for r in rows]
+    # the part of the first call beyond the steady state (0 for rows that time one cold run)
+    comp = [max(r["ours"].get("first_s", 0.0) - r["ours"]["steady_s"], 0.0) for r in rows]
     base = [max(r["baseline"]["steady_s"], 1e-5) if r["baseline"] else None for r in rows]
     h = 0.38
     ax.barh([v + h / 2 for v in y], ours, height=h, color="#1f77b4", label="ours, steady state")
@@ -38,6 +39,7 @@ def plot_results(result: dict, path: str | Path) -> Path:
     ax.set_yticks(y)
     ax.set_yticklabels([r["name"][:64] for r in rows], fontsize=7)
     ax.set_xscale("log")
+    ax.set_xlim(left=0.5 * min(ours + [b for b in base if b]))
     ax.set_xlabel("seconds (per 1e6 saccades / transitions where the row says so)")
     meta = result.get("meta", {})
     ax.set_title(f"sensorimotor_jax benchmarks ({meta.get('mode', '')}, {meta.get('jax_backend', '')}, "

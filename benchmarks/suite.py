@@ -31,6 +31,7 @@ import argparse
 import dataclasses
 import datetime
 import functools
+import inspect
 import json
 import os
 import platform
@@ -93,11 +94,12 @@ class Sizes:
     heavy_repeats: int = 1  # warm calls of K-means and the 1e6 counts
     e2e_quick: bool = False
     memory_check: bool = True
+    eager_rows: bool = True  # also time the eager (un-jitted) one-off calls; their compile is slow
 
 
 FULL = Sizes()
-QUICK = Sizes(kmeans_samples=5_000, kmeans_max_iter=30, explore_saccades=100_000, scatter_t=20_000, onehot_t=2_000,
-              repeats=2, e2e_quick=True, memory_check=False)
+QUICK = Sizes(kmeans_samples=5_000, kmeans_max_iter=30, explore_saccades=60_000, scatter_t=10_000, onehot_t=1_000,
+              repeats=2, e2e_quick=True, memory_check=False, eager_rows=False)
 # The lean pipeline's quick sizes, passed to the app as Hydra overrides.
 APP_QUICK_OVERRIDES = [
     f"exploration.n_environments={lean.QUICK['n_environments']}",
@@ -272,44 +274,57 @@ class Context:
                 for e in range(self.sizes.n_environments)]
 
     def explore(self, i: int):
-        """Chunk i of the exploration (environment i mod E), exactly as :func:`explore` calls it."""
+        """Chunk i of the exploration (environment i mod E), as :func:`explore` calls it."""
         lo, hi = self.range
         e = i % self.sizes.n_environments
-        return explore_chunk(
-            jax.random.fold_in(self.k_explore, i), self.envs(), jnp.int32(e), self.uniform_maps[e], self.readout,
-            self.centroids(), jnp.asarray(self.shifts, jnp.int32), jnp.int32(self.sizes.chunk_size),
-            layout=self.layout, chunk_size=self.sizes.chunk_size, lo=lo, hi=hi)
+        return call_explore_chunk(jax.random.fold_in(self.k_explore, e), self.envs(), e, self.uniform_maps[e],
+                                  self.readout, self.centroids(), self.shifts, (i // self.sizes.n_environments)
+                                  * self.sizes.chunk_size, self.sizes.chunk_size, layout=self.layout,
+                                  chunk_size=self.sizes.chunk_size, lo=lo, hi=hi)
+
+
+def call_explore_chunk(key, envs, env_index, uniform_map, readout, centroids, shifts, start, n_valid, *, layout,
+                       chunk_size, lo, hi):
+    """:func:`explore_chunk` by keyword, passing ``start`` only where its signature has it."""
+    kwargs = dict(key=key, envs=envs, env_index=jnp.int32(env_index), uniform_map=uniform_map, readout=readout,
+                  centroids=centroids, shifts_px=jnp.asarray(shifts, jnp.int32), n_valid=jnp.int32(n_valid))
+    if "start" in _explore_params():
+        kwargs["start"] = jnp.int32(start)
+    return explore_chunk(**kwargs, layout=layout, chunk_size=chunk_size, lo=lo, hi=hi)
+
+
+@functools.cache
+def _explore_params() -> tuple[str, ...]:
+    return tuple(inspect.signature(explore_chunk).parameters)
 
 
 # ----------------------------------------------------------------------------- stages
 def bench_environments(ctx: Context) -> list[dict]:
     s = ctx.sizes
-    ours, base = measure_pair(lambda: make_environments(ctx.k_envs, squares_environment, s.n_environments),
+    jitted = jax.jit(make_environments, static_argnums=(1, 2))
+    ours, base = measure_pair(lambda: jitted(ctx.k_envs, squares_environment, s.n_environments),
                               lambda: lean.make_environments(np.random.default_rng(0), s.n_environments),
                               repeats=s.repeats)
-    jitted = jax.jit(make_environments, static_argnums=(1, 2))
-    ours_jit = measure(lambda: jitted(ctx.k_envs, squares_environment, s.n_environments), repeats=s.repeats)
     ctx._envs = ours["out"]
     frac_white = float(np.mean(np.asarray(ours["out"]) == 255))
     frac_white_np = float(np.mean(base["out"] == 255))
     name = f"{s.n_environments} squares environments, 256x256"
-    return [
-        make_row("environments", name + " (eager, as pipeline.run calls it)", ours, base, baseline="NumPy slicing",
-                 checks={"white_fraction": frac_white, "white_fraction_numpy": frac_white_np}),
-        make_row("environments", name + " (jax.jit)", ours_jit, base, baseline="NumPy slicing"),
-    ]
+    rows = [make_row("environments", name + " (jax.jit)", ours, base, baseline="NumPy slicing",
+                     checks={"white_fraction": frac_white, "white_fraction_numpy": frac_white_np})]
+    if s.eager_rows:
+        eager = measure(lambda: make_environments(ctx.k_envs, squares_environment, s.n_environments),
+                        repeats=s.repeats)
+        rows.append(make_row("environments", name + " (eager: every op compiled on its own)", eager, base,
+                             baseline="NumPy slicing"))
+    return rows
 
 
 def bench_kmeans(ctx: Context) -> list[dict]:
     s = ctx.sizes
     lo, hi = ctx.range
     rows = []
-    # The K-means views, sampled as pipeline.run does (eager) and jitted, vs NumPy.
-    sample = functools.partial(sample_sensory_vectors, ctx.k_samples, ctx.envs(), ctx.readout,
-                               n_samples=s.kmeans_samples, lo=lo, hi=hi)
+    # The K-means views: jitted and (full mode) eager, vs NumPy.
     jit_sample = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
-    ours_sj = measure(lambda: jit_sample(ctx.k_samples, ctx.envs(), ctx.readout, n_samples=s.kmeans_samples,
-                                         lo=lo, hi=hi), repeats=s.repeats)
 
     def lean_samples():
         rng = np.random.default_rng(1)
@@ -317,11 +332,17 @@ def bench_kmeans(ctx: Context) -> list[dict]:
         pos = rng.integers(lo, hi + 1, (s.kmeans_samples, 2))
         return lean.sense(ctx.lean_readout, ctx.envs_flat, ctx.env_size, env_index, pos)
 
-    ours_s, base_s = measure_pair(sample, lean_samples, repeats=s.repeats)
-    ctx._samples = ours_s["out"]
+    ours_sj, base_s = measure_pair(lambda: jit_sample(ctx.k_samples, ctx.envs(), ctx.readout,
+                                                      n_samples=s.kmeans_samples, lo=lo, hi=hi),
+                                   lean_samples, repeats=s.repeats)
+    ctx._samples = ours_sj["out"]
     name = f"sample {s.kmeans_samples} K-means views"
-    rows.append(make_row("kmeans", name + " (eager, as pipeline.run)", ours_s, base_s, baseline="NumPy gather"))
     rows.append(make_row("kmeans", name + " (jax.jit)", ours_sj, base_s, baseline="NumPy gather"))
+    if s.eager_rows:
+        ours_s = measure(lambda: sample_sensory_vectors(ctx.k_samples, ctx.envs(), ctx.readout,
+                                                        n_samples=s.kmeans_samples, lo=lo, hi=hi), repeats=s.repeats)
+        rows.append(make_row("kmeans", name + " (eager, as pipeline.run calls it at commit "
+                             f"{_git('rev-parse', '--short', 'HEAD')})", ours_s, base_s, baseline="NumPy gather"))
 
     samples = ctx.samples()
     fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
@@ -562,24 +583,32 @@ def _app_available() -> str | None:
 
 
 def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
+    """Both whole runs as separate processes: wall time, stage times, peak memory.
+
+    Ours runs first with an empty XLA compilation cache (``cold``: every compile counted),
+    then, at full scale, again with the cache that run left (``warm``: what every later
+    default run costs), and once with 10x fewer saccades to see whether memory grows.
+    """
     s = ctx.sizes
     py = sys.executable
     env = dict(os.environ)
     env.setdefault("MPLBACKEND", "Agg")
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    overrides = APP_QUICK_OVERRIDES if s.e2e_quick else []
-    info = {"overrides": overrides}
+    why = _app_available()
+    overrides = list(APP_QUICK_OVERRIDES if s.e2e_quick else [])
+    has_cache = why is None and "compilation_cache" in (ROOT / "conf" / "config.yaml").read_text()
+    if has_cache:
+        overrides.append(f"compilation_cache={workdir / 'xla-cache'}")
+    info = {"overrides": overrides, "via": "app" if why is None else f"pipeline.run in-process ({why})"}
     runs = {}
 
     def ours_run(name, extra):
         out = workdir / name
-        why = _app_available()
         if why is None:
             cmd = [py, "-m", "sensorimotor_jax", f"hydra.run.dir={out}", *extra]
         else:
-            cmd = [py, "-m", "benchmarks.ours_pipeline", f"--out={out}", *extra]
+            cmd = [py, "-m", "benchmarks.ours_pipeline", f"--out={out}", *[x for x in extra if "cache" not in x]]
         r = run_subprocess(cmd, log_path=str(workdir / f"{name}.log"), env=env)
-        r["via"] = "app" if why is None else f"pipeline.run in-process ({why})"
         results = out / ("results.json" if why is None else "result.json")
         if results.exists():
             payload = json.loads(results.read_text())
@@ -587,34 +616,49 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
             r["metrics"] = {k: v for k, v in payload.get("metrics", {}).items() if isinstance(v, int | float)}
         if r["returncode"] != 0:
             r["log_tail"] = Path(r["log"]).read_text()[-3000:]
+        print(f"[bench]   {name}: {r['wall_s']:.1f} s wall, {r['maxrss_mib']:.0f} MiB peak, rc {r['returncode']}",
+              flush=True)
         return r
 
-    runs["ours"] = ours_run("ours", overrides)
+    runs["ours_cold"] = ours_run("ours_cold", overrides)
     lean_cmd = [py, "-m", "benchmarks.lean_numpy_pipeline", "--out", str(workdir / "lean"),
                 "--json", str(workdir / "lean.json"), *(["--quick"] if s.e2e_quick else [])]
     runs["lean"] = run_subprocess(lean_cmd, log_path=str(workdir / "lean.log"), env=env)
+    print(f"[bench]   lean: {runs['lean']['wall_s']:.1f} s wall, {runs['lean']['maxrss_mib']:.0f} MiB peak", flush=True)
     if (workdir / "lean.json").exists():
         payload = json.loads((workdir / "lean.json").read_text())
         runs["lean"]["timings"] = payload["timings"]
         runs["lean"]["metrics"] = payload["metrics"]
-        runs["lean"]["maxrss_in_process_mib"] = payload["maxrss_mib"]
+    if has_cache and not s.e2e_quick:
+        runs["ours_warm"] = ours_run("ours_warm", overrides)
     if s.memory_check:
-        runs["ours_10x_fewer_saccades"] = ours_run("ours_small", ["exploration.n_saccades=10000"])
+        runs["ours_10x_fewer_saccades"] = ours_run("ours_small", [*overrides, "exploration.n_saccades=10000"])
     info["runs"] = runs
-    o, b = runs["ours"], runs["lean"]
+    o, b, w = runs["ours_cold"], runs["lean"], runs.get("ours_warm")
     rows = []
-    ok = o["returncode"] == 0 and b["returncode"] == 0
     mem = {"ours_maxrss_mib": o["maxrss_mib"], "lean_maxrss_mib": b["maxrss_mib"]}
     if "ours_10x_fewer_saccades" in runs:
         mem["ours_10x_fewer_saccades_maxrss_mib"] = runs["ours_10x_fewer_saccades"]["maxrss_mib"]
-    scale = "quick sizes" if s.e2e_quick else "paper scale: 10 envs x 1e5 saccades"
-    rows.append(make_row("end_to_end", f"whole run, process wall ({scale}; {o['via']})",
-                         {"steady_s": o["wall_s"], "first_s": o["wall_s"], "compile_s": 0.0},
-                         {"steady_s": b["wall_s"], "first_s": b["wall_s"], "compile_s": 0.0},
-                         baseline="python -m benchmarks.lean_numpy_pipeline", checks={**mem, "both_ok": ok},
-                         target=TARGETS["end_to_end"] if not s.e2e_quick else {},
-                         note="compile, imports, figures and saving included on both sides"))
-    ot, bt = o.get("timings", {}), b.get("timings", {})
+    scale = "quick sizes" if s.e2e_quick else "paper scale"
+    target = TARGETS["end_to_end"] if not s.e2e_quick else {}
+    lean_m = {"steady_s": b["wall_s"], "first_s": b["wall_s"], "compile_s": 0.0}
+    compile_total = max(o["wall_s"] - w["wall_s"], 0.0) if w else 0.0
+    rows.append(make_row("end_to_end", f"whole run, process wall, empty compile cache ({scale}; {info['via']})",
+                         {"steady_s": o["wall_s"], "first_s": o["wall_s"], "compile_s": compile_total}, lean_m,
+                         baseline="python -m benchmarks.lean_numpy_pipeline",
+                         checks={**mem, "both_ok": o["returncode"] == 0 and b["returncode"] == 0,
+                                 "structure_recovery": o.get("metrics", {}).get("structure_recovery"),
+                                 "structure_recovery_lean": b.get("metrics", {}).get("structure_recovery"),
+                                 "search_success": o.get("metrics", {}).get("search_success_rate"),
+                                 "search_success_lean": b.get("metrics", {}).get("search_success_rate")},
+                         target=target, note="imports, compile, figures and saving included on both sides; "
+                         "compile column = cold wall - warm wall"))
+    if w:
+        rows.append(make_row("end_to_end", f"whole run, process wall, warm compile cache ({scale})",
+                             {"steady_s": w["wall_s"], "first_s": w["wall_s"], "compile_s": 0.0}, lean_m,
+                             baseline="python -m benchmarks.lean_numpy_pipeline",
+                             checks={"ours_maxrss_mib": w["maxrss_mib"]}, target=target))
+    ot, bt, wt = o.get("timings", {}), b.get("timings", {}), (w or {}).get("timings", {})
     pairs = [("environments", "environments"), ("kmeans", "kmeans"), ("exploration", ("exploration", "counts")),
              ("information", "information"), ("search", "search"), ("figures", "saving")]
     for ours_key, base_key in pairs:
@@ -623,10 +667,13 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
         bval = sum(bt.get(k, 0.0) for k in base_key) if isinstance(base_key, tuple) else bt.get(base_key)
         name = f"  stage {ours_key}" + (" (+counts)" if ours_key == "exploration" else "")
         if ours_key == "figures":
-            name = "  figures + saving (ours: figures only; lean: npz + 1 figure)"
-        rows.append(make_row("end_to_end", name, {"steady_s": ot[ours_key], "first_s": ot[ours_key], "compile_s": 0.0},
+            name = "  figures + saving (ours: 2 figures; lean: npz + 1 figure)"
+        cold_t = ot[ours_key]
+        comp = max(cold_t - wt[ours_key], 0.0) if ours_key in wt else 0.0
+        rows.append(make_row("end_to_end", name, {"steady_s": cold_t, "first_s": cold_t, "compile_s": comp},
                              {"steady_s": bval, "first_s": bval, "compile_s": 0.0} if bval is not None else None,
-                             baseline="lean stage", note="in-run stage time (compile included)"))
+                             baseline="lean stage",
+                             note="ours = stage time of the cold run; compile = cold - warm stage time"))
     return rows, info
 
 

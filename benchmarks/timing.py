@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import resource
 import subprocess
 import sys
@@ -80,38 +79,44 @@ def scaled(m: dict, factor: float) -> dict:
 
 
 def run_subprocess(cmd: list[str], *, log_path: str, env: dict | None = None, timeout: float | None = None) -> dict:
-    """Run ``cmd``; return its wall time, exit status and peak resident memory (MiB)."""
+    """Run ``cmd``; return its wall time, exit status and peak resident memory (MiB).
+
+    The peak is the child's ``VmHWM`` read from ``/proc`` while it runs (every 20 ms).
+    ``getrusage``/``wait4`` cannot be used: Linux carries the parent's peak RSS across
+    fork and exec, so every child would report at least the (large) suite's own peak.
+    """
     with open(log_path, "w") as log:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-        try:
-            _, status, usage = _wait4(proc, timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, status, usage = os.wait4(proc.pid, 0)
-            status = -9
+        peak_kib = 0
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while proc.poll() is None:
+            peak_kib = max(peak_kib, _vm_hwm_kib(proc.pid))
+            if deadline is not None and time.monotonic() > deadline:
+                proc.kill()
+                proc.wait()
+                break
+            time.sleep(0.02)
         wall = time.perf_counter() - t0
-    code = os.waitstatus_to_exitcode(status) if status >= 0 else status
-    proc.returncode = code
-    return {"wall_s": wall, "returncode": code, "maxrss_mib": usage.ru_maxrss / 1024.0, "log": log_path,
+    return {"wall_s": wall, "returncode": proc.returncode, "maxrss_mib": peak_kib / 1024.0, "log": log_path,
             "command": " ".join(cmd)}
 
 
-def _wait4(proc: subprocess.Popen, timeout: float | None):
-    if timeout is None:
-        return os.wait4(proc.pid, 0)
-    deadline = time.monotonic() + timeout
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            return pid, status, usage
-        if time.monotonic() > deadline:
-            raise subprocess.TimeoutExpired(proc.args, timeout)
-        time.sleep(0.05)
+def _vm_hwm_kib(pid: int | str) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return 0
 
 
 def maxrss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """Peak resident memory of this process (VmHWM; falls back to getrusage off Linux)."""
+    kib = _vm_hwm_kib("self")
+    return (kib or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024.0
 
 
 def python() -> str:

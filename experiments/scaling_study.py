@@ -2,12 +2,13 @@
 
     python experiments/scaling_study.py [--out DIR] [--quick]
 
-Each point is one run of the Hydra app in a fresh subprocess (so peak memory is that
-run's own), with the stage timings read from its results.json. Four series:
+Each point is a run of the Hydra app in a fresh subprocess (so peak memory is that
+run's own), with the stage timings read from its results.json; each is run twice and
+the second, warm-cache run is reported (``compile_s`` is the difference). Four series:
 
 * ``rfs``: retina 7x7, 9x9, 11x11, 15x15 (layer-1 saccades);
 * ``saccade_set``: layer1 against all, on 7x7 and 9x9;
-* ``saccades``: 7x7 with 2.5e3 to 4e4 saccades per environment;
+* ``saccades``: 7x7 with 5e3 to 4e4 saccades per environment;
 * ``devices``: 7x7 on 1 and 2 devices (forced host devices on a CPU).
 
 Writes DIR/scaling.csv, DIR/scaling.json and DIR/scaling_<series>.png.
@@ -27,12 +28,26 @@ from pathlib import Path
 from sensorimotor_jax.aggregate import write_table
 from sensorimotor_jax.plots import plot_sweep
 
-RETINAS = {7: "paper", 9: "r9", 11: "r11", 15: "r15"}
+# 7x7 is the paper's setting; larger retinas use the scale presets, whose environments
+# grow with the retina so that the retina still has enough distinct positions.
+RETINAS = {7: ["retina=paper"], 9: ["+experiment=scale_r9"], 11: ["+experiment=scale_r11"],
+           15: ["+experiment=scale_r15"]}
 STAGES = ("environments", "kmeans", "exploration", "information", "search")
 
 
-def measure(overrides: list[str], *, env_vars: dict | None = None) -> dict:
-    """Run the app once in a subprocess; return its timings, metrics and peak RSS (MiB)."""
+def measure(overrides: list[str], *, env_vars: dict | None = None, warm: bool = True) -> dict:
+    """Run the app in a subprocess; return its timings, metrics and peak RSS (MiB).
+
+    With ``warm``, a first run fills the compilation cache and the second is measured,
+    so the figures are steady state; ``compile_s`` is the difference of the two walls.
+    """
+    cold = _measure_once(overrides, env_vars=env_vars) if warm else None
+    row = _measure_once(overrides, env_vars=env_vars)
+    row["compile_s"] = cold["wall_s"] - row["wall_s"] if cold else float("nan")
+    return row
+
+
+def _measure_once(overrides: list[str], *, env_vars: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "sensorimotor_jax", *overrides, "output.figures=false",
                "exploration.checkpoint_every=-1", f"hydra.run.dir={tmp}"]
@@ -68,11 +83,11 @@ def main(argv=None) -> int:
     grids = (7, 9) if args.quick else (7, 9, 11, 15)
     plan = []
     for g in grids:
-        plan.append(("rfs", {"grid": g, "n_rf": g * g, "saccades": "layer1"}, [f"retina={RETINAS[g]}"], None))
+        plan.append(("rfs", {"grid": g, "n_rf": g * g, "saccades": "layer1"}, RETINAS[g], None))
     for g in (7,) if args.quick else (7, 9):
         plan.append(("saccade_set", {"grid": g, "n_rf": g * g, "saccades": "all"},
-                     [f"retina={RETINAS[g]}", "saccades=all"], None))
-    for s in (1000, 2000, 4000) if args.quick else (2500, 5000, 10_000, 20_000, 40_000):
+                     RETINAS[g] + ["saccades=all"], None))
+    for s in (1000, 2000, 4000) if args.quick else (5000, 10_000, 20_000, 40_000):
         plan.append(("saccades", {"grid": 7, "n_saccades": s}, [f"exploration.n_saccades={s}"], None))
     for d in (1, 2):
         plan.append(("devices", {"grid": 7, "devices": d}, [f"devices={d}", "counts.backend=scatter"],

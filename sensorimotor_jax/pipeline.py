@@ -194,8 +194,9 @@ def run(
     mesh = device_mesh(config.devices) if config.devices != 1 else None
 
     t0 = time.perf_counter()
-    sensor = init_sensor(k_sensor, layout)
-    readout = readout_tables(sensor, layout)
+    # The driver decides where jit goes: one program per stage instead of op-by-op dispatch.
+    sensor = jax.jit(init_sensor, static_argnums=1)(k_sensor, layout)
+    readout = jax.jit(readout_tables, static_argnums=1)(sensor, layout)
     envs = jax.jit(make_environments, static_argnums=(1, 2))(k_envs, config.environment, config.n_environments)
     envs.block_until_ready()
     lo, hi = position_range(envs.shape[1], layout, margin)
@@ -208,7 +209,8 @@ def run(
 
     t0 = time.perf_counter()
     if prototypes is None:
-        samples = sample_sensory_vectors(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
+        sample = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
+        samples = sample(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
         check_distinct_samples(samples, layout, (hi - lo + 1) ** 2)
         fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
         states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
@@ -252,7 +254,7 @@ def run(
     log.info("exploration done in %.1fs: %d transitions counted", timings["exploration"], int(counts.sum()))
 
     t0 = time.perf_counter()
-    search_env = config.environment(k_search_env)
+    search_env = jax.jit(config.environment)(k_search_env)
     policy = search_policy(mi, counts, layout, saccades)
     trials = run_search(k_search, search_env, readout, centroids, jnp.asarray(shifts), policy,
                         layout=layout, n_trials=config.search_trials, lo=lo, hi=hi)

@@ -4,12 +4,17 @@ import numba
 import numpy as np
 
 
+TILE = 32768  # saccades per tile: a tile of ``cols`` stays in cache while every RF reads it
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def count_rows(rows, cols, motor, out):
     """out[motor[t], rows[t, a], cols[t, b]] += 1 for all t, a, b, in place.
 
     One thread per pre-saccadic RF a: thread a only touches rows ``rows[:, a]``, a
-    (Q, N^a, S) slab of ``out`` that stays in cache, so no two threads write the same cell.
+    (Q, N^a, S) slab of ``out`` that stays in cache, so no two threads write the same
+    cell. Saccades are walked in tiles so that each tile of ``cols`` is read from cache
+    by all the RFs' threads rather than from memory once per RF.
 
     Args:
       rows, cols: (T, A) int32 global state indices (state + offset of its RF).
@@ -17,12 +22,14 @@ def count_rows(rows, cols, motor, out):
       out: (Q, S, S) int32 accumulator, updated in place.
     """
     t_len, n_rf = rows.shape
-    for a in numba.prange(n_rf):
-        for t in range(t_len):
-            r = rows[t, a]
-            slab = out[motor[t], r]
-            for b in range(n_rf):
-                slab[cols[t, b]] += 1
+    for start in range(0, t_len, TILE):
+        stop = min(start + TILE, t_len)
+        for a in numba.prange(n_rf):
+            for t in range(start, stop):
+                r = rows[t, a]
+                slab = out[motor[t], r]
+                for b in range(n_rf):
+                    slab[cols[t, b]] += 1
     return out
 
 
