@@ -9,7 +9,8 @@ the second, warm-cache run is reported (``compile_s`` is the difference). Four s
 * ``rfs``: retina 7x7, 9x9, 11x11, 15x15 (layer-1 saccades);
 * ``saccade_set``: layer1 against all, on 7x7 and 9x9;
 * ``saccades``: 7x7 with 5e3 to 4e4 saccades per environment;
-* ``devices``: 7x7 on 1 and 2 devices (forced host devices on a CPU).
+* ``devices``: 7x7 on 1 and 2 devices (forced host devices on a CPU);
+* ``counting_kernel``: the counting kernel alone, against A and T.
 
 Writes DIR/scaling.csv, DIR/scaling.json and DIR/scaling_<series>.png.
 """
@@ -70,6 +71,44 @@ def _measure_once(overrides: list[str], *, env_vars: dict | None = None) -> dict
     return row
 
 
+def counting_kernel_series(quick: bool) -> list[dict]:
+    """Time the default counting kernel alone on random states: cost against A and T.
+
+    Counting is A^2 increments per saccade, so its time should grow linearly in T and
+    quadratically in the number of RFs; ``ns_per_increment`` shows where it does not.
+    """
+    import numpy as np
+
+    from sensorimotor_jax.counts import counts_init, counts_update
+    from sensorimotor_jax.retina import RetinaLayout, saccade_set
+
+    layouts = {7: RetinaLayout(), 9: RetinaLayout(9, 12, (1, 2, 3, 4, 6), (60, 30, 20, 15, 10)),
+               11: RetinaLayout(11, 12, (1, 2, 3, 4, 6, 6), (60, 30, 20, 15, 10, 10)),
+               15: RetinaLayout(15, 12, (1, 2, 3, 4, 6, 6, 6, 6), (60, 30, 20, 15, 10, 10, 8, 8))}
+    rng = np.random.default_rng(0)
+    points = [(g, 20_000) for g in layouts] + [(7, t) for t in (10_000, 40_000, 80_000, 160_000)]
+    rows = []
+    for grid, t in points[:3] if quick else points:
+        lay = layouts[grid]
+        n = np.asarray(lay.rf_n_states)
+        pre = rng.integers(0, n[None, :], size=(t, lay.n_rf)).astype(np.int32)
+        post = rng.integers(0, n[None, :], size=(t, lay.n_rf)).astype(np.int32)
+        q = len(saccade_set(lay, "layer1"))
+        motor = rng.integers(0, q, size=t).astype(np.int32)
+        state = counts_update(counts_init(lay.rf_n_states, q), pre[:10], post[:10], motor[:10])  # compile
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            state = counts_update(state, pre, post, motor, validate=False)
+            best = min(best, time.perf_counter() - t0)
+        increments = t * lay.n_rf**2
+        rows.append({"series": "counting_kernel", "backend": state.backend, "grid": grid, "n_rf": lay.n_rf,
+                     "n_saccades": t, "increments": increments, "time_counts": best,
+                     "ns_per_increment": 1e9 * best / increments})
+        print("   ", rows[-1], flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="docs/scaling")
@@ -92,7 +131,7 @@ def main(argv=None) -> int:
     for d in (1, 2):
         plan.append(("devices", {"grid": 7, "devices": d}, [f"devices={d}", "counts.backend=scatter"],
                      {"XLA_FLAGS": f"--xla_force_host_platform_device_count={d}"}))
-    rows = []
+    rows = counting_kernel_series(args.quick)
     for series, keys, overrides, env_vars in plan:
         print(f"[{series}] {keys} ...", flush=True)
         row = {"series": series, "n_saccades": n, "saccades": "layer1", **keys}
@@ -115,6 +154,12 @@ def main(argv=None) -> int:
                title="layer1 vs all saccades")
     plot_sweep(series_of("saccades"), out / "scaling_saccades.png", x="n_saccades",
                series=["time_exploration", "wall_s"], title="time vs saccades per environment", ylabel="seconds")
+    kernel = [r for r in rows if r["series"] == "counting_kernel"]
+    plot_sweep([r for r in kernel if r["n_saccades"] == 20_000], out / "scaling_counts_rfs.png", x="n_rf",
+               series=["time_counts"], title="counting 2e4 saccades vs RFs",
+               ylabel="seconds", logx=True)
+    plot_sweep([r for r in kernel if r["grid"] == 7], out / "scaling_counts_saccades.png", x="n_saccades",
+               series=["time_counts"], title="counting vs saccades (7x7)", ylabel="seconds", logx=True)
     plot_sweep(series_of("devices"), out / "scaling_devices.png", x="devices",
                series=["time_exploration", "wall_s"], title="time vs devices (CPU host devices)", ylabel="seconds")
     print(f"wrote {out}")

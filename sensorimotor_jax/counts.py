@@ -246,6 +246,11 @@ def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None):
 
 
 def _zeros(shape, backend):
+    if backend == "scatter" and int(np.prod(shape, dtype=np.int64)) >= 2**31:
+        raise ValueError(
+            f"counts of shape {shape} have 2^31 cells or more, past the scatter kernel's int32 flat index; "
+            f"use backend='numba' (CPU) or 'onehot'."
+        )
     return np.zeros(shape, np.int32) if backend == "numba" else jnp.zeros(shape, jnp.int32)
 
 

@@ -413,3 +413,8 @@ def test_total_past_2_31_numba():
     state = counts_update(counts_init(n_states, 1, backend="numba"), pre, post, motor)
     np.testing.assert_array_equal(counts_total(state), expected)
     assert state.n_seen == T_BIG
+
+
+def test_scatter_refuses_tables_past_its_int32_index():
+    with pytest.raises(ValueError, match="2\\^31 cells"):
+        counts_init([40_000, 40_000], 2, backend="scatter")
