@@ -243,9 +243,10 @@ def run(
     del progress
 
     t0 = time.perf_counter()
-    # MI straight from the int32 totals while no cell has passed 2^30 (no float64/int64 copy).
+    # MI straight from the int32 totals while no cell has passed 2^30 (no int64 copy). On the
+    # host first, so that the MI program (and its float rounding) is the same on any mesh.
     mi_fn = jax.jit(functools.partial(normalized_mutual_information, n_states=layout.rf_n_states))
-    mi_input = totals.low if totals.high is None else counts_total(totals).astype(np.float32)
+    mi_input = np.asarray(totals.low) if totals.high is None else counts_total(totals).astype(np.float32)
     mi = np.asarray(mi_fn(mi_input))
     del mi_input
     timings["information"] = time.perf_counter() - t0
