@@ -31,6 +31,9 @@ counts:
 # Devices to split exploration and counting over: 1 = no sharding, 0 = all local
 # devices (all hosts' devices under jax.distributed).
 devices: 1
+# Call jax.distributed.initialize() first (one process per host, e.g. one SLURM task per
+# node); with devices=0 the mesh then spans every host's devices.
+distributed: false
 
 output:
   figures: true

@@ -38,7 +38,8 @@ def _area_scaled(n: int, size: int, reference: int = 256) -> int:
 OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 # Keys that steer how a run is executed, not what it computes; a checkpoint written
 # under other values of these still resumes.
-RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache")
+RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache",
+                    "distributed")
 
 
 def _instantiate(node):
@@ -158,6 +159,8 @@ def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns ``structure_recovery`` (for sweepers)."""
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     enable_compilation_cache(cfg.compilation_cache)
+    if cfg.distributed:  # one process per host; SLURM/MPI environments are detected by JAX
+        jax.distributed.initialize()
     try:
         payload = run_from_config(cfg, out_dir)
     except (ValueError, CheckpointMismatch, ModelFileError) as e:

@@ -262,7 +262,8 @@ def explore(
             maps[e] = uniform_view_map(envs[e], layout.size_px)
         return explore_chunk(
             jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
-            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
+            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)),
+            layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
 
     bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",

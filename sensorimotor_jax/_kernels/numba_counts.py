@@ -3,7 +3,6 @@
 import numba
 import numpy as np
 
-
 TILE = 32768  # saccades per tile: a tile of ``cols`` stays in cache while every RF reads it
 
 
