@@ -113,5 +113,3 @@ def predictive_block(
     row = jnp.sum(block, axis=1, keepdims=True)
     return jnp.where(row > 0, block / jnp.maximum(row, 1.0), 1.0 / n_states[b])
 
-
-predictive_model_jit = jax.jit(predictive_model, static_argnames="n_states")

@@ -114,3 +114,38 @@ def test_two_devices_give_identical_counts(tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "IDENTICAL" in proc.stdout
+
+
+def test_all_black_environment_gives_finite_values(key):
+    """Degenerate data through the kernels: one distinct view, constant states, no NaN."""
+    import jax.numpy as jnp
+
+    from sensorimotor_jax import (
+        counts_init,
+        counts_total,
+        counts_update,
+        fit_prototypes,
+        init_sensor,
+        normalized_mutual_information,
+        predictive_model,
+        quantise,
+        readout_tables,
+        sense,
+    )
+    from sensorimotor_jax.pipeline import check_distinct_samples
+
+    envs = jnp.zeros((1, 64, 64), jnp.uint8)
+    readout = readout_tables(init_sensor(key, TINY), TINY)
+    pos = jnp.asarray(np.random.default_rng(0).integers(6, 28, size=(500, 2)), jnp.int32)
+    samples = sense(readout, envs, jnp.zeros(500, jnp.int32), pos)
+    with pytest.raises(ValueError, match="distinct sensory vectors"):  # the app refuses such a run
+        check_distinct_samples(samples, TINY)
+    centroids = [s.centroids for s in fit_prototypes(key, samples, TINY, max_iter=10)]
+    assert all(np.isfinite(np.asarray(c)).all() for c in centroids)
+    states = quantise(samples, centroids, TINY)
+    motor = jnp.asarray(np.random.default_rng(1).integers(0, 8, size=500), jnp.int32)
+    counts = counts_total(counts_update(counts_init(TINY.rf_n_states, 8), states, states, motor))
+    mi = np.asarray(normalized_mutual_information(counts, n_states=TINY.rf_n_states))
+    p = np.asarray(predictive_model(counts, n_states=TINY.rf_n_states))
+    assert np.isfinite(mi).all() and np.isfinite(p).all()
+    np.testing.assert_array_equal(mi, 0.0)  # nothing ever changes: H(S^b | m_q) = 0 everywhere
