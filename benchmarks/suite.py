@@ -572,16 +572,6 @@ def bench_search(ctx: Context) -> list[dict]:
                      checks={"success_rate": succ, "success_rate_numpy": base["out"]["success_rate"]})]
 
 
-def _app_available() -> str | None:
-    try:
-        import hydra  # noqa: F401
-    except ImportError:
-        return "hydra-core is not installed"
-    if not (ROOT / "sensorimotor_jax" / "__main__.py").exists():
-        return "sensorimotor_jax/__main__.py does not exist yet"
-    return None
-
-
 def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
     """Both whole runs as separate processes: wall time, stage times, peak memory.
 
@@ -594,22 +584,16 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
     env = dict(os.environ)
     env.setdefault("MPLBACKEND", "Agg")
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    why = _app_available()
     overrides = list(APP_QUICK_OVERRIDES if s.e2e_quick else [])
-    has_cache = why is None and "compilation_cache" in (ROOT / "conf" / "config.yaml").read_text()
-    if has_cache:
-        overrides.append(f"compilation_cache={workdir / 'xla-cache'}")
-    info = {"overrides": overrides, "via": "app" if why is None else f"pipeline.run in-process ({why})"}
+    overrides.append(f"compilation_cache={workdir / 'xla-cache'}")
+    info = {"overrides": overrides, "via": "app"}
     runs = {}
 
     def ours_run(name, extra):
         out = workdir / name
-        if why is None:
-            cmd = [py, "-m", "sensorimotor_jax", f"hydra.run.dir={out}", *extra]
-        else:
-            cmd = [py, "-m", "benchmarks.ours_pipeline", f"--out={out}", *[x for x in extra if "cache" not in x]]
+        cmd = [py, "-m", "sensorimotor_jax", f"hydra.run.dir={out}", *extra]
         r = run_subprocess(cmd, log_path=str(workdir / f"{name}.log"), env=env)
-        results = out / ("results.json" if why is None else "result.json")
+        results = out / "results.json"
         if results.exists():
             payload = json.loads(results.read_text())
             r["timings"] = payload.get("timings", {})
@@ -629,7 +613,7 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
         payload = json.loads((workdir / "lean.json").read_text())
         runs["lean"]["timings"] = payload["timings"]
         runs["lean"]["metrics"] = payload["metrics"]
-    if has_cache and not s.e2e_quick:
+    if not s.e2e_quick:
         runs["ours_warm"] = ours_run("ours_warm", overrides)
     if s.memory_check:
         runs["ours_10x_fewer_saccades"] = ours_run("ours_small", [*overrides, "exploration.n_saccades=10000"])
