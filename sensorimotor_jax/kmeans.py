@@ -62,6 +62,8 @@ def kmeans_init(key: PRNGKeyArray, x: Float[Array, "n d"], k: int) -> KMeansStat
       A :class:`KMeansState` with the seeds; counts and inertia are for those seeds.
     """
     n, d = x.shape
+    if not 1 <= k <= n:
+        raise ValueError(f"k-means needs 1 <= k <= n points; got k = {k} for {n} points.")
     n_trials = 2 + int(math.log(k))
     x_sq = jnp.sum(x * x, axis=-1)
     k_first, k_rest = jax.random.split(key)

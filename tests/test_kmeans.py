@@ -315,3 +315,9 @@ def test_nearest_prototype_recovers_fitted_labels(key, rng):
         labels = np.asarray(nearest_prototype(jnp.asarray(x), state.centroids))
         for a in range(x.shape[0]):
             np.testing.assert_array_equal(np.bincount(labels[a], minlength=state.counts.shape[1]), state.counts[a])
+
+
+def test_more_clusters_than_points_is_refused(key):
+    x = jnp.zeros((5, 3))
+    with pytest.raises(ValueError, match="k <= n"):
+        kmeans_fit(key, x, k=6)
