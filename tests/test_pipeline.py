@@ -58,9 +58,11 @@ def test_chunking_does_not_change_counts(tiny_result):
     np.testing.assert_array_equal(other.counts, tiny_result.counts)
 
 
-def test_backends_agree(tiny_result):
-    other = run(tiny_config(counts_backend="scatter"), jax.random.key(0), prototypes=tiny_result.prototypes,
-                progress_bar=False)
+@pytest.mark.parametrize("backend", ["scatter", "onehot"])
+def test_backends_agree(tiny_result, backend):
+    # A ragged last chunk (8000 = 5 x 1500 + 500) exercises the masked saccades too.
+    other = run(tiny_config(counts_backend=backend, chunk_size=1500), jax.random.key(0),
+                prototypes=tiny_result.prototypes, progress_bar=False)
     np.testing.assert_array_equal(other.counts, tiny_result.counts)
 
 
