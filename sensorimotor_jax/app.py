@@ -83,8 +83,13 @@ def computed_config(cfg: DictConfig) -> dict:
     return c
 
 
-def save_results(result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True) -> dict:
-    """Write results.json, model.npz and the figures into ``out_dir``; return the JSON dict."""
+def save_results(
+    result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True, t_start: float | None = None
+) -> dict:
+    """Write model.npz, the figures and results.json into ``out_dir``; return the JSON dict.
+
+    ``t_start`` (a ``time.perf_counter()`` value) adds ``timings["total"]``, up to the JSON.
+    """
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
     save_model(out_dir / "model.npz", model)
@@ -110,6 +115,8 @@ def save_results(result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: 
             "counts_backend": result.config.counts_backend,
         },
     }
+    if t_start is not None:
+        timings["total"] = time.perf_counter() - t_start
     (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
     return payload
 
@@ -138,9 +145,7 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
 
     result = run(config, jax.random.key(int(cfg.seed)), resume=resume, prototypes=prototypes,
                  on_chunk=on_chunk if every >= 0 else None, progress_bar=cfg.exploration.progress_bar)
-    payload = save_results(result, cfg, out_dir, figures=bool(cfg.output.figures))
-    payload["timings"]["total"] = time.perf_counter() - t_start
-    (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
+    payload = save_results(result, cfg, out_dir, figures=bool(cfg.output.figures), t_start=t_start)
     (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
     log.info("wrote %s", out_dir)
     return payload
