@@ -90,6 +90,7 @@ def test_cli_run_writes_outputs(tmp_path):
         assert k in res["metrics"]
     for k in ("environments", "kmeans", "exploration", "information", "search"):
         assert res["timings"][k] >= 0
+    assert res["timings"]["total"] >= sum(res["timings"][k] for k in ("kmeans", "exploration", "figures"))
     assert res["metrics"]["structure_recovery"] == 1.0
     assert not (out / "checkpoint.npz").exists()
 
