@@ -41,10 +41,21 @@ class KMeansState(NamedTuple):
     shift: Float[Array, ""]
 
 
+_SMALL_D = 8  # below this, XLA:CPU's batched dot is ~9x slower than an unrolled multiply-add
+
+
+def _dot(x: Array, c: Array) -> Array:
+    """(..., n, d) x (..., k, d) -> (..., n, k) inner products; unrolled over small d."""
+    d = x.shape[-1]
+    if d <= _SMALL_D:
+        return sum(x[..., :, j, None] * c[..., None, :, j] for j in range(d))
+    return jnp.einsum("...nd,...kd->...nk", x, c)
+
+
 def _sq_distances(x: Array, x_sq: Array, c: Array) -> Array:
     """(n, k) squared Euclidean distances, clipped at 0."""
     c_sq = jnp.sum(c * c, axis=-1)
-    return jnp.maximum(x_sq[:, None] - 2.0 * (x @ c.T) + c_sq[None, :], 0.0)
+    return jnp.maximum(x_sq[:, None] - 2.0 * _dot(x, c) + c_sq[None, :], 0.0)
 
 
 def kmeans_init(key: PRNGKeyArray, x: Float[Array, "n d"], k: int) -> KMeansState:
@@ -219,5 +230,5 @@ def nearest_prototype(
       (A_l, T) int32 labels.
     """
     c_sq = jnp.sum(centroids * centroids, axis=-1)  # (A_l, k)
-    score = c_sq[:, None, :] - 2.0 * jnp.einsum("atd,akd->atk", x, centroids)
+    score = c_sq[:, None, :] - 2.0 * _dot(x, centroids)
     return jnp.argmin(score, axis=-1).astype(jnp.int32)
