@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax.exploration import quantise, sample_positions
+from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Readout, sense
@@ -79,14 +80,11 @@ def search_policy(
     target = coupled_targets(layout, saccades)  # (Q, A)
     candidates = np.flatnonzero((target == fovea).any(axis=0))
     saccade = np.argmax(mi[:, candidates, fovea], axis=0)
-    off = np.concatenate([[0], np.cumsum(layout.rf_n_states)])
-    n_f = layout.rf_n_states[fovea]
     n_max = max(layout.rf_n_states[a] for a in candidates)
-    prob = np.zeros((len(candidates), n_max, n_f), np.float32)
+    prob = np.zeros((len(candidates), n_max, layout.rf_n_states[fovea]), np.float32)
     for c, (a, q) in enumerate(zip(candidates, saccade)):
-        block = np.asarray(counts[q, off[a] : off[a + 1], off[fovea] : off[fovea + 1]], np.float64)
-        rows = block.sum(axis=1, keepdims=True)
-        prob[c, : block.shape[0]] = np.where(rows > 0, block / np.maximum(rows, 1), 1.0 / n_f)
+        block = predictive_block(counts, int(q), int(a), fovea, n_states=layout.rf_n_states)
+        prob[c, : block.shape[0]] = np.asarray(block)
     return SearchPolicy(jnp.asarray(candidates, jnp.int32), jnp.asarray(saccade, jnp.int32), jnp.asarray(prob))
 
 
