@@ -14,6 +14,9 @@ exploration:
   n_environments: 10
   n_saccades: 100000     # per environment
   chunk_size: 20000      # saccades per jitted chunk (one chunk of views in memory)
+  # auto: look states up in a map of every retina position of each environment when that
+  # needs fewer views than the saccades (same transitions); true / false: always / never.
+  state_map: auto
   checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
   progress_bar: null     # null: only on a terminal
 

@@ -21,7 +21,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointMismatch, load_checkpoint, save_checkpoint
+from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointMismatch, CheckpointWriter, load_checkpoint
 from sensorimotor_jax.model_file import Model, ModelFileError, save_model
 from sensorimotor_jax.pipeline import ExperimentConfig, RunResult, check_config, run
 
@@ -39,7 +39,7 @@ OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 # Keys that steer how a run is executed, not what it computes; a checkpoint written
 # under other values of these still resumes.
 RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache",
-                    "distributed")
+                    "distributed", "exploration.state_map")
 
 
 def _instantiate(node):
@@ -53,6 +53,15 @@ def _instantiate(node):
         raise
 
 
+def _auto_bool(value, name: str) -> bool | None:
+    """``auto`` -> None, booleans as they are; anything else is a ValueError naming ``name``."""
+    if value == "auto" or value is None:
+        return None
+    if isinstance(value, bool):
+        return value
+    raise ValueError(f"{name} must be auto, true or false; got {value!r}.")
+
+
 def experiment_config(cfg: DictConfig) -> ExperimentConfig:
     """Build the library's :class:`ExperimentConfig` from the Hydra config."""
     return ExperimentConfig(
@@ -62,6 +71,7 @@ def experiment_config(cfg: DictConfig) -> ExperimentConfig:
         n_environments=int(cfg.exploration.n_environments),
         n_saccades=int(cfg.exploration.n_saccades),
         chunk_size=int(cfg.exploration.chunk_size),
+        state_map=_auto_bool(cfg.exploration.state_map, "exploration.state_map"),
         kmeans_samples=int(cfg.kmeans.n_samples),
         kmeans_max_iter=int(cfg.kmeans.max_iter),
         kmeans_tol=float(cfg.kmeans.tol),
@@ -136,15 +146,17 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     restored = load_checkpoint(out_dir, fingerprint_cfg, backend=config.counts_backend)
     resume, prototypes = restored if restored is not None else (None, None)
     chunks_since = [0]
+    writer = CheckpointWriter(out_dir, fingerprint_cfg)
 
     def on_chunk(progress, env_done, protos):
         chunks_since[0] += 1
         if env_done or (every > 0 and chunks_since[0] >= every):
-            save_checkpoint(out_dir, progress, protos, fingerprint_cfg)
+            writer.save(progress, protos)
             chunks_since[0] = 0
 
-    result = run(config, jax.random.key(int(cfg.seed)), resume=resume, prototypes=prototypes,
-                 on_chunk=on_chunk if every >= 0 else None, progress_bar=cfg.exploration.progress_bar)
+    with writer:
+        result = run(config, jax.random.key(int(cfg.seed)), resume=resume, prototypes=prototypes,
+                     on_chunk=on_chunk if every >= 0 else None, progress_bar=cfg.exploration.progress_bar)
     payload = save_results(result, cfg, out_dir, figures=bool(cfg.output.figures), t_start=t_start)
     (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
     log.info("wrote %s", out_dir)

@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,14 @@ from sensorimotor_jax.model_file import ModelFileError, _read_npz, atomic_savez
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHECKPOINT_NAME", "CheckpointMismatch", "fingerprint", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "CHECKPOINT_NAME",
+    "CheckpointMismatch",
+    "CheckpointWriter",
+    "fingerprint",
+    "save_checkpoint",
+    "load_checkpoint",
+]
 
 CHECKPOINT_NAME = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
@@ -39,6 +47,59 @@ def fingerprint(config: dict) -> str:
 
 def save_checkpoint(run_dir: str | os.PathLike, progress: Progress, prototypes, config: dict) -> Path:
     """Write the exploration state atomically (temporary file, fsync, rename)."""
+    return atomic_savez(Path(run_dir) / CHECKPOINT_NAME, _checkpoint_arrays(progress, prototypes, config))
+
+
+class CheckpointWriter:
+    """Writes checkpoints on a background thread, so exploration goes on meanwhile.
+
+    :meth:`save` snapshots the state at once (the arrays written are copies), waits
+    for the previous write, then starts this one; a failed write is raised by the next
+    :meth:`save` or by :meth:`close`. Every checkpoint is still atomic, and each one
+    is on disk before a later one starts. Use as a context manager, or call
+    :meth:`close` before reading or deleting the checkpoint.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, config: dict):
+        self.path = Path(run_dir) / CHECKPOINT_NAME
+        self.config = config
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def save(self, progress: Progress, prototypes) -> None:
+        arrays = _checkpoint_arrays(progress, prototypes, self.config)
+        self.wait()
+        self._thread = threading.Thread(target=self._write, args=(arrays,), name="checkpoint", daemon=True)
+        self._thread.start()
+
+    def _write(self, arrays: dict) -> None:
+        try:
+            atomic_savez(self.path, arrays)
+        except BaseException as e:  # re-raised in the caller's thread
+            self._error = e
+
+    def wait(self) -> None:
+        """Block until the last checkpoint is on disk; raise its error if it failed."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    close = wait
+
+    def __enter__(self) -> CheckpointWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.wait()
+        elif self._thread is not None:  # already failing: finish the write, keep the first error
+            self._thread.join()
+
+
+def _checkpoint_arrays(progress: Progress, prototypes, config: dict) -> dict:
     arrays = {
         "checkpoint_version": np.int64(CHECKPOINT_VERSION),
         "config_json": np.asarray(json.dumps(config, sort_keys=True, default=str)),
@@ -51,8 +112,8 @@ def save_checkpoint(run_dir: str | os.PathLike, progress: Progress, prototypes, 
         "counts": counts_total(progress.counts),
     }
     for layer, p in enumerate(prototypes):
-        arrays[f"prototypes_{layer}"] = np.asarray(p)
-    return atomic_savez(Path(run_dir) / CHECKPOINT_NAME, arrays)
+        arrays[f"prototypes_{layer}"] = np.array(p)
+    return arrays
 
 
 def _diff(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -34,6 +34,8 @@ __all__ = [
     "sample_positions",
     "uniform_view_map",
     "sample_sensory_vectors",
+    "state_map",
+    "use_state_map",
     "explore_chunk",
     "explore",
 ]
@@ -128,6 +130,60 @@ def sample_sensory_vectors(
     return sense(readout, envs, env_index, sample_positions(k_pos, n_samples, lo, hi))
 
 
+def _map_shape(envs: Array, layout: RetinaLayout) -> tuple[int, int]:
+    return envs.shape[1] - layout.size_px + 1, envs.shape[2] - layout.size_px + 1
+
+
+def use_state_map(n_saccades: int, env_size: int, layout: RetinaLayout) -> bool:
+    """Whether a :func:`state_map` costs fewer views than sensing every saccade's two views."""
+    return 2 * n_saccades >= (env_size - layout.size_px + 1) ** 2
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "block"))
+def state_map(
+    envs: UInt8[Array, "e h w"],
+    env_index: Int[Array, ""],
+    readout: Readout,
+    centroids: tuple[Float[Array, "rf k d"], ...],
+    *,
+    layout: RetinaLayout,
+    block: int = 20_000,
+) -> Int[Array, "ph pw a"]:
+    """The state of every RF at every retina position in one environment.
+
+    Positions are integers and the sensor is deterministic, so a saccade's states are a
+    lookup in this map: exploring with it gives the same transitions as sensing every
+    view, at the cost of (H - R + 1) (W - R + 1) views per environment instead of two
+    per saccade.
+
+    Args:
+      envs: (E, H, W) environments.
+      env_index: () int, the environment mapped.
+      readout: sensor tables.
+      centroids: per layer, (A_l, N_l, d_l) prototypes.
+      layout: the retina (static).
+      block: views sensed at a time (static; bounds the memory like ``chunk_size``).
+
+    Returns:
+      (H - R + 1, W - R + 1, A) states (int16, or int32 past 32767 states), indexed by
+      the retina's top-left pixel.
+    """
+    ph, pw = _map_shape(envs, layout)
+    n = ph * pw
+    n_blocks = -(-n // block)
+    block = -(-n // n_blocks)  # equal blocks, at most n_blocks - 1 padded views
+    dtype = jnp.int16 if max(layout.n_states) <= jnp.iinfo(jnp.int16).max else jnp.int32
+
+    def one(b):
+        flat = jnp.minimum(b * block + jnp.arange(block), n - 1)
+        pos = jnp.stack([flat // pw, flat % pw], axis=1).astype(jnp.int32)
+        env = jnp.full((block,), env_index, jnp.int32)
+        return quantise(sense(readout, envs, env, pos), centroids, layout).astype(dtype)
+
+    states = jax.lax.map(one, jnp.arange(n_blocks))
+    return states.reshape(n_blocks * block, -1)[:n].reshape(ph, pw, -1)
+
+
 @functools.partial(jax.jit, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
 def explore_chunk(
     key: PRNGKeyArray,
@@ -139,6 +195,7 @@ def explore_chunk(
     shifts_px: Int[Array, "q 2"],
     start: Int[Array, ""],
     n_valid: Int[Array, ""],
+    states: Int[Array, "ph pw a"] | None = None,
     *,
     layout: RetinaLayout,
     chunk_size: int,
@@ -163,6 +220,8 @@ def explore_chunk(
       start: () int, index of the chunk's first saccade within the environment.
       n_valid: () int, saccades of the chunk that count; the others get motor = Q
         (which the counting kernels ignore) and are left out of ``n_uniform``.
+      states: optional :func:`state_map` of that environment; when given, the states
+        are looked up in it instead of sensed and quantised (same result).
       layout, chunk_size, lo, hi: static.
       mesh: optional 1-D device mesh; the chunk's saccades are split over its devices
         (chunk_size must be a multiple of the number of devices).
@@ -181,8 +240,12 @@ def explore_chunk(
         motor = jax.lax.with_sharding_constraint(motor, jax.sharding.NamedSharding(mesh, spec))
     post_pos = pos + shifts_px[motor]
     e = jnp.full((chunk_size,), env_index, jnp.int32)
-    pre = quantise(sense(readout, envs, e, pos), centroids, layout)
-    post = quantise(sense(readout, envs, e, post_pos), centroids, layout)
+    if states is None:
+        pre = quantise(sense(readout, envs, e, pos), centroids, layout)
+        post = quantise(sense(readout, envs, e, post_pos), centroids, layout)
+    else:
+        pre = states[pos[:, 0], pos[:, 1]].astype(jnp.int32)
+        post = states[post_pos[:, 0], post_pos[:, 1]].astype(jnp.int32)
     valid = jnp.arange(chunk_size) < n_valid
     motor = jnp.where(valid, motor, n_motors)
     uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
@@ -217,6 +280,7 @@ def explore(
     n_views: int = 0,
     on_chunk: Callable[[Progress, bool], None] | None = None,
     progress_bar: bool | None = None,
+    states: bool | None = None,
 ) -> Progress:
     """Explore every environment for ``n_saccades`` saccades and count the transitions.
 
@@ -236,6 +300,9 @@ def explore(
       n_uniform, n_views: uniform-view tally so far (when resuming).
       on_chunk: called as ``on_chunk(progress, env_done)`` after every chunk.
       progress_bar: show a bar (None: only when stderr is a terminal).
+      states: look the states up in a :func:`state_map` of each environment instead of
+        sensing every view (same transitions); None: when that is cheaper
+        (:func:`use_state_map`).
 
     Returns:
       The final :class:`Progress`.
@@ -251,6 +318,8 @@ def explore(
     n_chunks = -(-n_saccades // chunk_size)
     shifts = jnp.asarray(shifts_px, jnp.int32)
     tasks = [(e, c) for e in range(n_env) for c in range(n_chunks) if (e, c) >= tuple(start)]
+    if states is None:
+        states = use_state_map(n_saccades, size, layout)
     maps = {}
 
     def n_valid(c):
@@ -259,10 +328,13 @@ def explore(
     def launch(e, c):
         if e not in maps:
             maps.clear()
-            maps[e] = uniform_view_map(envs[e], layout.size_px)
+            smap = None
+            if states:
+                smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size)
+            maps[e] = uniform_view_map(envs[e], layout.size_px), smap
         return explore_chunk(
-            jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e], readout, centroids, shifts,
-            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)),
+            jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e][0], readout, centroids, shifts,
+            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), maps[e][1],
             layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
 

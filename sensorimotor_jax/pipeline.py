@@ -47,6 +47,9 @@ class ExperimentConfig:
     kmeans_samples: sensory vectors collected for K-means (shared by all RFs).
     kmeans_max_iter, kmeans_tol: Lloyd iteration limit and tolerance.
     search_trials: visual-search trials in a fresh environment.
+    state_map: look the exploration's states up in a per-environment map of every
+      retina position (True), sense every view (False), or whichever is cheaper
+      (None); the transitions are the same.
     counts_backend: one of :data:`~sensorimotor_jax.counts.BACKENDS`.
     devices: local devices to split exploration and counting over (0: all of them;
       1: no sharding). Under ``jax.distributed`` this spans every host's devices.
@@ -62,6 +65,7 @@ class ExperimentConfig:
     kmeans_max_iter: int = 100
     kmeans_tol: float = 1e-4
     search_trials: int = 1000
+    state_map: bool | None = None
     counts_backend: str = "auto"
     devices: int = 1
 
@@ -236,7 +240,7 @@ def run(
         n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,
         start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
         on_chunk=None if on_chunk is None else (lambda p, done: on_chunk(p, done, centroids_np)),
-        progress_bar=progress_bar,
+        progress_bar=progress_bar, states=config.state_map,
     )
     timings["exploration"] = time.perf_counter() - t0
     n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts

@@ -104,6 +104,7 @@ def test_cli_run_writes_outputs(tmp_path):
         ("exploration.n_saccades=0", "n_saccades"),
         ("kmeans.n_samples=10", "n_samples"),
         ("env.generator.size=90", "too small"),
+        ("exploration.state_map=maybe", "state_map"),
     ],
 )
 def test_cli_bad_config_is_one_clear_line(tmp_path, override, message):

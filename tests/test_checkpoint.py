@@ -68,3 +68,40 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     assert other.returncode != 0
     last = other.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and "another configuration" in last and "seed" in last
+
+
+def _progress(env, chunk, total):
+    from sensorimotor_jax.counts import counts_from_total
+    from sensorimotor_jax.exploration import Progress
+
+    return Progress(env, chunk, counts_from_total(total, (2, 3), backend="numba"), 0, 0)
+
+
+def test_background_writer_leaves_the_last_checkpoint(tmp_path, rng):
+    from sensorimotor_jax.checkpoint import CheckpointWriter, load_checkpoint
+
+    config = {"seed": 1}
+    protos = (rng.standard_normal((1, 2, 4)).astype(np.float32),)
+    totals = [rng.integers(0, 1000, (2, 5, 5)) for _ in range(3)]
+    with CheckpointWriter(tmp_path, config) as writer:
+        for i, total in enumerate(totals):
+            progress = _progress(0, i, total)
+            writer.save(progress, protos)
+            progress.counts.low[:] = -1  # the caller may reuse its buffers at once: save() copied them
+    progress, restored = load_checkpoint(tmp_path, config)
+    assert (progress.env, progress.chunk) == (0, 2)
+    from sensorimotor_jax.counts import counts_total
+
+    np.testing.assert_array_equal(counts_total(progress.counts), totals[-1])
+    np.testing.assert_array_equal(restored[0], protos[0])
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_background_writer_raises_a_failed_write(tmp_path, rng):
+    from sensorimotor_jax.checkpoint import CheckpointWriter
+
+    writer = CheckpointWriter(tmp_path / "missing" / "dir", {"seed": 1})
+    writer.save(_progress(0, 0, rng.integers(0, 9, (2, 5, 5))), ())
+    with pytest.raises(FileNotFoundError):
+        writer.wait()
+    writer.wait()  # the error is raised once

@@ -58,6 +58,15 @@ def test_chunking_does_not_change_counts(tiny_result):
     np.testing.assert_array_equal(other.counts, tiny_result.counts)
 
 
+@pytest.mark.parametrize("state_map", [False, True])
+def test_state_map_gives_the_same_counts(tiny_result, state_map):
+    # tiny_result takes the automatic choice (a map: 2 x 8000 views > 99^2 positions).
+    other = run(tiny_config(state_map=state_map), jax.random.key(0), prototypes=tiny_result.prototypes,
+                progress_bar=False)
+    np.testing.assert_array_equal(other.counts, tiny_result.counts)
+    assert other.metrics["uniform_view_fraction"] == tiny_result.metrics["uniform_view_fraction"]
+
+
 @pytest.mark.parametrize("backend", ["scatter", "onehot"])
 def test_backends_agree(tiny_result, backend):
     # A ragged last chunk (8000 = 5 x 1500 + 500) exercises the masked saccades too.
