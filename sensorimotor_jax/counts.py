@@ -112,9 +112,13 @@ def validate_transitions(
 
 
 # --------------------------------------------------------------------- kernels
+@functools.cache
 def _numba_kernel():
-    from sensorimotor_jax._kernels.numba_counts import count_rows
+    from sensorimotor_jax._kernels.numba_counts import _warmup, count_rows
 
+    # Loads the compiled kernel (numba's on-disk cache, or compiles it once): ~0.5 s that
+    # would otherwise land on the first real batch.
+    _warmup()
     return count_rows
 
 
@@ -325,6 +329,8 @@ def counts_init(
     """
     n_states = tuple(int(n) for n in n_states)
     backend = _resolve(backend, mesh)
+    if backend == "numba":
+        _numba_kernel()  # load it now, e.g. while the device computes something else
     s = sum(n_states)
     return CountsState(_zeros((int(n_motors), s, s), backend), None, 0, 0, backend, n_states, mesh)
 

@@ -95,6 +95,7 @@ def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi: int) -> Int[Array, 
     return jax.random.randint(key, (n, 2), lo, hi + 1).astype(jnp.int32)
 
 
+@functools.partial(jax.jit, static_argnames="size")
 def uniform_view_map(env: UInt8[Array, "h w"], size: int) -> Array:
     """(H - size + 1, W - size + 1) bool: whether the size x size view at each corner is uniform."""
     x = env.astype(jnp.int32)

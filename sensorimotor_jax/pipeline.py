@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -81,7 +82,8 @@ class RunResult(NamedTuple):
     mutual_information: (Q, A, A) float32.
     search: the :class:`~sensorimotor_jax.search.SearchTrials`.
     metrics: scalar metrics (see README).
-    timings: seconds per stage.
+    timings: seconds per stage. The exploration is set up while K-means computes, so
+      ``kmeans`` and ``exploration`` overlap by that setup.
     envs: (E, H, W) uint8 explored environments.
     """
 
@@ -164,6 +166,19 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
                 )
 
 
+def _time_when_ready(tree, t0: float, timings: dict, name: str, then: Callable[[Any], None]) -> threading.Thread:
+    """Start a thread that records ``timings[name]`` (seconds since ``t0``) once ``tree`` is computed."""
+
+    def wait():
+        jax.block_until_ready(tree)
+        timings[name] = time.perf_counter() - t0
+        then(tree)
+
+    thread = threading.Thread(target=wait, name=f"{name}-timer", daemon=True)
+    thread.start()
+    return thread
+
+
 def run(
     config: ExperimentConfig,
     key: jax.Array,
@@ -212,6 +227,7 @@ def run(
              config.n_environments, tuple(envs.shape[1:]))
 
     t0 = time.perf_counter()
+    kmeans_done = None
     if prototypes is None:
         sample = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
         samples = sample(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
@@ -219,13 +235,20 @@ def run(
         fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
         states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
         centroids = tuple(s.centroids for s in states)
-        jax.block_until_ready(centroids)
-        log.info("k-means done in %.1fs (inertia per layer: %s)", time.perf_counter() - t0,
-                 [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
+        # Not waited for here: the host loads the counting kernel and traces the exploration
+        # programs while K-means computes. A watcher thread times it.
+        kmeans_done = _time_when_ready(states, t0, timings, "kmeans", lambda st: log.info(
+            "k-means done in %.1fs (inertia per layer: %s)", timings["kmeans"],
+            [f"{float(jnp.sum(s.inertia)):.4g}" for s in st]))
     else:
         centroids = tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
-    centroids_np = tuple(np.asarray(c) for c in centroids)
-    timings["kmeans"] = time.perf_counter() - t0
+        timings["kmeans"] = time.perf_counter() - t0
+    centroids_np = []
+
+    def chunk_done(p, done):
+        if not centroids_np:
+            centroids_np.extend(np.asarray(c) for c in centroids)
+        on_chunk(p, done, tuple(centroids_np))
 
     t0 = time.perf_counter()
     if resume is None:
@@ -239,10 +262,13 @@ def run(
         k_explore, envs, readout, centroids, shifts, layout, resume.counts,
         n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,
         start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
-        on_chunk=None if on_chunk is None else (lambda p, done: on_chunk(p, done, centroids_np)),
+        on_chunk=None if on_chunk is None else chunk_done,
         progress_bar=progress_bar, states=config.state_map,
     )
     timings["exploration"] = time.perf_counter() - t0
+    if kmeans_done is not None:
+        kmeans_done.join()
+    centroids_np = tuple(np.asarray(c) for c in centroids)
     n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts
     del progress
 

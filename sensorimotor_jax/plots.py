@@ -46,8 +46,17 @@ def _pn(rf: int) -> int:
     return RetinaLayout.paper_number(rf)
 
 
+_SUP = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
+_SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
+
+
 def _state_label(rf: int, state: int) -> str:
-    return rf"$s^{{{_pn(rf)}}}_{{{int(state) + 1}}}$"
+    # Unicode super/subscripts, not mathtext: parsing each distinct label costs ~15 ms.
+    return "s" + str(_pn(rf)).translate(_SUP) + str(int(state) + 1).translate(_SUB)
+
+
+def _motor_label(q: int) -> str:
+    return "m" + str(int(q) + 1).translate(_SUB)
 
 
 def _result_parts(result):
@@ -234,8 +243,8 @@ def plot_fig3(
             im = ax.imshow(block, cmap=_BLOCK_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest", aspect="auto")
             coupled = "coupled" if target[q, a] == b else "not coupled"
             ax.set_title(f"(a={_pn(a)}, b={_pn(b)}, q={q + 1})  I={mi[q, a, b]:.2f}, {coupled}", fontsize=7.5, pad=3)
-            ax.set_xlabel(rf"$j$: state of RF {_pn(b)}", fontsize=6.5, labelpad=1)
-            ax.set_ylabel(rf"$i$: state of RF {_pn(a)}" + (" (sorted)" if sort_rows else ""), fontsize=6.5, labelpad=1)
+            ax.set_xlabel(f"j: state of RF {_pn(b)}", fontsize=6.5, labelpad=1)
+            ax.set_ylabel(f"i: state of RF {_pn(a)}" + (" (sorted)" if sort_rows else ""), fontsize=6.5, labelpad=1)
             ax.tick_params(labelsize=6, length=2, pad=1)
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.yaxis.set_major_locator(MaxNLocator(integer=True))
@@ -255,7 +264,7 @@ def plot_fig3(
             continue
         r, c = divmod(k, n_cols)
         mim = ax.imshow(mi[k], cmap=_MI_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest")
-        ax.set_title(rf"$m_{{{k + 1}}}$", fontsize=8 if n_q <= 8 else 7, pad=2)
+        ax.set_title(_motor_label(k), fontsize=8 if n_q <= 8 else 7, pad=2)
         last_in_col = k + n_cols >= n_q
         _mi_ticks(ax, n_rf, every, left=c == 0, bottom=last_in_col, fontsize=fs)
     cb = right.colorbar(mim, ax=list(axes.ravel()[:n_q]), shrink=0.8, aspect=40, pad=0.01)
@@ -518,7 +527,7 @@ def plot_mi_comparison(
                 continue
             qq = qs[k]
             im = ax.imshow(data[qq], cmap=_MI_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest")
-            ax.set_title(rf"{labels[e]}, $m_{{{qq + 1}}}$", fontsize=7, pad=2)
+            ax.set_title(f"{labels[e]}, {_motor_label(qq)}", fontsize=7, pad=2)
             _mi_ticks(ax, n_rf, every, left=c == 0, bottom=e == 1, fontsize=5.5)
             if c == 0:
                 ax.set_ylabel(labels[e], fontsize=8)

@@ -33,5 +33,6 @@ def count_rows(rows, cols, motor, out):
 
 
 def _warmup():
+    """One call on a single saccade, which loads (or compiles) the kernel."""
     out = np.zeros((1, 2, 2), np.int32)
     count_rows(np.zeros((1, 1), np.int32), np.zeros((1, 1), np.int32), np.zeros(1, np.int32), out)
