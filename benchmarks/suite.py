@@ -55,6 +55,7 @@ from sensorimotor_jax.exploration import (
     position_range,
     quantise,
     sample_sensory_vectors,
+    state_map,
     uniform_view_map,
 )
 from sensorimotor_jax.information import normalized_mutual_information
@@ -273,23 +274,28 @@ class Context:
         return [jax.block_until_ready(uniform_view_map(self.envs()[e], self.layout.size_px))
                 for e in range(self.sizes.n_environments)]
 
-    def explore(self, i: int):
-        """Chunk i of the exploration (environment i mod E), as :func:`explore` calls it."""
+    def explore(self, i: int, states=None):
+        """Chunk i of the exploration (environment i mod E), as :func:`explore` calls it.
+
+        ``states``: that environment's :func:`state_map` (None: sense every view).
+        """
         lo, hi = self.range
         e = i % self.sizes.n_environments
         return call_explore_chunk(jax.random.fold_in(self.k_explore, e), self.envs(), e, self.uniform_maps[e],
                                   self.readout, self.centroids(), self.shifts, (i // self.sizes.n_environments)
                                   * self.sizes.chunk_size, self.sizes.chunk_size, layout=self.layout,
-                                  chunk_size=self.sizes.chunk_size, lo=lo, hi=hi)
+                                  chunk_size=self.sizes.chunk_size, lo=lo, hi=hi, states=states)
 
 
 def call_explore_chunk(key, envs, env_index, uniform_map, readout, centroids, shifts, start, n_valid, *, layout,
-                       chunk_size, lo, hi):
-    """:func:`explore_chunk` by keyword, passing ``start`` only where its signature has it."""
+                       chunk_size, lo, hi, states=None):
+    """:func:`explore_chunk` by keyword, passing ``start`` and ``states`` only where its signature has them."""
     kwargs = dict(key=key, envs=envs, env_index=jnp.int32(env_index), uniform_map=uniform_map, readout=readout,
                   centroids=centroids, shifts_px=jnp.asarray(shifts, jnp.int32), n_valid=jnp.int32(n_valid))
     if "start" in _explore_params():
         kwargs["start"] = jnp.int32(start)
+    if states is not None:
+        kwargs["states"] = states
     return explore_chunk(**kwargs, layout=layout, chunk_size=chunk_size, lo=lo, hi=hi)
 
 
@@ -341,8 +347,8 @@ def bench_kmeans(ctx: Context) -> list[dict]:
     if s.eager_rows:
         ours_s = measure(lambda: sample_sensory_vectors(ctx.k_samples, ctx.envs(), ctx.readout,
                                                         n_samples=s.kmeans_samples, lo=lo, hi=hi), repeats=s.repeats)
-        rows.append(make_row("kmeans", name + " (eager, as pipeline.run calls it at commit "
-                             f"{_git('rev-parse', '--short', 'HEAD')})", ours_s, base_s, baseline="NumPy gather"))
+        rows.append(make_row("kmeans", name + " (eager: every op compiled on its own)", ours_s, base_s,
+                             baseline="NumPy gather"))
 
     samples = ctx.samples()
     fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
@@ -421,8 +427,32 @@ def bench_exploration(ctx: Context) -> list[dict]:
     agree = float(np.mean(np.asarray(ours_quant["out"]) == base_quant["out"]))
     sense_diff = max(float(np.abs(np.concatenate([b[layer] for b in blocks], axis=1) - np.asarray(x)).max())
                      for layer, x in enumerate(sensed))
+    # As the pipeline explores at this scale: one state map per environment, then lookups.
+    # Two passes over the same chunks: the first compiles, the second is the steady state.
+    passes, identical = [], True
+    for _ in range(2):
+        t0 = time.perf_counter()
+        maps = {}
+        for i in range(ctx.n_chunks):
+            e = i % s.n_environments
+            if e not in maps:
+                maps[e] = state_map(ctx.envs(), jnp.int32(e), ctx.readout, ctx.centroids(), layout=ctx.layout,
+                                    block=s.chunk_size)
+            t = jax.block_until_ready(ctx.explore(i, states=maps[e]))
+            sl = slice(i * s.chunk_size, (i + 1) * s.chunk_size)
+            identical &= bool(np.array_equal(np.asarray(t.pre), ctx._states[0][sl])
+                              and np.array_equal(np.asarray(t.post), ctx._states[1][sl]))
+        passes.append(time.perf_counter() - t0)
+    with_maps = scaled({"first_s": passes[0], "steady_s": passes[1], "compile_s": max(passes[0] - passes[1], 0.0),
+                        "times": [passes[1]]}, 1e6 / n_total)
+
     f = 1e6 / s.chunk_size
     rows = [
+        make_row("exploration", f"exploration with state maps (the pipeline's path here), per 1e6 saccades "
+                 f"({len(maps)} maps, {ctx.n_chunks} chunks of lookups)", with_maps, base,
+                 baseline="lean NumPy, only sampled pixels, blocks of 4096 views",
+                 checks={"states_identical_to_per_view": identical},
+                 note="a map holds every RF's state at every retina position: (H-R+1)^2 views per environment"),
         make_row("exploration", f"explore_chunk (render+encode+quantise), per 1e6 saccades ({ctx.n_chunks} chunks of "
                  f"{s.chunk_size}, {n_total} saccades)", ours, base,
                  baseline="lean NumPy, only sampled pixels, blocks of 4096 views",
