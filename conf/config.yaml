@@ -44,6 +44,9 @@ output:
 # Compiled XLA programs are kept here, so that every run after the first skips
 # compilation. null: no cache.
 compilation_cache: ~/.cache/sensorimotor_jax/xla
+# Traced programs (jax.export) are kept here, so that later runs also skip tracing and
+# lowering (~3.6 s per paper-scale run). null: no cache.
+program_cache: ~/.cache/sensorimotor_jax/programs
 
 hydra:
   job:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from hydra import compose, initialize_config_dir
 
-from sensorimotor_jax.app import CONFIG_DIR, enable_compilation_cache, run_from_config
+from sensorimotor_jax.app import CONFIG_DIR, enable_caches, run_from_config
 from sensorimotor_jax.model_file import load_model
 from sensorimotor_jax.plots import plot_mi_comparison
 
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         for env in ("squares", "noise"):
             cfg = compose(config_name="config", overrides=[*args.overrides, f"env={env}"])
-            enable_compilation_cache(cfg.compilation_cache)
+            enable_caches(cfg)
             try:
                 results[env] = run_from_config(cfg, out / env)
             except ValueError as e:

@@ -21,6 +21,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from sensorimotor_jax import program_cache
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointMismatch, CheckpointWriter, load_checkpoint
 from sensorimotor_jax.model_file import Model, ModelFileError, save_model
 from sensorimotor_jax.pipeline import ExperimentConfig, RunResult, check_config, run
@@ -39,7 +40,7 @@ OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 # Keys that steer how a run is executed, not what it computes; a checkpoint written
 # under other values of these still resumes.
 RUN_CONTROL_KEYS = ("exploration.checkpoint_every", "output", "exploration.progress_bar", "compilation_cache",
-                    "distributed", "exploration.state_map")
+                    "distributed", "exploration.state_map", "program_cache")
 
 
 def _instantiate(node):
@@ -171,11 +172,17 @@ def enable_compilation_cache(path: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def enable_caches(cfg: DictConfig) -> None:
+    """Turn on the XLA compilation cache and the traced-program cache the config names."""
+    enable_compilation_cache(cfg.compilation_cache)
+    program_cache.enable(cfg.get("program_cache"))
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns ``structure_recovery`` (for sweepers)."""
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    enable_compilation_cache(cfg.compilation_cache)
+    enable_caches(cfg)
     if cfg.distributed:  # one process per host; SLURM/MPI environments are detected by JAX
         jax.distributed.initialize()
     try:

@@ -22,6 +22,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax.counts import CountsState, counts_update
 from sensorimotor_jax.kmeans import nearest_prototype
+from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import RetinaLayout
 from sensorimotor_jax.sensor import Readout, sense
 
@@ -253,6 +254,11 @@ def explore_chunk(
     return Transitions(pre, post, motor, jnp.sum(jnp.where(valid, uniform, 0)))
 
 
+_uniform_view_map = stage(uniform_view_map, static_argnames=("size",))
+_state_map = stage(state_map, static_argnames=("layout", "block"))
+_explore_chunk = stage(explore_chunk, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
+
+
 class Progress(NamedTuple):
     """Where an exploration stands: next environment and chunk, and what was counted."""
 
@@ -331,9 +337,9 @@ def explore(
             maps.clear()
             smap = None
             if states:
-                smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size)
-            maps[e] = uniform_view_map(envs[e], layout.size_px), smap
-        return explore_chunk(
+                smap = _state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size)
+            maps[e] = _uniform_view_map(envs[e], size=layout.size_px), smap
+        return _explore_chunk(
             jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e][0], readout, centroids, shifts,
             jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), maps[e][1],
             layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,

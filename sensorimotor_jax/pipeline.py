@@ -8,7 +8,6 @@ disk; the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import threading
 import time
@@ -25,6 +24,7 @@ from sensorimotor_jax.exploration import Progress, explore, position_range, samp
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
 from sensorimotor_jax.metrics import search_metrics, structure_metrics
+from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, saccade_set
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
@@ -166,6 +166,21 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
                 )
 
 
+def _one_environment(key, *, make_one):
+    return make_one(key)
+
+
+# The driver decides where jit goes: one program per stage instead of op-by-op dispatch.
+_init_sensor = stage(init_sensor, static_argnames=("layout",))
+_readout_tables = stage(readout_tables, static_argnames=("layout",))
+_make_environments = stage(make_environments, static_argnames=("make_one", "n"))
+_sample = stage(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
+_fit = stage(fit_prototypes, static_argnames=("layout", "max_iter"))
+_mutual_information = stage(normalized_mutual_information, static_argnames=("n_states",))
+_search_environment = stage(_one_environment, static_argnames=("make_one",))
+_run_search = stage(run_search, static_argnames=("layout", "n_trials", "lo", "hi"))
+
+
 def _time_when_ready(tree, t0: float, timings: dict, name: str, then: Callable[[Any], None]) -> threading.Thread:
     """Start a thread that records ``timings[name]`` (seconds since ``t0``) once ``tree`` is computed."""
 
@@ -213,10 +228,9 @@ def run(
     mesh = device_mesh(config.devices) if config.devices != 1 else None
 
     t0 = time.perf_counter()
-    # The driver decides where jit goes: one program per stage instead of op-by-op dispatch.
-    sensor = jax.jit(init_sensor, static_argnums=1)(k_sensor, layout)
-    readout = jax.jit(readout_tables, static_argnums=1)(sensor, layout)
-    envs = jax.jit(make_environments, static_argnums=(1, 2))(k_envs, config.environment, config.n_environments)
+    sensor = _init_sensor(k_sensor, layout=layout)
+    readout = _readout_tables(sensor, layout=layout)
+    envs = _make_environments(k_envs, make_one=config.environment, n=config.n_environments)
     envs.block_until_ready()
     lo, hi = position_range(envs.shape[1], layout, margin)
     if (hi - lo + 1) ** 2 < 2_000:
@@ -229,11 +243,9 @@ def run(
     t0 = time.perf_counter()
     kmeans_done = None
     if prototypes is None:
-        sample = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
-        samples = sample(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
+        samples = _sample(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
         check_distinct_samples(samples, layout, (hi - lo + 1) ** 2)
-        fit = jax.jit(fit_prototypes, static_argnames=("layout", "max_iter"))
-        states = fit(k_kmeans, samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
+        states = _fit(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
         centroids = tuple(s.centroids for s in states)
         # Not waited for here: the host loads the counting kernel and traces the exploration
         # programs while K-means computes. A watcher thread times it.
@@ -275,9 +287,8 @@ def run(
     t0 = time.perf_counter()
     # MI straight from the int32 totals while no cell has passed 2^30 (no int64 copy). On the
     # host first, so that the MI program (and its float rounding) is the same on any mesh.
-    mi_fn = jax.jit(functools.partial(normalized_mutual_information, n_states=layout.rf_n_states))
     mi_input = np.asarray(totals.low) if totals.high is None else counts_total(totals).astype(np.float32)
-    mi = np.asarray(mi_fn(mi_input))
+    mi = np.asarray(_mutual_information(mi_input, n_states=layout.rf_n_states))
     del mi_input
     timings["information"] = time.perf_counter() - t0
     counts = counts_total(totals)
@@ -285,9 +296,9 @@ def run(
     log.info("exploration done in %.1fs: %d transitions counted", timings["exploration"], int(counts.sum()))
 
     t0 = time.perf_counter()
-    search_env = jax.jit(config.environment)(k_search_env)
+    search_env = _search_environment(k_search_env, make_one=config.environment)
     policy = search_policy(mi, counts, layout, saccades)
-    trials = run_search(k_search, search_env, readout, centroids, jnp.asarray(shifts), policy,
+    trials = _run_search(k_search, search_env, readout, centroids, jnp.asarray(shifts), policy,
                         layout=layout, n_trials=config.search_trials, lo=lo, hi=hi)
     trials = jax.tree.map(np.asarray, trials)
     timings["search"] = time.perf_counter() - t0

@@ -1,0 +1,189 @@
+"""Traced programs kept on disk, so a new process skips tracing and lowering.
+
+JAX's persistent compilation cache skips XLA compilation, but every process still traces
+and lowers each program first: about 3.6 s per paper-scale run, half of it K-means. A
+:func:`stage` is ``jax.jit`` plus, once :func:`enable` has named a directory, a
+``jax.export`` copy of each traced program in that directory; a later process with the
+same program deserialises it instead of tracing it again.
+
+A program is found again only under the same key: the stage's name, the library's source
+(every ``.py`` file of the package), the JAX version and backend, the JAX flags that change
+tracing, the static arguments and the shapes, dtypes and tree structure of the others.
+Anything else (a static argument without a stable description, a call under a trace, a
+sharded mesh) goes through plain ``jax.jit``. A file that cannot be read is deleted and the
+program traced again. The outputs are those of ``jax.jit`` of the same function.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import logging
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+
+log = logging.getLogger(__name__)
+
+__all__ = ["enable", "directory", "stage", "stats"]
+
+_DIR: Path | None = None
+_STATS = {"hits": 0, "misses": 0, "bypassed": 0, "errors": 0}
+_SUFFIX = ".jaxexport"
+# Flags that change what a function traces to.
+_FLAGS = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_default_matmul_precision", "jax_default_prng_impl",
+          "jax_numpy_dtype_promotion", "jax_threefry_partitionable")
+
+
+def enable(path: str | os.PathLike | None) -> None:
+    """Keep traced programs in ``path`` (created if needed); None turns the cache off."""
+    global _DIR
+    if path is None:
+        _DIR = None
+        return
+    try:
+        import flatbuffers  # noqa: F401  (jax.export's serialisation needs it)
+    except ImportError:
+        log.warning("program cache off: jax.export serialisation needs the flatbuffers package")
+        _DIR = None
+        return
+    _register_pytrees()
+    _DIR = Path(path).expanduser()
+    _DIR.mkdir(parents=True, exist_ok=True)
+
+
+def directory() -> Path | None:
+    """The cache directory, or None when the cache is off."""
+    return _DIR
+
+
+def stats() -> dict[str, int]:
+    """Counts of calls served from disk (hits), traced and saved (misses), bypassed, and errors."""
+    return dict(_STATS)
+
+
+def stage(fun: Callable, *, static_argnames: Sequence[str] = (), name: str | None = None) -> Callable:
+    """``jax.jit(fun, static_argnames=...)``, reusing traced programs across processes when enabled.
+
+    Static arguments must be passed by keyword.
+
+    Args:
+      fun: the function (may already be jitted).
+      static_argnames: its static arguments.
+      name: part of the key (default: ``fun``'s module and qualified name).
+
+    Returns:
+      A callable with ``fun``'s signature.
+    """
+    static = tuple(static_argnames)
+    jitted = jax.jit(fun, static_argnames=static)
+    label = name or f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', repr(fun))}"
+    loaded: dict[str, Callable] = {}
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        if _DIR is None:
+            return jitted(*args, **kwargs)
+        statics = {k: kwargs.pop(k) for k in static if k in kwargs}
+        key = _key(label, args, kwargs, statics)
+        if key is None:
+            _STATS["bypassed"] += 1
+            return jitted(*args, **kwargs, **statics)
+        program = loaded.get(key)
+        if program is None:
+            program = _load_or_export(key, jitted, args, kwargs, statics)
+            loaded[key] = program
+        return program(*args, **kwargs)
+
+    return call
+
+
+def _load_or_export(key: str, jitted, args, kwargs, statics) -> Callable:
+    path = _DIR / f"{key}{_SUFFIX}"
+    if path.exists():
+        try:
+            exported = jax.export.deserialize(bytearray(path.read_bytes()))
+            _STATS["hits"] += 1
+            return jax.jit(exported.call)
+        except Exception as e:  # a truncated or foreign file: trace again
+            _STATS["errors"] += 1
+            log.warning("program cache: could not read %s (%s); tracing again", path.name, e)
+            path.unlink(missing_ok=True)
+    exported = jax.export.export(jitted)(*args, **kwargs, **statics)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(exported.serialize())
+    os.replace(tmp, path)
+    _STATS["misses"] += 1
+    return jax.jit(exported.call)
+
+
+def _key(label: str, args, kwargs, statics) -> str | None:
+    leaves, tree = jax.tree.flatten((args, kwargs))
+    avals = []
+    for leaf in leaves:
+        if isinstance(leaf, jax.core.Tracer) or (isinstance(leaf, jax.Array) and not _single_device(leaf)):
+            return None
+        aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
+        avals.append(f"{aval.str_short()}:{getattr(aval, 'weak_type', False)}")
+    described = {k: _describe(v) for k, v in sorted(statics.items())}
+    if any(v is None for v in described.values()):
+        return None
+    parts = [label, _source_digest(), jax.__version__, jax.default_backend(), str(jax.devices()[0].device_kind),
+             repr([(f, getattr(jax.config, f, None)) for f in _FLAGS]), repr(described), str(tree), repr(avals)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:40]
+
+
+def _single_device(x: jax.Array) -> bool:
+    try:
+        return len(x.sharding.device_set) == 1
+    except Exception:
+        return False
+
+
+def _describe(value: Any) -> str | None:
+    """A description of a static argument that is the same in every process, or None."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return repr(value)
+    if isinstance(value, (tuple, list)):
+        parts = [_describe(v) for v in value]
+        return None if any(p is None for p in parts) else f"{type(value).__name__}({', '.join(parts)})"
+    if isinstance(value, functools.partial):
+        inner = _describe(value.func)
+        args = _describe(value.args)
+        kw = _describe(tuple(sorted(value.keywords.items())))
+        return None if None in (inner, args, kw) else f"partial({inner}, {args}, {kw})"
+    if inspect.isfunction(value) and "<" not in value.__qualname__:  # not a lambda or a closure
+        return f"{value.__module__}.{value.__qualname__}"
+    if hasattr(value, "__dataclass_fields__") and type(value).__dataclass_params__.frozen:
+        return f"{type(value).__module__}.{value!r}"
+    return None
+
+
+@functools.cache
+def _source_digest() -> str:
+    """sha256 of every ``.py`` file of the package (path and contents)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@functools.cache
+def _register_pytrees() -> None:
+    """Make the library's NamedTuples (stage inputs and outputs) serialisable by ``jax.export``."""
+    from sensorimotor_jax.exploration import Transitions
+    from sensorimotor_jax.kmeans import KMeansState
+    from sensorimotor_jax.search import SearchPolicy, SearchTrials
+    from sensorimotor_jax.sensor import Readout, Sensor
+
+    for cls in (Transitions, KMeansState, SearchPolicy, SearchTrials, Readout, Sensor):
+        try:
+            jax.export.register_namedtuple_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}")
+        except ValueError:  # already registered (e.g. the module was reloaded)
+            pass
