@@ -7,10 +7,13 @@ from a checkpoint in the run dir if there is one, runs, and writes ``results.jso
 
 from __future__ import annotations
 
+import concurrent.futures
+import importlib
 import json
 import logging
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -103,15 +106,18 @@ def save_results(
     """
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
-    save_model(out_dir / "model.npz", model)
-    timings = dict(result.timings)
-    if figures:
-        from sensorimotor_jax import plots
+    # The model file is written (and fsynced) on a thread while the figures are drawn.
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        saved = pool.submit(save_model, out_dir / "model.npz", model)
+        timings = dict(result.timings)
+        if figures:
+            from sensorimotor_jax import plots
 
-        t0 = time.perf_counter()
-        plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment")
-        plots.plot_fig4(result, out_dir / "fig4.png")
-        timings["figures"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment")
+            plots.plot_fig4(result, out_dir / "fig4.png")
+            timings["figures"] = time.perf_counter() - t0
+        saved.result()
     payload = {
         "metrics": result.metrics,
         "timings": timings,
@@ -139,6 +145,8 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     configuration. Returns the results.json payload.
     """
     t_start = time.perf_counter()
+    if cfg.output.figures:  # import matplotlib while the run computes, not after it
+        threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), daemon=True).start()
     config = experiment_config(cfg)
     check_config(config)
     out_dir.mkdir(parents=True, exist_ok=True)
