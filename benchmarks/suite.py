@@ -616,6 +616,7 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     overrides = list(APP_QUICK_OVERRIDES if s.e2e_quick else [])
     overrides.append(f"compilation_cache={workdir / 'xla-cache'}")
+    overrides.append(f"program_cache={workdir / 'program-cache'}")  # cold = both caches empty
     info = {"overrides": overrides, "via": "app"}
     runs = {}
 
