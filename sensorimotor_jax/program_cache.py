@@ -52,8 +52,13 @@ def enable(path: str | os.PathLike | None) -> None:
         _DIR = None
         return
     _register_pytrees()
+    try:
+        Path(path).expanduser().mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        log.warning("program cache off: cannot create %s (%s)", path, e)
+        _DIR = None
+        return
     _DIR = Path(path).expanduser()
-    _DIR.mkdir(parents=True, exist_ok=True)
 
 
 def directory() -> Path | None:
@@ -114,10 +119,14 @@ def _load_or_export(key: str, jitted, args, kwargs, statics) -> Callable:
             log.warning("program cache: could not read %s (%s); tracing again", path.name, e)
             path.unlink(missing_ok=True)
     exported = jax.export.export(jitted)(*args, **kwargs, **statics)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(exported.serialize())
-    os.replace(tmp, path)
     _STATS["misses"] += 1
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(exported.serialize())
+        os.replace(tmp, path)
+    except OSError as e:  # a full or read-only disk costs the next process a trace, nothing more
+        log.warning("program cache: could not write %s (%s)", path.name, e)
+        tmp.unlink(missing_ok=True)
     return jax.jit(exported.call)
 
 

@@ -95,3 +95,32 @@ def test_kmeans_stage_from_disk_equals_jit(cache_dir, rng, key):
             key, samples, layout=layout, max_iter=20)
         for g, e in zip(got, expected, strict=True):
             np.testing.assert_array_equal(np.asarray(g.centroids), np.asarray(e.centroids))
+
+
+def test_unwritable_directory_only_costs_the_cache(tmp_path, rng, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with caplog.at_level(logging.WARNING, logger="sensorimotor_jax.program_cache"):
+        program_cache.enable(blocker / "programs")
+    try:
+        assert program_cache.directory() is None and "program cache off" in caplog.text
+        x = jnp.asarray(rng.standard_normal((3, 4)), jnp.float32)
+        out = program_cache.stage(_scaled, static_argnames=("factor",))(x, factor=2, offset=0.5)
+        np.testing.assert_array_equal(np.asarray(out.centroids), np.asarray(x * 2 + 0.5))
+    finally:
+        program_cache.enable(None)
+
+
+def test_failed_write_still_returns_the_result(cache_dir, rng, caplog, monkeypatch):
+    from pathlib import Path
+
+    def refuse(self, data):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Path, "write_bytes", refuse)
+    x = jnp.asarray(rng.standard_normal((3, 4)), jnp.float32)
+    with caplog.at_level(logging.WARNING, logger="sensorimotor_jax.program_cache"):
+        out = program_cache.stage(_scaled, static_argnames=("factor",))(x, factor=2, offset=0.5)
+    assert "could not write" in caplog.text
+    np.testing.assert_array_equal(np.asarray(out.centroids), np.asarray(x * 2 + 0.5))
+    assert not list(cache_dir.iterdir())
