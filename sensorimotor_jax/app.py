@@ -21,6 +21,7 @@ import hydra
 import jax
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
+from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -186,10 +187,20 @@ def enable_caches(cfg: DictConfig) -> None:
     program_cache.enable(cfg.get("program_cache"))
 
 
+_single_run_done = False
+
+
+def finished_single_run() -> bool:
+    """Whether :func:`main` ran here, as a single (not multirun) job, and returned."""
+    return _single_run_done
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns ``structure_recovery`` (for sweepers)."""
+    global _single_run_done
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    single = HydraConfig.get().mode == RunMode.RUN
     enable_caches(cfg)
     if cfg.distributed:  # one process per host; SLURM/MPI environments are detected by JAX
         jax.distributed.initialize()
@@ -202,4 +213,5 @@ def main(cfg: DictConfig) -> float:
     m = payload["metrics"]
     log.info("structure_recovery=%.4f search_success_rate=%.4f uncoupled_mi_mean=%.4f",
              m["structure_recovery"], m["search_success_rate"], m["uncoupled_mi_mean"])
+    _single_run_done = single
     return float(m["structure_recovery"])
