@@ -1,9 +1,10 @@
 """Exploration checkpoints: counts, progress and prototypes, written atomically.
 
 A checkpoint is ``checkpoint.npz`` in the run dir, holding the exploration
-:class:`~sensorimotor_jax.exploration.Progress` (next environment and chunk, the int64
-count totals, the uniform-view tally), the K-means prototypes, and a fingerprint of
-the configuration. Resuming with another configuration is refused.
+:class:`~sensorimotor_jax.exploration.Progress` (next environment and chunk, the exact
+count totals as the accumulator's int32 low and high words, the uniform-view tally), the
+K-means prototypes, and a fingerprint of the configuration. Resuming with another
+configuration is refused.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sensorimotor_jax.counts import counts_from_total, counts_total
+from sensorimotor_jax.counts import _CARRY_BITS, counts_from_total
 from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import ModelFileError, _read_npz, atomic_savez
 
@@ -33,7 +34,7 @@ __all__ = [
 ]
 
 CHECKPOINT_NAME = "checkpoint.npz"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: counts as the accumulator's int32 words; 1: int64 totals (still read)
 
 
 class CheckpointMismatch(ValueError):
@@ -109,8 +110,12 @@ def _checkpoint_arrays(progress: Progress, prototypes, config: dict) -> dict:
         "n_uniform": np.int64(progress.n_uniform),
         "n_views": np.int64(progress.n_views),
         "n_states": np.asarray(progress.counts.n_states, np.int64),
-        "counts": counts_total(progress.counts),
+        # The accumulator's own int32 words (half the bytes of int64 totals): copied here,
+        # so the caller may go on updating its buffers while the file is written.
+        "counts_low": np.array(progress.counts.low, np.int32),
     }
+    if progress.counts.high is not None:
+        arrays["counts_high"] = np.array(progress.counts.high, np.int32)
     for layer, p in enumerate(prototypes):
         arrays[f"prototypes_{layer}"] = np.array(p)
     return arrays
@@ -147,7 +152,7 @@ def load_checkpoint(run_dir: str | os.PathLike, config: dict, *, backend: str = 
     if not path.exists():
         return None
     z = _read_npz(path)
-    if int(z.get("checkpoint_version", -1)) != CHECKPOINT_VERSION:
+    if int(z.get("checkpoint_version", -1)) not in (1, CHECKPOINT_VERSION):
         raise ModelFileError(f"{path}: unknown checkpoint version; delete it to start over.")
     if str(z["fingerprint"]) != fingerprint(config):
         changes = _diff(json.loads(str(z["config_json"])), json.loads(json.dumps(config, default=str)))
@@ -157,7 +162,13 @@ def load_checkpoint(run_dir: str | os.PathLike, config: dict, *, backend: str = 
         )
     n_layers = sum(1 for k in z if k.startswith("prototypes_"))
     prototypes = tuple(z[f"prototypes_{l}"] for l in range(n_layers))
-    counts = counts_from_total(z["counts"], tuple(int(n) for n in z["n_states"]), backend=backend)
+    if "counts" in z:  # version 1
+        total = z["counts"]
+    else:
+        total = z["counts_low"].astype(np.int64)
+        if "counts_high" in z:
+            total += z["counts_high"].astype(np.int64) << _CARRY_BITS
+    counts = counts_from_total(total, tuple(int(n) for n in z["n_states"]), backend=backend)
     progress = Progress(int(z["env"]), int(z["chunk"]), counts, int(z["n_uniform"]), int(z["n_views"]))
     log.info("resuming from %s at environment %d, chunk %d", path, progress.env, progress.chunk)
     return progress, prototypes

@@ -105,3 +105,25 @@ def test_background_writer_raises_a_failed_write(tmp_path, rng):
     with pytest.raises(FileNotFoundError):
         writer.wait()
     writer.wait()  # the error is raised once
+
+
+def test_totals_past_the_carry_and_version_1_files_restore_exactly(tmp_path, rng):
+    from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+    from sensorimotor_jax.counts import counts_total
+    from sensorimotor_jax.model_file import atomic_savez
+
+    config = {"seed": 2}
+    total = rng.integers(0, 1000, (2, 5, 5)).astype(np.int64)
+    total[1, 2, 3] = 3 * 2**31 + 7  # needs the high word
+    save_checkpoint(tmp_path, _progress(1, 4, total), (), config)
+    with np.load(tmp_path / CHECKPOINT_NAME) as z:
+        assert z["counts_low"].dtype == np.int32 and "counts_high" in z
+        v2 = {k: z[k] for k in z.files}
+    progress, _ = load_checkpoint(tmp_path, config)
+    np.testing.assert_array_equal(counts_total(progress.counts), total)
+    # A version-1 checkpoint (int64 totals) is still read.
+    v1 = {k: v for k, v in v2.items() if not k.startswith("counts_")}
+    v1.update(checkpoint_version=np.int64(1), counts=total)
+    atomic_savez(tmp_path / CHECKPOINT_NAME, v1)
+    progress, _ = load_checkpoint(tmp_path, config)
+    np.testing.assert_array_equal(counts_total(progress.counts), total)
