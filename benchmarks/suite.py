@@ -94,13 +94,14 @@ class Sizes:
     repeats: int = 3  # warm calls of the cheap stages
     heavy_repeats: int = 1  # warm calls of K-means and the 1e6 counts
     e2e_quick: bool = False
+    e2e_pairs: int = 2  # extra (warm ours, lean) pairs, alternated, for a median ratio
     memory_check: bool = True
     eager_rows: bool = True  # also time the eager (un-jitted) one-off calls; their compile is slow
 
 
 FULL = Sizes()
 QUICK = Sizes(kmeans_samples=5_000, kmeans_max_iter=30, explore_saccades=60_000, scatter_t=10_000, onehot_t=1_000,
-              repeats=2, e2e_quick=True, memory_check=False, eager_rows=False)
+              repeats=2, e2e_quick=True, e2e_pairs=0, memory_check=False, eager_rows=False)
 # The lean pipeline's quick sizes, passed to the app as Hydra overrides.
 APP_QUICK_OVERRIDES = [
     f"exploration.n_environments={lean.QUICK['n_environments']}",
@@ -648,6 +649,15 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
         runs["ours_warm"] = ours_run("ours_warm", overrides)
     if s.memory_check:
         runs["ours_10x_fewer_saccades"] = ours_run("ours_small", [*overrides, "exploration.n_saccades=10000"])
+    pair_walls = []  # (ours warm, lean): the machine's speed drifts, so alternate and take medians
+    if not s.e2e_quick:
+        pair_walls.append((runs["ours_warm"]["wall_s"], runs["lean"]["wall_s"]))
+        for i in range(s.e2e_pairs):
+            w_i = ours_run(f"ours_warm_{i + 2}", overrides)
+            b_i = run_subprocess(lean_cmd, log_path=str(workdir / f"lean_{i + 2}.log"), env=env)
+            print(f"[bench]   lean: {b_i['wall_s']:.1f} s wall", flush=True)
+            runs[f"ours_warm_{i + 2}"], runs[f"lean_{i + 2}"] = w_i, b_i
+            pair_walls.append((w_i["wall_s"], b_i["wall_s"]))
     info["runs"] = runs
     o, b, w = runs["ours_cold"], runs["lean"], runs.get("ours_warm")
     rows = []
@@ -673,6 +683,17 @@ def bench_end_to_end(ctx: Context, workdir: Path) -> tuple[list[dict], dict]:
                              {"steady_s": w["wall_s"], "first_s": w["wall_s"], "compile_s": 0.0}, lean_m,
                              baseline="python -m benchmarks.lean_numpy_pipeline",
                              checks={"ours_maxrss_mib": w["maxrss_mib"]}, target=target))
+    if len(pair_walls) > 1:
+        ours_w, lean_w = (sorted(x)[len(x) // 2] for x in zip(*pair_walls))
+        ratios = [bw / ow for ow, bw in pair_walls]
+        ours_m = {"steady_s": ours_w, "first_s": ours_w, "compile_s": 0.0, "times": [p[0] for p in pair_walls]}
+        lean_pm = {"steady_s": lean_w, "first_s": lean_w, "compile_s": 0.0, "times": [p[1] for p in pair_walls]}
+        rows.append(make_row("end_to_end", f"whole run, warm caches, median of {len(pair_walls)} alternated pairs",
+                             ours_m, lean_pm,
+                             baseline="python -m benchmarks.lean_numpy_pipeline",
+                             checks={"pair_ratios": [round(r, 3) for r in ratios],
+                                     "median_pair_ratio": sorted(ratios)[len(ratios) // 2]},
+                             target=target, note="ours warm, lean, ours warm, lean, ...; medians of each side"))
     ot, bt, wt = o.get("timings", {}), b.get("timings", {}), (w or {}).get("timings", {})
     pairs = [("environments", "environments"), ("kmeans", "kmeans"), ("exploration", ("exploration", "counts")),
              ("information", "information"), ("search", "search"), ("figures", "saving")]
