@@ -338,10 +338,11 @@ def explore(
             smap = None
             if states:
                 smap = _state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size)
-            maps[e] = _uniform_view_map(envs[e], size=layout.size_px), smap
+            maps[e] = jax.random.fold_in(key, e), _uniform_view_map(envs[e], size=layout.size_px), smap
+        env_key, uniform, smap = maps[e]
         return _explore_chunk(
-            jax.random.fold_in(key, e), envs, jnp.int32(e), maps[e][0], readout, centroids, shifts,
-            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), maps[e][1],
+            env_key, envs, jnp.int32(e), uniform, readout, centroids, shifts,
+            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), smap,
             layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
 

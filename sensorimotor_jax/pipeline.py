@@ -8,6 +8,7 @@ disk; the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import threading
 import time
@@ -255,12 +256,12 @@ def run(
     else:
         centroids = tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
         timings["kmeans"] = time.perf_counter() - t0
-    centroids_np = []
+    @functools.cache
+    def host_centroids():  # first needed by a checkpoint, once K-means has finished
+        return tuple(np.asarray(c) for c in centroids)
 
     def chunk_done(p, done):
-        if not centroids_np:
-            centroids_np.extend(np.asarray(c) for c in centroids)
-        on_chunk(p, done, tuple(centroids_np))
+        on_chunk(p, done, host_centroids())
 
     t0 = time.perf_counter()
     if resume is None:
@@ -280,7 +281,7 @@ def run(
     timings["exploration"] = time.perf_counter() - t0
     if kmeans_done is not None:
         kmeans_done.join()
-    centroids_np = tuple(np.asarray(c) for c in centroids)
+    centroids_np = host_centroids()
     n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts
     del progress
 
