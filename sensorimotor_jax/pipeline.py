@@ -182,6 +182,24 @@ _search_environment = stage(_one_environment, static_argnames=("make_one",))
 _run_search = stage(run_search, static_argnames=("layout", "n_trials", "lo", "hi"))
 
 
+def _prepare_in_background(stage_fn, *args, **kwargs) -> threading.Thread:
+    """Compile (or load) a stage's program for these arguments on a thread.
+
+    XLA releases the GIL while it compiles or deserialises an executable, so the host goes
+    on with the stages before it meanwhile. A failure here is left to the real call.
+    """
+
+    def work():
+        try:
+            stage_fn.prepare(*args, **kwargs)
+        except Exception as e:
+            log.debug("preparing %s failed (%s); the call compiles it", getattr(stage_fn, "__name__", stage_fn), e)
+
+    thread = threading.Thread(target=work, name="prepare", daemon=True)
+    thread.start()
+    return thread
+
+
 def _time_when_ready(tree, t0: float, timings: dict, name: str, then: Callable[[Any], None]) -> threading.Thread:
     """Start a thread that records ``timings[name]`` (seconds since ``t0``) once ``tree`` is computed."""
 
@@ -227,6 +245,11 @@ def run(
     shifts = saccade_shifts_px(layout, saccades)
     margin = int(np.abs(shifts).max())
     mesh = device_mesh(config.devices) if config.devices != 1 else None
+    if prototypes is None:  # K-means is the largest program (~0.5 s to load, 5 s to compile)
+        samples_shape = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)),
+                                                   jnp.float32) for layer, rfs in enumerate(layout.rfs_of_layer))
+        _prepare_in_background(_fit, k_kmeans, samples_shape, layout=layout, max_iter=config.kmeans_max_iter,
+                               tol=config.kmeans_tol)
 
     t0 = time.perf_counter()
     sensor = _init_sensor(k_sensor, layout=layout)

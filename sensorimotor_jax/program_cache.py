@@ -4,7 +4,9 @@ JAX's persistent compilation cache skips XLA compilation, but every process stil
 and lowers each program first: about 3.6 s per paper-scale run, half of it K-means. A
 :func:`stage` is ``jax.jit`` plus, once :func:`enable` has named a directory, a
 ``jax.export`` copy of each traced program in that directory; a later process with the
-same program deserialises it instead of tracing it again.
+same program deserialises it instead of tracing it again. ``stage.prepare`` compiles (or
+loads) a program ahead of its call, e.g. on a thread while the host does other work: XLA
+releases the GIL while it compiles or deserialises an executable.
 
 A program is found again only under the same key: the stage's name, the library's source
 (every ``.py`` file of the package), the JAX version and backend, the JAX flags that change
@@ -21,7 +23,9 @@ import hashlib
 import inspect
 import logging
 import os
+import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +36,7 @@ log = logging.getLogger(__name__)
 __all__ = ["enable", "directory", "stage", "stats"]
 
 _DIR: Path | None = None
-_STATS = {"hits": 0, "misses": 0, "bypassed": 0, "errors": 0}
+_STATS = {"hits": 0, "misses": 0, "bypassed": 0, "errors": 0, "prepared": 0}
 _SUFFIX = ".jaxexport"
 # Flags that change what a function traces to.
 _FLAGS = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_default_matmul_precision", "jax_default_prng_impl",
@@ -67,14 +71,19 @@ def directory() -> Path | None:
 
 
 def stats() -> dict[str, int]:
-    """Counts of calls served from disk (hits), traced and saved (misses), bypassed, and errors."""
+    """Counts of calls served from disk (hits), traced and saved (misses), bypassed, errors, and
+    programs compiled ahead of their call by ``prepare`` (prepared)."""
     return dict(_STATS)
 
 
 def stage(fun: Callable, *, static_argnames: Sequence[str] = (), name: str | None = None) -> Callable:
     """``jax.jit(fun, static_argnames=...)``, reusing traced programs across processes when enabled.
 
-    Static arguments must be passed by keyword.
+    Static arguments must be passed by keyword. The returned callable also has
+    ``prepare(*args, **kwargs)``: the same arguments as a call, where any array may be a
+    ``jax.ShapeDtypeStruct``; it loads (or traces) and compiles that program and keeps it,
+    so that the matching call only runs it. A call that arrives while its program is being
+    prepared (on another thread) waits for it instead of compiling it twice.
 
     Args:
       fun: the function (may already be jitted).
@@ -87,23 +96,56 @@ def stage(fun: Callable, *, static_argnames: Sequence[str] = (), name: str | Non
     static = tuple(static_argnames)
     jitted = jax.jit(fun, static_argnames=static)
     label = name or f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', repr(fun))}"
-    loaded: dict[str, Callable] = {}
+    programs: dict[str, Future] = {}  # key -> Future of the program (jitted or compiled)
+    lock = threading.Lock()
+
+    def program(key, args, kwargs, statics, compile_now):
+        while True:
+            with lock:
+                future, owner = programs.get(key), False
+                if future is None:
+                    future, owner = Future(), True
+                    programs[key] = future
+            if not owner:
+                try:
+                    return future.result()
+                except Exception:  # the thread that owned it failed: build it here instead
+                    continue
+            try:
+                if _DIR is None:
+                    prog = jitted.lower(*args, **kwargs, **statics).compile()
+                else:
+                    prog = _load_or_export(key, jitted, args, kwargs, statics)
+                    if compile_now:
+                        prog = prog.lower(*args, **kwargs).compile()
+            except BaseException as e:
+                with lock:
+                    programs.pop(key, None)
+                future.set_exception(e)
+                raise
+            future.set_result(prog)
+            return prog
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        if _DIR is None:
+        if _DIR is None and not programs:
             return jitted(*args, **kwargs)
         statics = {k: kwargs.pop(k) for k in static if k in kwargs}
         key = _key(label, args, kwargs, statics)
-        if key is None:
-            _STATS["bypassed"] += 1
+        if key is None or (_DIR is None and key not in programs):
+            _STATS["bypassed"] += _DIR is not None
             return jitted(*args, **kwargs, **statics)
-        program = loaded.get(key)
-        if program is None:
-            program = _load_or_export(key, jitted, args, kwargs, statics)
-            loaded[key] = program
-        return program(*args, **kwargs)
+        return program(key, args, kwargs, statics, compile_now=False)(*args, **kwargs)
 
+    def prepare(*args, **kwargs) -> None:
+        statics = {k: kwargs.pop(k) for k in static if k in kwargs}
+        key = _key(label, args, kwargs, statics)
+        if key is None:
+            return
+        program(key, args, kwargs, statics, compile_now=True)
+        _STATS["prepared"] += 1
+
+    call.prepare = prepare
     return call
 
 
@@ -136,7 +178,12 @@ def _key(label: str, args, kwargs, statics) -> str | None:
     for leaf in leaves:
         if isinstance(leaf, jax.core.Tracer) or (isinstance(leaf, jax.Array) and not _single_device(leaf)):
             return None
-        aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
+        if isinstance(leaf, jax.ShapeDtypeStruct):
+            if leaf.sharding is not None:
+                return None
+            aval = jax.core.ShapedArray(leaf.shape, leaf.dtype, weak_type=leaf.weak_type)
+        else:
+            aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
         avals.append(f"{aval.str_short()}:{getattr(aval, 'weak_type', False)}")
     described = {k: _describe(v) for k, v in sorted(statics.items())}
     if any(v is None for v in described.values()):

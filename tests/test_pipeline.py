@@ -160,3 +160,26 @@ def test_all_black_environment_gives_finite_values(key):
     p = np.asarray(predictive_model(counts, n_states=TINY.rf_n_states))
     assert np.isfinite(mi).all() and np.isfinite(p).all()
     np.testing.assert_array_equal(mi, 0.0)  # nothing ever changes: H(S^b | m_q) = 0 everywhere
+
+
+def test_kmeans_program_prepared_ahead_is_the_one_that_runs(tmp_path, monkeypatch):
+    # run() compiles K-means on a thread from the shapes the sampler will give; if those
+    # shapes (or any part of the key) differed, the call would trace and export it again.
+    from sensorimotor_jax import program_cache
+
+    exported = []
+    real_export = jax.export.export
+
+    def counting_export(fun, *a, **kw):
+        exported.append(getattr(fun, "__name__", repr(fun)))
+        return real_export(fun, *a, **kw)
+
+    monkeypatch.setattr(jax.export, "export", counting_export)
+    program_cache.enable(tmp_path / "programs")
+    try:
+        # A K-means setting no other test uses: its program is not in memory yet.
+        res = run(tiny_config(kmeans_max_iter=37), jax.random.key(0), progress_bar=False)
+    finally:
+        program_cache.enable(None)
+    assert exported.count("fit_prototypes") == 1, exported
+    assert res.metrics["structure_recovery"] == 1.0

@@ -124,3 +124,50 @@ def test_failed_write_still_returns_the_result(cache_dir, rng, caplog, monkeypat
     assert "could not write" in caplog.text
     np.testing.assert_array_equal(np.asarray(out.centroids), np.asarray(x * 2 + 0.5))
     assert not list(cache_dir.iterdir())
+
+
+@pytest.mark.parametrize("cached", [True, False])
+def test_prepare_compiles_ahead_and_the_call_does_not_trace_again(tmp_path, rng, cached):
+    program_cache.enable(tmp_path / "programs" if cached else None)
+    traces = []
+
+    def scaled(x, *, factor, offset):
+        traces.append(x.shape)
+        return _scaled(x, factor=factor, offset=offset)
+
+    try:
+        f = program_cache.stage(scaled, static_argnames=("factor",))
+        before = program_cache.stats()["prepared"]
+        f.prepare(jax.ShapeDtypeStruct((3, 4), jnp.float32), factor=2, offset=0.5)
+        assert program_cache.stats()["prepared"] == before + 1 and len(traces) == 1
+        x = jnp.asarray(rng.standard_normal((3, 4)), jnp.float32)
+        out = f(x, factor=2, offset=0.5)
+        assert len(traces) == 1  # the prepared program ran
+        np.testing.assert_array_equal(np.asarray(out.centroids), np.asarray(x * 2 + 0.5))
+        f(x[:2], factor=2, offset=0.5)  # other shapes still trace as usual
+        assert len(traces) == 2
+    finally:
+        program_cache.enable(None)
+
+
+def test_a_call_during_prepare_on_another_thread_waits_for_it(cache_dir, rng):
+    import threading
+
+    traces = []
+    started = threading.Event()
+
+    def slow(x):
+        traces.append(1)
+        started.set()
+        threading.Event().wait(0.3)  # still tracing when the call arrives
+        return x * 3.0
+
+    f = program_cache.stage(slow)
+    x = jnp.asarray(rng.standard_normal(5), jnp.float32)
+    thread = threading.Thread(target=f.prepare, args=(jax.ShapeDtypeStruct((5,), jnp.float32),))
+    thread.start()
+    started.wait(5)
+    out = f(x)
+    thread.join()
+    assert len(traces) == 1
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(x * 3.0))
