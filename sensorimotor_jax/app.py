@@ -155,18 +155,12 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     every = int(cfg.exploration.checkpoint_every)
     restored = load_checkpoint(out_dir, fingerprint_cfg, backend=config.counts_backend)
     resume, prototypes = restored if restored is not None else (None, None)
-    chunks_since = [0]
     writer = CheckpointWriter(out_dir, fingerprint_cfg)
-
-    def on_chunk(progress, env_done, protos):
-        chunks_since[0] += 1
-        if env_done or (every > 0 and chunks_since[0] >= every):
-            writer.save(progress, protos)
-            chunks_since[0] = 0
-
     with writer:
         result = run(config, jax.random.key(int(cfg.seed)), resume=resume, prototypes=prototypes,
-                     on_chunk=on_chunk if every >= 0 else None, progress_bar=cfg.exploration.progress_bar)
+                     on_progress=(lambda p, _done, protos: writer.save(p, protos)) if every >= 0 else None,
+                     progress_every=every if every > 0 else None,
+                     progress_bar=cfg.exploration.progress_bar)
     payload = save_results(result, cfg, out_dir, figures=bool(cfg.output.figures), t_start=t_start)
     (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
     log.info("wrote %s", out_dir)

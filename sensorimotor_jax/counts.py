@@ -3,7 +3,8 @@
 ``counts[q, off[a] + i, off[b] + j]`` is the number of saccades ``t`` with
 ``motor[t] == q``, ``pre[t, a] == i`` and ``post[t, b] == j``, where ``off`` is the
 exclusive cumulative sum of the per-RF numbers of states. Block ``(q, a, b)`` of this
-``(Q, S, S)`` array is the paper's block of the predictive model.
+``(Q, S, S)`` array is the paper's block of the predictive model. With ``weight``, saccade
+``t`` counts ``weight[t]`` times (e.g. one row per distinct saccade and its multiplicity).
 
 Kernels (``backend=``):
 
@@ -54,7 +55,8 @@ def _offsets(n_states: Sequence[int]) -> np.ndarray:
 
 
 def validate_transitions(
-    pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int, allow_empty: bool = False
+    pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int, allow_empty: bool = False,
+    weight: Any = None,
 ) -> None:
     """Check shapes, dtypes and ranges of a batch of transitions; raise ``ValueError``.
 
@@ -64,6 +66,7 @@ def validate_transitions(
       n_states: A ints, the states of each RF.
       n_motors: number of saccades Q.
       allow_empty: accept T = 0 (a no-op batch of a stream) instead of raising.
+      weight: optional (T,) non-negative integer multiplicities.
 
     Raises:
       ValueError: naming the argument and what is wrong with it.
@@ -84,6 +87,15 @@ def validate_transitions(
         raise ValueError(
             f"pre, post and motor must have the same length T; got {pre.shape[0]}, {post.shape[0]}, {motor.shape[0]}."
         )
+    if weight is not None:
+        if not hasattr(weight, "shape") or tuple(weight.shape) != (motor.shape[0],):
+            raise ValueError(f"weight must have shape (T,) = ({motor.shape[0]},); got "
+                             f"{getattr(weight, 'shape', type(weight).__name__)}.")
+        if not jnp.issubdtype(weight.dtype, jnp.integer):
+            raise ValueError(f"weight must be an integer array; got dtype {weight.dtype}.")
+        if not isinstance(weight, jax.core.Tracer) and weight.shape[0] and int(np.min(np.asarray(weight))) < 0:
+            bad = int(np.flatnonzero(np.asarray(weight) < 0)[0])
+            raise ValueError(f"weight[{bad}] = {int(np.asarray(weight)[bad])} is negative; weights count saccades.")
     if pre.shape[0] == 0 and not allow_empty:
         raise ValueError("pre, post and motor are empty (T = 0): there are no transitions to count.")
     if pre.shape[0] >= 2**31 - 1:
@@ -149,8 +161,8 @@ def _resolve(backend: str, mesh=None) -> str:
 
 
 @functools.partial(jax.jit, static_argnames=("n_states", "n_motors"), donate_argnums=0)
-def _scatter_add(low, pre, post, motor, *, n_states, n_motors):
-    """low + counts of the batch, by plain scatter-add in blocks of saccades."""
+def _scatter_add(low, pre, post, motor, weight, *, n_states, n_motors):
+    """low + (weighted) counts of the batch, by plain scatter-add in blocks of saccades."""
     s = sum(n_states)
     off = jnp.asarray(_offsets(n_states))
     t, a = pre.shape
@@ -159,14 +171,16 @@ def _scatter_add(low, pre, post, motor, *, n_states, n_motors):
     rows = jnp.pad(pre.astype(jnp.int32) + off[None], ((0, pad), (0, 0)))
     cols = jnp.pad(post.astype(jnp.int32) + off[None], ((0, pad), (0, 0)))
     mot = jnp.where(valid, jnp.pad(motor.astype(jnp.int32), (0, pad)), n_motors)  # n_motors: dropped
+    w = jnp.pad(weight.astype(jnp.int32), (0, pad))
     shape = (-1, _SCATTER_BLOCK)
 
     def step(flat, block):
-        r, c, m = block
+        r, c, m, wb = block
         idx = (m[:, None, None] * s + r[:, :, None]) * s + c[:, None, :]
-        return flat.at[idx.reshape(-1)].add(1, mode="drop"), None
+        vals = jnp.broadcast_to(wb[:, None, None], idx.shape)
+        return flat.at[idx.reshape(-1)].add(vals.reshape(-1), mode="drop"), None
 
-    blocks = (rows.reshape(shape + (a,)), cols.reshape(shape + (a,)), mot.reshape(shape))
+    blocks = (rows.reshape(shape + (a,)), cols.reshape(shape + (a,)), mot.reshape(shape), w.reshape(shape))
     flat, _ = jax.lax.scan(step, low.reshape(-1), blocks)
     return flat.reshape(low.shape)
 
@@ -176,9 +190,13 @@ def _multi_hot(states, off, s):
     return jnp.zeros((t, s), jnp.bfloat16).at[jnp.arange(t)[:, None], states + off[None]].set(1)
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors"), donate_argnums=0)
-def _onehot_add(low, pre, post, motor, *, n_states, n_motors):
-    """low + counts of the batch, as Q multi-hot matrix products (bf16 in, f32 out)."""
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "n_digits"), donate_argnums=0)
+def _onehot_add(low, pre, post, motor, weight=None, *, n_states, n_motors, n_digits=1):
+    """low + counts of the batch, as Q multi-hot matrix products (bf16 in, f32 out).
+
+    Weights are split into ``n_digits`` base-256 digits, each exact in bf16; a digit's
+    product is exact while its rows number fewer than 2^24 / 256.
+    """
     s = sum(n_states)
     off = jnp.asarray(_offsets(n_states))
     x = _multi_hot(pre.astype(jnp.int32), off, s)
@@ -186,26 +204,39 @@ def _onehot_add(low, pre, post, motor, *, n_states, n_motors):
 
     def one_motor(q):
         xq = jnp.where((motor == q)[:, None], x, jnp.zeros_like(x))
-        return jax.lax.dot_general(xq, y, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+        if weight is None:
+            return jax.lax.dot_general(xq, y, (((0,), (0,)), ((), ())),
+                                       preferred_element_type=jnp.float32).astype(jnp.int32)
+        total = jnp.zeros((s, s), jnp.int32)
+        for d in range(n_digits):
+            digit = ((weight >> (8 * d)) & 255).astype(jnp.bfloat16)
+            part = jax.lax.dot_general(xq * digit[:, None], y, (((0,), (0,)), ((), ())),
+                                       preferred_element_type=jnp.float32)
+            total = total + (part.astype(jnp.int32) << (8 * d))
+        return total
 
-    counts = jax.lax.map(one_motor, jnp.arange(n_motors))
-    return low + counts.astype(jnp.int32)
+    return low + jax.lax.map(one_motor, jnp.arange(n_motors))
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "backend", "mesh"), donate_argnums=0)
-def _sharded_add(low, pre, post, motor, *, n_states, n_motors, backend, mesh):
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "backend", "mesh", "n_digits"),
+                   donate_argnums=0)
+def _sharded_add(low, pre, post, motor, weight, *, n_states, n_motors, backend, mesh, n_digits):
     """low + counts, each device counting its slice of saccades, then a psum."""
     from jax.sharding import PartitionSpec as P
 
-    kernel = _onehot_add if backend == "onehot" else _scatter_add
     s = sum(n_states)
     axis = mesh.axis_names[0]
 
-    def local(p, q, m):
-        part = kernel(jnp.zeros((n_motors, s, s), jnp.int32), p, q, m, n_states=n_states, n_motors=n_motors)
+    def local(p, q, m, w):
+        zeros = jnp.zeros((n_motors, s, s), jnp.int32)
+        if backend == "onehot":
+            part = _onehot_add(zeros, p, q, m, w, n_states=n_states, n_motors=n_motors, n_digits=n_digits)
+        else:
+            part = _scatter_add(zeros, p, q, m, w, n_states=n_states, n_motors=n_motors)
         return jax.lax.psum(part, axis)
 
-    counts = jax.shard_map(local, mesh=mesh, in_specs=(P(axis),) * 3, out_specs=P(), check_vma=False)(pre, post, motor)
+    counts = jax.shard_map(local, mesh=mesh, in_specs=(P(axis),) * 4, out_specs=P(), check_vma=False)(
+        pre, post, motor, weight)
     return low + counts
 
 
@@ -221,32 +252,47 @@ def device_mesh(n_devices: int | None = None):
     return jax.sharding.Mesh(np.asarray(devices[:n]), ("devices",))
 
 
-def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None):
-    """low + counts of one batch with the chosen kernel; consumes ``low``."""
-    if mesh is not None and mesh.size > 1 and backend != "numba":
-        n_dev = mesh.size
-        t = pre.shape[0]
-        pad = (-t) % n_dev
-        if pad:  # padded saccades get motor = n_motors, which every kernel ignores
-            pre = jnp.pad(jnp.asarray(pre), ((0, pad), (0, 0)))
-            post = jnp.pad(jnp.asarray(post), ((0, pad), (0, 0)))
-            motor = jnp.pad(jnp.asarray(motor), (0, pad), constant_values=n_motors)
-        return _sharded_add(jnp.asarray(low), pre, post, motor, n_states=n_states, n_motors=n_motors,
-                            backend=backend, mesh=mesh)
+def _n_digits(weight) -> int:
+    """Base-256 digits of the largest weight (for the onehot kernel); all 4 under a trace."""
+    if isinstance(weight, jax.core.Tracer):
+        return 4
+    top = int(np.max(np.asarray(weight))) if weight.shape[0] else 0
+    return max(1, -(-top.bit_length() // 8))
+
+
+def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None, weight=None):
+    """low + counts of one batch (each saccade counted ``weight[t]`` times, default 1) with the
+    chosen kernel; consumes ``low``."""
+    t = pre.shape[0]
     if backend == "numba":
         off = _offsets(n_states)
         rows = np.ascontiguousarray(np.asarray(pre, np.int32) + off[None])
         cols = np.ascontiguousarray(np.asarray(post, np.int32) + off[None])
+        w = np.ones(t, np.int32) if weight is None else np.ascontiguousarray(np.asarray(weight, np.int32))
         low = np.asarray(low) if isinstance(low, np.ndarray) else np.array(low)
-        _numba_kernel()(rows, cols, np.ascontiguousarray(np.asarray(motor, np.int32)), low)
+        _numba_kernel()(rows, cols, np.ascontiguousarray(np.asarray(motor, np.int32)), w, low)
         return low
+    n_digits = 1 if weight is None else _n_digits(weight)
+    if mesh is not None and mesh.size > 1:
+        pad = (-t) % mesh.size
+        w = jnp.ones(t, jnp.int32) if weight is None else jnp.asarray(weight, jnp.int32)
+        if pad:  # padded saccades get motor = n_motors and weight 0, which every kernel ignores
+            pre = jnp.pad(jnp.asarray(pre), ((0, pad), (0, 0)))
+            post = jnp.pad(jnp.asarray(post), ((0, pad), (0, 0)))
+            motor = jnp.pad(jnp.asarray(motor), (0, pad), constant_values=n_motors)
+            w = jnp.pad(w, (0, pad))
+        return _sharded_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors,
+                            backend=backend, mesh=mesh, n_digits=n_digits)
     if backend == "onehot":
-        t = pre.shape[0]
-        for start in range(0, max(t, 1), _ONEHOT_MAX_T):
-            sl = slice(start, start + _ONEHOT_MAX_T)
-            low = _onehot_add(low, pre[sl], post[sl], motor[sl], n_states=n_states, n_motors=n_motors)
+        step = _ONEHOT_MAX_T if weight is None else _ONEHOT_MAX_T >> 8
+        for start in range(0, max(t, 1), step):
+            sl = slice(start, start + step)
+            w = None if weight is None else jnp.asarray(weight[sl], jnp.int32)
+            low = _onehot_add(low, pre[sl], post[sl], motor[sl], w, n_states=n_states, n_motors=n_motors,
+                              n_digits=n_digits)
         return low
-    return _scatter_add(jnp.asarray(low), pre, post, motor, n_states=n_states, n_motors=n_motors)
+    w = jnp.ones(t, jnp.int32) if weight is None else jnp.asarray(weight, jnp.int32)
+    return _scatter_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors)
 
 
 def _zeros(shape, backend):
@@ -267,6 +313,7 @@ def transition_counts(
     n_motors: int,
     backend: str = "auto",
     mesh: jax.sharding.Mesh | None = None,
+    weight: Int[Array, " t"] | None = None,
 ) -> Int[Array, "q s s"]:
     """Count transitions (s^a_i, m_q -> s^b_j) for every pair of RFs.
 
@@ -280,21 +327,31 @@ def transition_counts(
       mesh: a 1-D device mesh (see :func:`device_mesh`) to split the saccades over its
         devices, each counting its share, summed with a psum (not with ``"numba"``,
         which runs on the host).
+      weight: optional (T,) non-negative integers: saccade t counts ``weight[t]`` times.
 
     Returns:
       (Q, S, S) int32 array, S = sum(n_states), with
-      ``out[q, off[a]+i, off[b]+j] = #{t : motor[t]==q, pre[t,a]==i, post[t,b]==j}``.
-      Exact: every cell is at most T < 2^31.
+      ``out[q, off[a]+i, off[b]+j] = #{t : motor[t]==q, pre[t,a]==i, post[t,b]==j}``
+      (the sum of their weights, with ``weight``). Exact: every cell is at most the total
+      weight (T without weights), which must stay below 2^31.
 
     Raises:
-      ValueError: for wrong shapes or dtypes, and for out-of-range states or motors.
+      ValueError: for wrong shapes or dtypes, for out-of-range states or motors, and for
+        negative weights or a total weight of 2^31 or more.
     """
     n_states = tuple(int(n) for n in n_states)
-    validate_transitions(pre, post, motor, n_states=n_states, n_motors=n_motors)
+    validate_transitions(pre, post, motor, n_states=n_states, n_motors=n_motors, weight=weight)
+    if weight is not None and not isinstance(weight, jax.core.Tracer) and _total_weight(weight) >= 2**31:
+        raise ValueError("the weights sum to 2^31 or more, past int32 counts; split the data and use counts_update.")
     backend = _resolve(backend, mesh)
     s = sum(n_states)
-    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, int(n_motors), backend, mesh)
+    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, int(n_motors), backend, mesh,
+                     weight)
     return jnp.asarray(out)
+
+
+def _total_weight(weight) -> int:
+    return int(np.sum(np.asarray(weight), dtype=np.int64))
 
 
 # --------------------------------------------------------------------- accumulation
@@ -336,7 +393,8 @@ def counts_init(
 
 
 def counts_update(
-    state: CountsState, pre: Array, post: Array, motor: Array, *, validate: bool = True
+    state: CountsState, pre: Array, post: Array, motor: Array, *, validate: bool = True,
+    weight: Array | None = None,
 ) -> CountsState:
     """Add a batch of transitions to the totals.
 
@@ -347,22 +405,26 @@ def counts_update(
       pre, post: (T, A) integer states; motor: (T,) integer saccades.
       validate: check shapes and ranges first (skip only for trusted, internal data).
         An empty batch (T = 0) is a no-op here, unlike in :func:`transition_counts`.
+      weight: optional (T,) non-negative integers: saccade t counts ``weight[t]`` times
+        (``n_seen`` grows by their sum).
 
     Returns:
       The new :class:`CountsState`.
     """
     n_motors = state.low.shape[0]
     if validate:
-        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors, allow_empty=True)
+        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors, allow_empty=True,
+                             weight=weight)
     t = int(pre.shape[0])
     if t == 0:
         return state
-    if t >= _CARRY_LIMIT:
-        raise ValueError(f"at most 2^30 - 1 transitions per update; got {t}.")
-    if state.since_carry + t >= _CARRY_LIMIT:
+    total = t if weight is None else _total_weight(weight)
+    if total >= _CARRY_LIMIT:
+        raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
+    if state.since_carry + total >= _CARRY_LIMIT:
         state = _carry(state)
-    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend, state.mesh)
-    return state._replace(low=low, since_carry=state.since_carry + t, n_seen=state.n_seen + t)
+    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend, state.mesh, weight)
+    return state._replace(low=low, since_carry=state.since_carry + total, n_seen=state.n_seen + total)
 
 
 def _carry(state: CountsState) -> CountsState:

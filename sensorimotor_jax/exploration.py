@@ -6,6 +6,12 @@ RF's nearest prototype. The transitions are then added to a :class:`CountsState`
 Only one chunk of views exists at a time. Saccade ``t`` of environment ``e`` is drawn
 from the key ``fold_in(fold_in(key, e), t)``, so the counts do not depend on the chunk
 size or the number of devices, and a run can resume at any chunk boundary.
+
+With a :func:`state_map` of the environment, a saccade's transition depends only on its
+(saccade, pre-saccadic position) pair, so the chunks only tally those pairs
+(:func:`saccade_histogram`) and each distinct pair is counted once with its multiplicity:
+the counting then costs at most Q (H - R + 1)^2 rows per environment, however many
+saccades it has.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ __all__ = [
     "state_map",
     "use_state_map",
     "explore_chunk",
+    "saccade_histogram",
+    "histogram_transitions",
     "explore",
 ]
 
@@ -232,10 +240,7 @@ def explore_chunk(
       :class:`Transitions` with T = chunk_size.
     """
     n_motors = shifts_px.shape[0]
-    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
-    low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, n_motors])
-    draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
-    pos, motor = draws[:, :2], draws[:, 2]
+    pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors)
     if mesh is not None:
         spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
         pos = jax.lax.with_sharding_constraint(pos, jax.sharding.NamedSharding(mesh, spec))
@@ -254,7 +259,71 @@ def explore_chunk(
     return Transitions(pre, post, motor, jnp.sum(jnp.where(valid, uniform, 0)))
 
 
+def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int):
+    """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions and (T,) int32 motors."""
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
+    low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, n_motors])
+    draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
+    return draws[:, :2], draws[:, 2]
+
+
+@functools.partial(jax.jit, static_argnames=("chunk_size", "lo", "hi"), donate_argnums=1)
+def saccade_histogram(
+    key: PRNGKeyArray,
+    hist: Int[Array, "q ph pw"],
+    start: Int[Array, ""],
+    n_valid: Int[Array, ""],
+    *,
+    chunk_size: int,
+    lo: int,
+    hi: int,
+) -> Int[Array, "q ph pw"]:
+    """Add one chunk's saccades to a tally of (saccade, pre-saccadic position) pairs.
+
+    Draws the same saccades as :func:`explore_chunk` with the same arguments.
+
+    Args:
+      key: PRNG key of the environment's exploration.
+      hist: (Q, H - R + 1, W - R + 1) int32 tally so far (consumed).
+      start: () int, index of the chunk's first saccade within the environment.
+      n_valid: () int, saccades of the chunk that count.
+      chunk_size, lo, hi: static, as in :func:`explore_chunk`.
+
+    Returns:
+      The tally plus this chunk's pairs.
+    """
+    pos, motor = _draws(key, start, chunk_size, lo, hi, hist.shape[0])
+    valid = (jnp.arange(chunk_size) < n_valid).astype(hist.dtype)
+    return hist.at[motor, pos[:, 0], pos[:, 1]].add(valid)
+
+
+def histogram_transitions(
+    hist: np.ndarray, states: np.ndarray, shifts_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct saccades of a tally, as weighted transitions (host NumPy).
+
+    Args:
+      hist: (Q, ph, pw) int tally from :func:`saccade_histogram`.
+      states: (ph, pw, A) :func:`state_map` of the same environment.
+      shifts_px: (Q, 2) int sensor displacement of each saccade.
+
+    Returns:
+      ``(pre, post, motor, weight, positions)``: (T, A) states before and after each
+      distinct (saccade, position) pair, (T,) int32 saccades (in increasing order),
+      (T,) int32 multiplicities and (T, 2) pre-saccadic positions, T = the number of
+      nonzero cells of ``hist``.
+    """
+    hist = np.asarray(hist)
+    motor, y, x = np.nonzero(hist)
+    weight = hist[motor, y, x].astype(np.int32)
+    shifts = np.asarray(shifts_px)
+    pre = states[y, x]
+    post = states[y + shifts[motor, 0], x + shifts[motor, 1]]
+    return pre, post, motor.astype(np.int32), weight, np.stack([y, x], axis=1)
+
+
 _uniform_view_map = stage(uniform_view_map, static_argnames=("size",))
+_saccade_histogram = stage(saccade_histogram, static_argnames=("chunk_size", "lo", "hi"))
 _state_map = stage(state_map, static_argnames=("layout", "block"))
 _explore_chunk = stage(explore_chunk, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
 
@@ -285,14 +354,19 @@ def explore(
     start: tuple[int, int] = (0, 0),
     n_uniform: int = 0,
     n_views: int = 0,
-    on_chunk: Callable[[Progress, bool], None] | None = None,
+    on_progress: Callable[[Progress, bool], None] | None = None,
+    progress_every: int | None = None,
     progress_bar: bool | None = None,
     states: bool | None = None,
 ) -> Progress:
     """Explore every environment for ``n_saccades`` saccades and count the transitions.
 
-    A thin host driver over :func:`explore_chunk`: the next chunk is dispatched before
-    the current one is counted, so the device computes while the host counts.
+    A thin host driver. Without a state map, each chunk is sensed by :func:`explore_chunk`
+    and counted while the next one computes. With one, the chunks only tally their
+    (saccade, position) pairs (:func:`saccade_histogram`), and the distinct pairs are
+    counted with their multiplicities (:func:`histogram_transitions`) at the end of each
+    environment and every ``progress_every`` chunks. Either way the counts are those of
+    every saccade, one by one.
 
     Args:
       key: PRNG key of the exploration.
@@ -305,7 +379,11 @@ def explore(
       margin: pixels kept free around the retina for the saccades.
       start: (env, chunk) to resume from; earlier chunks are taken as already counted.
       n_uniform, n_views: uniform-view tally so far (when resuming).
-      on_chunk: called as ``on_chunk(progress, env_done)`` after every chunk.
+      on_progress: called as ``on_progress(progress, env_done)`` whenever every chunk up
+        to ``progress`` is counted (e.g. to write a checkpoint): after the last chunk of
+        each environment, and after every ``progress_every`` chunks within one.
+      progress_every: chunks between those calls within an environment (None or < 1:
+        only at the end of each environment).
       progress_bar: show a bar (None: only when stderr is a terminal).
       states: look the states up in a :func:`state_map` of each environment instead of
         sensing every view (same transitions); None: when that is cheaper
@@ -327,44 +405,80 @@ def explore(
     tasks = [(e, c) for e in range(n_env) for c in range(n_chunks) if (e, c) >= tuple(start)]
     if states is None:
         states = use_state_map(n_saccades, size, layout)
-    maps = {}
+    every = progress_every if progress_every is not None and progress_every > 0 else None
+    maps: dict[int, tuple] = {}
 
     def n_valid(c):
         return min(chunk_size, n_saccades - c * chunk_size)
 
-    def launch(e, c):
+    def env_maps(e):  # dispatched (not waited for) the first time environment e is needed
         if e not in maps:
-            maps.clear()
-            smap = None
-            if states:
-                smap = _state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size)
+            if len(maps) > 1:
+                maps.pop(min(maps))
+            smap = _state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size) \
+                if states else None
             maps[e] = jax.random.fold_in(key, e), _uniform_view_map(envs[e], size=layout.size_px), smap
-        env_key, uniform, smap = maps[e]
+        return maps[e]
+
+    def launch(e, c):
+        env_key, uniform, smap = env_maps(e)
         return _explore_chunk(
             env_key, envs, jnp.int32(e), uniform, readout, centroids, shifts,
-            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), smap,
+            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)), None,
             layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
         )
+
+    def count_tally(counts, hist, e):
+        """Counts plus the tallied pairs of environment e; and their uniform views."""
+        _, uniform, smap = env_maps(e)
+        pre, post, motor, weight, pos = histogram_transitions(hist, np.asarray(smap), shifts_px)
+        u = np.asarray(uniform)
+        sh = np.asarray(shifts_px)[motor]
+        n_uni = int(np.sum(weight * (u[pos[:, 0], pos[:, 1]].astype(np.int64) + u[pos[:, 0] + sh[:, 0],
+                                                                                  pos[:, 1] + sh[:, 1]])))
+        for b in range(0, len(motor), chunk_size):  # bounded memory on any kernel
+            sl = slice(b, b + chunk_size)
+            counts = counts_update(counts, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
+        return counts, n_uni
 
     bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",
                desc="exploration", disable=(not progress_bar) if progress_bar is not None else None)
     state = Progress(*start, counts, n_uniform, n_views)
-    pending = launch(*tasks[0]) if tasks else None
+    hist = None
+    since = 0
+    pending = launch(*tasks[0]) if tasks and not states else None
     for i, (e, c) in enumerate(tasks):
-        current = pending
-        pending = launch(*tasks[i + 1]) if i + 1 < len(tasks) else None
         valid = n_valid(c)
-        pre, post, motor = current.pre, current.post, current.motor
-        if valid < chunk_size and state.counts.backend == "numba":  # host kernel: just slice
-            pre, post, motor = pre[:valid], post[:valid], motor[:valid]
-        new_counts = counts_update(state.counts, pre, post, motor, validate=False)
         env_done = c == n_chunks - 1
+        since += 1
+        report = env_done or (every is not None and since >= every)
+        counts, n_uni = state.counts, 0
+        if states:
+            if hist is None:
+                hist = jnp.zeros((len(shifts_px), *env_maps(e)[1].shape), jnp.int32)
+            hist = _saccade_histogram(env_maps(e)[0], hist, jnp.int32(c * chunk_size), jnp.int32(valid),
+                                      chunk_size=chunk_size, lo=lo, hi=hi)
+            if report:
+                if env_done and i + 1 < len(tasks):
+                    env_maps(tasks[i + 1][0])  # the next map computes while this one is counted
+                counts, n_uni = count_tally(counts, hist, e)
+                hist = None
+        else:
+            current = pending
+            pending = launch(*tasks[i + 1]) if i + 1 < len(tasks) else None
+            pre, post, motor = current.pre, current.post, current.motor
+            if valid < chunk_size and counts.backend == "numba":  # host kernel: just slice
+                pre, post, motor = pre[:valid], post[:valid], motor[:valid]
+            counts = counts_update(counts, pre, post, motor, validate=False)
+            n_uni = int(current.n_uniform)
         nxt = (e + 1, 0) if env_done else (e, c + 1)
-        state = Progress(*nxt, new_counts, state.n_uniform + int(current.n_uniform), state.n_views + 2 * valid)
+        state = Progress(*nxt, counts, state.n_uniform + n_uni, state.n_views + 2 * valid)
         bar.update(1)
         if env_done:
             log.info("environment %d/%d explored (%d saccades)", e + 1, n_env, n_saccades)
-        if on_chunk is not None:
-            on_chunk(state, env_done)
+        if report:
+            since = 0
+            if on_progress is not None:
+                on_progress(state, env_done)
     bar.close()
     return state

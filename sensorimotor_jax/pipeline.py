@@ -219,7 +219,8 @@ def run(
     *,
     resume: Progress | None = None,
     prototypes: tuple | None = None,
-    on_chunk: Callable[[Progress, bool, tuple], None] | None = None,
+    on_progress: Callable[[Progress, bool, tuple], None] | None = None,
+    progress_every: int | None = None,
     progress_bar: bool | None = None,
 ) -> RunResult:
     """Run the whole experiment.
@@ -230,8 +231,11 @@ def run(
       resume: exploration progress to continue from (see :mod:`sensorimotor_jax.checkpoint`).
       prototypes: per layer (A_l, N_l, d_l) K-means centres to use instead of fitting
         them (e.g. from a checkpoint).
-      on_chunk: called as ``on_chunk(progress, env_done, prototypes)`` after every
-        exploration chunk, e.g. to write checkpoints.
+      on_progress: called as ``on_progress(progress, env_done, prototypes)`` whenever the
+        exploration's counts are complete up to ``progress`` (at the end of each
+        environment and every ``progress_every`` chunks), e.g. to write checkpoints.
+      progress_every: chunks between those calls within an environment (None: only at
+        the end of each environment).
       progress_bar: show the exploration bar (None: only on a terminal).
 
     Returns:
@@ -283,8 +287,8 @@ def run(
     def host_centroids():  # first needed by a checkpoint, once K-means has finished
         return tuple(np.asarray(c) for c in centroids)
 
-    def chunk_done(p, done):
-        on_chunk(p, done, host_centroids())
+    def reached(p, done):
+        on_progress(p, done, host_centroids())
 
     t0 = time.perf_counter()
     if resume is None:
@@ -298,7 +302,7 @@ def run(
         k_explore, envs, readout, centroids, shifts, layout, resume.counts,
         n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=margin,
         start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
-        on_chunk=None if on_chunk is None else chunk_done,
+        on_progress=None if on_progress is None else reached, progress_every=progress_every,
         progress_bar=progress_bar, states=config.state_map,
     )
     timings["exploration"] = time.perf_counter() - t0

@@ -418,3 +418,58 @@ def test_total_past_2_31_numba():
 def test_scatter_refuses_tables_past_its_int32_index():
     with pytest.raises(ValueError, match="2\\^31 cells"):
         counts_init([40_000, 40_000], 2, backend="scatter")
+
+
+# --------------------------------------------------------------------- weights
+def _weighted_case(rng, t, n_states, n_motors, max_weight):
+    pre, post, motor = random_transitions(rng, t, n_states, n_motors)
+    weight = rng.integers(0, max_weight + 1, size=t).astype(np.int32)
+    # Reference: each transition repeated weight[t] times, counted unweighted.
+    rep = np.repeat(np.arange(t), weight)
+    expected = ref_counts_bincount(pre[rep], post[rep], motor[rep], n_states, n_motors)
+    return pre, post, motor, weight, expected
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("max_weight", [1, 7, 300, 70_000])  # 300 and 70000: two and three bf16 digits
+def test_weighted_counts_equal_repeated_transitions(backend, max_weight, rng):
+    n_states, q = (3, 1, 4, 2), 3
+    pre, post, motor, weight, expected = _weighted_case(rng, 40, n_states, q, max_weight)
+    out = transition_counts(pre, post, motor, n_states=n_states, n_motors=q, backend=backend, weight=weight)
+    np.testing.assert_array_equal(np.asarray(out), expected)
+    state = counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, weight=weight)
+    np.testing.assert_array_equal(counts_total(state), expected)
+    assert state.n_seen == int(weight.sum())
+
+
+@pytest.mark.parametrize("backend", JITTABLE)
+def test_weighted_counts_under_jit(backend, rng):
+    n_states, q = (2, 3), 2
+    pre, post, motor, weight, expected = _weighted_case(rng, 30, n_states, q, 1000)
+    fn = jax.jit(lambda p, o, m, w: transition_counts(p, o, m, n_states=n_states, n_motors=q, backend=backend,
+                                                      weight=w))
+    np.testing.assert_array_equal(np.asarray(fn(pre, post, motor, weight)), expected)
+
+
+@pytest.mark.parametrize(
+    "weight, match",
+    [
+        (np.ones(5, np.int32), r"weight must have shape \(T,\) = \(6,\)"),
+        (np.ones(6, np.float32), "weight must be an integer array"),
+        (np.array([1, 1, -2, 1, 1, 1], np.int32), r"weight\[2\] = -2 is negative"),
+    ],
+    ids=["length", "dtype", "negative"],
+)
+def test_bad_weights_raise(weight, match, rng):
+    pre, post, motor = _good(rng)
+    with pytest.raises(ValueError, match=match):
+        transition_counts(pre, post, motor, n_states=N_STATES, n_motors=2, weight=weight)
+    with pytest.raises(ValueError, match=match):
+        counts_update(counts_init(N_STATES, 2), pre, post, motor, weight=weight)
+
+
+def test_weights_past_the_carry_limit_are_refused(rng):
+    pre, post, motor = _good(rng)
+    weight = np.full(6, 2**28, np.int32)  # total 1.5 * 2^30
+    with pytest.raises(ValueError, match="total weight"):
+        counts_update(counts_init(N_STATES, 2), pre, post, motor, weight=weight)

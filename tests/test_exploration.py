@@ -48,3 +48,62 @@ def test_use_state_map_when_it_needs_fewer_views():
     positions = (128 - LAYOUT.size_px + 1) ** 2
     assert use_state_map(-(-positions // 2), 128, LAYOUT)
     assert not use_state_map(positions // 2 - 1, 128, LAYOUT)
+
+
+def test_tallied_pairs_count_like_every_saccade_and_report_complete_counts(setup, key):
+    """With a map, chunks tally (saccade, position) pairs; counted with weights, the totals equal
+    the per-view path's, also at every mid-environment report, and a resumed run ends the same."""
+    from sensorimotor_jax.counts import counts_from_total, counts_init, counts_total
+    from sensorimotor_jax.exploration import explore
+
+    layout, readout, envs, centroids = setup
+    shifts = np.array([[0, 6], [6, 0], [-6, -6]], np.int32)
+
+    def run(states, **kw):
+        args = dict(n_saccades=900, chunk_size=200, margin=6, states=states, progress_bar=False)
+        args.update(kw)
+        return explore(key, envs, readout, centroids, shifts, layout, counts_init(layout.rf_n_states, 3), **args)
+
+    sensed = run(False)
+    reports = []
+    # The counts buffers are consumed by later chunks: snapshot them, as a checkpoint does.
+    mapped = run(True, progress_every=2, on_progress=lambda p, done: reports.append(
+        (p._replace(counts=counts_total(p.counts)), done)))
+    np.testing.assert_array_equal(counts_total(mapped.counts), counts_total(sensed.counts))
+    assert (mapped.n_uniform, mapped.n_views) == (sensed.n_uniform, sensed.n_views)
+    assert mapped.counts.n_seen == sensed.counts.n_seen == 2 * 900
+    # 5 chunks per environment: reports after chunks 2 and 4, and at the end of each.
+    assert [(p.env, p.chunk, done) for p, done in reports] == [
+        (0, 2, False), (0, 4, False), (1, 0, True), (1, 2, False), (1, 4, False), (2, 0, True)]
+    mid = reports[1][0]  # environment 0, chunks 0-3 counted: its first 800 saccades, sensed one by one
+    one = explore(key, envs[:1], readout, centroids, shifts, layout, counts_init(layout.rf_n_states, 3),
+                  n_saccades=800, chunk_size=200, margin=6, states=False, progress_bar=False)
+    np.testing.assert_array_equal(mid.counts, counts_total(one.counts))
+    # Resuming from that report gives the uninterrupted totals.
+    restored = counts_from_total(mid.counts, layout.rf_n_states)
+    resumed = explore(key, envs, readout, centroids, shifts, layout, restored, n_saccades=900, chunk_size=200,
+                      margin=6, states=True, progress_bar=False, start=(mid.env, mid.chunk),
+                      n_uniform=mid.n_uniform, n_views=mid.n_views)
+    np.testing.assert_array_equal(counts_total(resumed.counts), counts_total(sensed.counts))
+    assert resumed.n_uniform == sensed.n_uniform
+
+
+def test_histogram_transitions_against_a_loop(rng):
+    from sensorimotor_jax.exploration import histogram_transitions
+
+    hist = rng.integers(0, 3, (2, 5, 6)) * (rng.random((2, 5, 6)) < 0.4)
+    states = rng.integers(0, 9, (7, 8, 4)).astype(np.int16)
+    shifts = np.array([[1, 2], [2, 0]])
+    pre, post, motor, weight, pos = histogram_transitions(hist, states, shifts)
+    rows = sorted(zip(motor.tolist(), map(tuple, pos.tolist()), weight.tolist(), map(tuple, pre.tolist()),
+                      map(tuple, post.tolist())))
+    expected = []
+    for q in range(2):
+        for y in range(5):
+            for x in range(6):
+                if hist[q, y, x]:
+                    dy, dx = shifts[q]
+                    expected.append((q, (y, x), int(hist[q, y, x]), tuple(states[y, x].tolist()),
+                                     tuple(states[y + dy, x + dx].tolist())))
+    assert rows == expected
+    assert np.all(np.diff(motor) >= 0)

@@ -7,8 +7,8 @@ TILE = 32768  # saccades per tile: a tile of ``cols`` stays in cache while every
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def count_rows(rows, cols, motor, out):
-    """out[motor[t], rows[t, a], cols[t, b]] += 1 for all t, a, b, in place.
+def count_rows(rows, cols, motor, weight, out):
+    """out[motor[t], rows[t, a], cols[t, b]] += weight[t] for all t, a, b, in place.
 
     One thread per pre-saccadic RF a: thread a only touches rows ``rows[:, a]``, a
     (Q, N^a, S) slab of ``out`` that stays in cache, so no two threads write the same
@@ -18,6 +18,7 @@ def count_rows(rows, cols, motor, out):
     Args:
       rows, cols: (T, A) int32 global state indices (state + offset of its RF).
       motor: (T,) int32 saccade indices.
+      weight: (T,) int32 times each transition is counted (ones for plain counts).
       out: (Q, S, S) int32 accumulator, updated in place.
     """
     t_len, n_rf = rows.shape
@@ -25,14 +26,15 @@ def count_rows(rows, cols, motor, out):
         stop = min(start + TILE, t_len)
         for a in numba.prange(n_rf):
             for t in range(start, stop):
-                r = rows[t, a]
-                slab = out[motor[t], r]
+                w = weight[t]
+                slab = out[motor[t], rows[t, a]]
                 for b in range(n_rf):
-                    slab[cols[t, b]] += 1
+                    slab[cols[t, b]] += w
     return out
 
 
 def _warmup():
     """One call on a single saccade, which loads (or compiles) the kernel."""
     out = np.zeros((1, 2, 2), np.int32)
-    count_rows(np.zeros((1, 1), np.int32), np.zeros((1, 1), np.int32), np.zeros(1, np.int32), out)
+    one = np.zeros((1, 1), np.int32)
+    count_rows(one, one, np.zeros(1, np.int32), np.ones(1, np.int32), out)
