@@ -272,8 +272,8 @@ def run(
     kmeans_done = None
     if prototypes is None:
         samples = _sample(k_samples, envs, readout, n_samples=config.kmeans_samples, lo=lo, hi=hi)
-        check_distinct_samples(samples, layout, (hi - lo + 1) ** 2)
         states = _fit(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
+        check_distinct_samples(samples, layout, (hi - lo + 1) ** 2)  # on the host while K-means computes
         centroids = tuple(s.centroids for s in states)
         # Not waited for here: the host loads the counting kernel and traces the exploration
         # programs while K-means computes. A watcher thread times it.
