@@ -185,7 +185,8 @@ def counts_section(layout, states, repeats):
         per = 1e6 / t
 
         def lib(rows_i=rows_i, cols_i=cols_i, motor=motor):
-            return count_rows(rows_i, cols_i, motor, np.zeros((q, s_tot, s_tot), np.int32))
+            ones = np.ones(len(motor), np.int32)
+            return count_rows(rows_i, cols_i, motor, ones, np.zeros((q, s_tot, s_tot), np.int32))
 
         _, s_all, ref = _t(lib, repeats)
         n_threads = numba.get_num_threads()

@@ -51,6 +51,7 @@ from benchmarks.timing import from_loop, maxrss_mib, measure, measure_pair, run_
 from sensorimotor_jax.counts import counts_init, counts_total, counts_update, transition_counts, validate_transitions
 from sensorimotor_jax.environment import make_environments, squares_environment
 from sensorimotor_jax.exploration import (
+    explore,
     explore_chunk,
     position_range,
     quantise,
@@ -447,8 +448,30 @@ def bench_exploration(ctx: Context) -> list[dict]:
     with_maps = scaled({"first_s": passes[0], "steady_s": passes[1], "compile_s": max(passes[0] - passes[1], 0.0),
                         "times": [passes[1]]}, 1e6 / n_total)
 
+    # explore() itself, as pipeline.run calls it: per environment a map, chunks that only
+    # tally (saccade, position) pairs, and the distinct pairs counted with their weights.
+    n_per_env = n_total // s.n_environments
+    passes, counted = [], None
+    for _ in range(2):
+        t0 = time.perf_counter()
+        progress = explore(ctx.k_explore, ctx.envs(), ctx.readout, ctx.centroids(), ctx.shifts, ctx.layout,
+                           counts_init(ctx.layout.rf_n_states, len(ctx.saccades)), n_saccades=n_per_env,
+                           chunk_size=s.chunk_size, margin=ctx.margin, states=True,
+                           progress_bar=False)
+        counted = counts_total(progress.counts)
+        passes.append(time.perf_counter() - t0)
+    pipeline_path = scaled({"first_s": passes[0], "steady_s": passes[1], "compile_s": max(passes[0] - passes[1], 0.0),
+                            "times": [passes[1]]}, 1e6 / n_total)
+    # The same saccades as the chunks above when every environment got the same whole chunks.
+    same_counts = bool(np.array_equal(counted, ctx.counts())) if ctx.n_chunks % s.n_environments == 0 else None
+
     f = 1e6 / s.chunk_size
     rows = [
+        make_row("exploration", f"explore() as the pipeline runs it: state maps, tallied (saccade, position) pairs "
+                 f"and their weighted counts, per 1e6 saccades ({s.n_environments} x {n_per_env}), counting "
+                 f"included", pipeline_path, base,
+                 baseline="lean NumPy exploration alone (its counting, the counts rows' baseline, excluded)",
+                 checks={} if same_counts is None else {"counts_identical_to_bincount_of_every_saccade": same_counts}),
         make_row("exploration", f"exploration with state maps (the pipeline's path here), per 1e6 saccades "
                  f"({len(maps)} maps, {ctx.n_chunks} chunks of lookups)", with_maps, base,
                  baseline="lean NumPy, only sampled pixels, blocks of 4096 views",
@@ -511,10 +534,11 @@ def _count_variants(ctx: Context, pre, post, motor, *, realistic: bool) -> list[
         rows_i = np.ascontiguousarray(pre + off[None])
         cols_i = np.ascontiguousarray(post + off[None])
         s_tot = ctx.layout.total_states
+        ones = np.ones(len(motor), np.int32)
 
         def kernel():
             out = np.zeros((q, s_tot, s_tot), np.int32)
-            return count_rows(rows_i, cols_i, motor, out)
+            return count_rows(rows_i, cols_i, motor, ones, out)
 
         k = measure(kernel, repeats=s.heavy_repeats)
         rows.append(make_row("counts", f"  {tag} numba count_rows kernel alone, per 1e6",
