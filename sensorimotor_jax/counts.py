@@ -47,6 +47,7 @@ _CARRY_BITS = 30
 _CARRY_LIMIT = 1 << _CARRY_BITS
 _ONEHOT_MAX_T = 1 << 24  # float32 accumulation is exact below this many rows
 _SCATTER_BLOCK = 2048  # saccades per scatter step (bounds the index buffer)
+_NUMBA_BLOCK = 1 << 16  # saccades per numba call (its index buffers stay small and warm)
 
 
 # --------------------------------------------------------------------- validation
@@ -265,12 +266,20 @@ def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None, we
     chosen kernel; consumes ``low``."""
     t = pre.shape[0]
     if backend == "numba":
+        # Global indices block by block into two reused buffers: one (T, A) copy of a large
+        # batch would cost more in fresh pages than the kernel spends counting it.
         off = _offsets(n_states)
-        rows = np.ascontiguousarray(np.asarray(pre, np.int32) + off[None])
-        cols = np.ascontiguousarray(np.asarray(post, np.int32) + off[None])
+        pre, post = np.asarray(pre), np.asarray(post)
+        motor = np.ascontiguousarray(np.asarray(motor, np.int32))
         w = np.ones(t, np.int32) if weight is None else np.ascontiguousarray(np.asarray(weight, np.int32))
         low = np.asarray(low) if isinstance(low, np.ndarray) else np.array(low)
-        _numba_kernel()(rows, cols, np.ascontiguousarray(np.asarray(motor, np.int32)), w, low)
+        step = min(t, _NUMBA_BLOCK)
+        rows, cols = np.empty((step, len(off)), np.int32), np.empty((step, len(off)), np.int32)
+        for b in range(0, t, step):
+            n = min(step, t - b)
+            np.add(pre[b : b + n], off, out=rows[:n], casting="unsafe")
+            np.add(post[b : b + n], off, out=cols[:n], casting="unsafe")
+            _numba_kernel()(rows[:n], cols[:n], motor[b : b + n], w[b : b + n], low)
         return low
     n_digits = 1 if weight is None else _n_digits(weight)
     if mesh is not None and mesh.size > 1:
