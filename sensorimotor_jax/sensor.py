@@ -118,7 +118,13 @@ def sense(
 
     Returns:
       Per layer, (A_l, T, d_l) float32 sensory vectors.
+
+    Raises:
+      ValueError: for wrong shapes or dtypes and, on concrete inputs, an environment
+        index or a retina position outside the environments (the flat gather would
+        otherwise read a neighbouring row or environment silently).
     """
+    _check_views(readout, envs, env_index, position)
     _, h, w = envs.shape
     flat = envs.reshape(-1)
     base = env_index * (h * w) + position[:, 0] * w + position[:, 1]  # (T,)
@@ -128,6 +134,38 @@ def sense(
         x = flat[idx].astype(jnp.float32)
         out.append(alpha[:, None, :] * x + beta[:, None, :])
     return tuple(out)
+
+
+def _check_views(readout: Readout, envs, env_index, position) -> None:
+    if getattr(envs, "ndim", None) != 3:
+        raise ValueError(f"envs must have shape (E, H, W); got {getattr(envs, 'shape', type(envs).__name__)}.")
+    for name, x, ndim in (("env_index", env_index, 1), ("position", position, 2)):
+        if getattr(x, "ndim", None) != ndim or not jnp.issubdtype(x.dtype, jnp.integer):
+            raise ValueError(f"{name} must be an integer array of shape {'(T,)' if ndim == 1 else '(T, 2)'}; "
+                             f"got {getattr(x, 'dtype', type(x).__name__)} {getattr(x, 'shape', '')}.")
+    if position.shape[1] != 2 or position.shape[0] != env_index.shape[0]:
+        raise ValueError(f"position must have shape (T, 2) with T = len(env_index) = {env_index.shape[0]}; "
+                         f"got {tuple(position.shape)}.")
+    if any(isinstance(x, jax.core.Tracer) for x in (env_index, position, *readout.rows, *readout.cols)):
+        return  # values unknown under tracing
+    if position.shape[0] == 0:
+        return
+    n_env, h, w = envs.shape
+    e = np.asarray(env_index)
+    if e.min() < 0 or e.max() >= n_env:
+        t = int(np.flatnonzero((e < 0) | (e >= n_env))[0])
+        raise ValueError(f"env_index[{t}] = {int(e[t])} is out of range: there are {n_env} environments.")
+    size_r = 1 + max(int(np.max(np.asarray(r))) for r in readout.rows)
+    size_c = 1 + max(int(np.max(np.asarray(c))) for c in readout.cols)
+    p = np.asarray(position)
+    bad = (p[:, 0] < 0) | (p[:, 0] > h - size_r) | (p[:, 1] < 0) | (p[:, 1] > w - size_c)
+    if bad.any():
+        t = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"position[{t}] = ({int(p[t, 0])}, {int(p[t, 1])}) reads pixels outside the {h}x{w} environment: the "
+            f"retina's sampled pixels span {size_r}x{size_c} px from its top-left pixel, which must lie in rows "
+            f"0..{h - size_r} and columns 0..{w - size_c}."
+        )
 
 
 def sense_views(readout: Readout, views: Float[Array, "t r r"]) -> tuple[Float[Array, "rf t d"], ...]:

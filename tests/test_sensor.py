@@ -219,3 +219,22 @@ def test_decode_vector_clips_where_alpha_is_small(key):
         decoded = decode_vector(flat, layout, rf, rng.uniform(0, 255, size=d))
         assert np.all(np.isfinite(decoded))
         assert decoded.min() >= 0 and decoded.max() <= 255
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda e, p: (e, p.at[3, 1].set(45)), r"position\[3\] = \(\d+, 45\) reads pixels outside the 70x70"),
+        (lambda e, p: (e, p.at[2, 0].set(-1)), r"position\[2\] = \(-1, \d+\) reads pixels outside"),
+        (lambda e, p: (e.at[4].set(3), p), r"env_index\[4\] = 3 is out of range: there are 3 environments"),
+        (lambda e, p: (e, p[:, :1]), r"position must have shape \(T, 2\)"),
+        (lambda e, p: (e, p.astype(jnp.float32)), "position must be an integer array"),
+    ],
+    ids=["col-past-edge", "negative-row", "env-index", "shape", "dtype"],
+)
+def test_sense_refuses_views_outside_the_environments(edit, match, key, rng):
+    readout = readout_tables(init_sensor(key, SMALL), SMALL)
+    envs, env_index, position = random_scene(rng, SMALL, t=7)  # 70 px side: the corner 40 is the last valid one
+    e, p = edit(jnp.asarray(env_index), jnp.asarray(position))
+    with pytest.raises(ValueError, match=match):
+        _sense(readout, jnp.asarray(envs), e, p)
