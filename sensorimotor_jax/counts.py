@@ -454,11 +454,16 @@ def counts_total(state: CountsState) -> np.ndarray:
 def counts_from_total(
     total: np.ndarray, n_states: Sequence[int], *, backend: str = "auto", mesh: jax.sharding.Mesh | None = None
 ) -> CountsState:
-    """A :class:`CountsState` holding given (Q, S, S) int64 totals (to resume a run)."""
+    """A :class:`CountsState` holding given (Q, S, S) int64 totals (to resume a run).
+
+    ``n_seen`` is inferred: every saccade adds one count to each of the A x A blocks.
+    """
     total = np.asarray(total, np.int64)
     backend = _resolve(backend, mesh)
     low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)
     high = (total >> _CARRY_BITS).astype(np.int32)
     if backend != "numba":
         low, high = jnp.asarray(low), jnp.asarray(high)
-    return CountsState(low, high if high.any() else None, 0, 0, backend, tuple(int(n) for n in n_states), mesh)
+    n_rf = len(n_states)
+    n_seen = int(total.sum()) // (n_rf * n_rf)
+    return CountsState(low, high if high.any() else None, 0, n_seen, backend, tuple(int(n) for n in n_states), mesh)

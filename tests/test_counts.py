@@ -473,3 +473,10 @@ def test_weights_past_the_carry_limit_are_refused(rng):
     weight = np.full(6, 2**28, np.int32)  # total 1.5 * 2^30
     with pytest.raises(ValueError, match="total weight"):
         counts_update(counts_init(N_STATES, 2), pre, post, motor, weight=weight)
+
+
+def test_counts_from_total_recovers_the_number_of_saccades(rng):
+    n_states, q = (3, 1, 4), 2
+    pre, post, motor = random_transitions(rng, 123, n_states, q)
+    state = counts_update(counts_init(n_states, q), pre, post, motor)
+    assert counts_from_total(counts_total(state), n_states).n_seen == state.n_seen == 123
