@@ -66,6 +66,22 @@ def check_counts(t: int, seed: int = 0) -> list[dict]:
         state = counts_update(state, pre[lo:hi], post[lo:hi], motor[lo:hi])
     out.append({"check": f"counts_update in 4 uneven chunks (backend={state.backend}) vs blocked bincount", "T": t,
                 "exact": bool(np.array_equal(counts_total(state), ref))})
+    # Weighted rows (as the pipeline counts distinct saccades), some past one bf16 digit, vs
+    # the bincount of the rows repeated.
+    tw = max(t // 50, 1)
+    weight = rng.integers(0, 40, tw).astype(np.int32)
+    weight[: tw // 10] = rng.integers(256, 1000, tw // 10)
+    rep = np.repeat(np.arange(tw), weight)
+    ref_w = lean.blocked_bincount_counts(pre[rep], post[rep], motor[rep], n_states=n_states, n_motors=q)
+    for backend in [b for b in BACKENDS if b != "auto"]:
+        try:
+            got = np.asarray(transition_counts(pre[:tw], post[:tw], motor[:tw], n_states=n_states, n_motors=q,
+                                               backend=backend, weight=weight), np.int64)
+            ok, err = bool(np.array_equal(got, ref_w)), ""
+        except Exception as e:  # noqa: BLE001 - report any failure of a backend
+            ok, err = False, f"{type(e).__name__}: {e}"
+        out.append({"check": f"weighted transition_counts backend={backend} vs bincount of repeated rows",
+                    "T": tw, "total_weight": int(weight.sum()), "exact": ok, "error": err})
     return out
 
 
