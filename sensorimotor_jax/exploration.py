@@ -328,6 +328,18 @@ _state_map = stage(state_map, static_argnames=("layout", "block"))
 _explore_chunk = stage(explore_chunk, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
 
 
+def _replicate_on(mesh) -> Callable:
+    """``tree -> tree`` placing every array on all of ``mesh``'s devices (identity without one).
+
+    Inputs committed to one device (e.g. outputs of exported programs) cannot otherwise
+    meet the mesh-sharded saccades of :func:`explore_chunk` in one program.
+    """
+    if mesh is None:
+        return lambda tree: tree
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return lambda tree: jax.device_put(tree, replicated)
+
+
 class Progress(NamedTuple):
     """Where an exploration stands: next environment and chunk, and what was counted."""
 
@@ -407,6 +419,8 @@ def explore(
         states = use_state_map(n_saccades, size, layout)
     every = progress_every if progress_every is not None and progress_every > 0 else None
     maps: dict[int, tuple] = {}
+    place = _replicate_on(counts.mesh)
+    envs, readout, centroids, shifts = place((envs, readout, centroids, shifts))
 
     def n_valid(c):
         return min(chunk_size, n_saccades - c * chunk_size)
@@ -417,7 +431,7 @@ def explore(
                 maps.pop(min(maps))
             smap = _state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size) \
                 if states else None
-            maps[e] = jax.random.fold_in(key, e), _uniform_view_map(envs[e], size=layout.size_px), smap
+            maps[e] = place((jax.random.fold_in(key, e), _uniform_view_map(envs[e], size=layout.size_px), smap))
         return maps[e]
 
     def launch(e, c):

@@ -103,14 +103,16 @@ SHARDED_SCRIPT = """
 import functools, sys, jax, numpy as np
 sys.path.insert(0, {tests!r})
 from test_pipeline import tiny_config
-from sensorimotor_jax import run
+from sensorimotor_jax import program_cache, run
 assert len(jax.devices()) == 2, jax.devices()
-one = run(tiny_config(counts_backend="scatter"), jax.random.key(0), progress_bar=False)
-two = run(tiny_config(devices=2), jax.random.key(0), progress_bar=False)
-np.testing.assert_array_equal(one.counts, two.counts)
-np.testing.assert_array_equal(one.mutual_information, two.mutual_information)
-assert one.metrics == two.metrics
-print("IDENTICAL", one.counts.sum())
+program_cache.enable({cache!r})  # as the app runs: stage outputs come from exported programs
+for state_map in (True, False):  # tallied pairs, and every view sensed on its device
+    one = run(tiny_config(counts_backend="scatter", state_map=state_map), jax.random.key(0), progress_bar=False)
+    two = run(tiny_config(devices=2, state_map=state_map), jax.random.key(0), progress_bar=False)
+    np.testing.assert_array_equal(one.counts, two.counts)
+    np.testing.assert_array_equal(one.mutual_information, two.mutual_information)
+    assert one.metrics == two.metrics
+    print("IDENTICAL", state_map, one.counts.sum())
 """
 
 
@@ -121,10 +123,10 @@ def test_two_devices_give_identical_counts(tmp_path):
     from pathlib import Path
 
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    script = SHARDED_SCRIPT.format(tests=str(Path(__file__).parent))
+    script = SHARDED_SCRIPT.format(tests=str(Path(__file__).parent), cache=str(tmp_path / "programs"))
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "IDENTICAL" in proc.stdout
+    assert proc.stdout.count("IDENTICAL") == 2
 
 
 def test_all_black_environment_gives_finite_values(key):
