@@ -43,8 +43,15 @@ _FLAGS = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_default_matmul_prec
           "jax_numpy_dtype_promotion", "jax_threefry_partitionable")
 
 
-def enable(path: str | os.PathLike | None) -> None:
-    """Keep traced programs in ``path`` (created if needed); None turns the cache off."""
+MAX_BYTES = 256 << 20  # default bound on the directory; least recently used programs go first
+
+
+def enable(path: str | os.PathLike | None, *, max_bytes: int = MAX_BYTES) -> None:
+    """Keep traced programs in ``path`` (created if needed); None turns the cache off.
+
+    Programs are files named by their key; reading one marks it used. When the directory
+    holds more than ``max_bytes`` of them, the least recently used are deleted first.
+    """
     global _DIR
     if path is None:
         _DIR = None
@@ -63,6 +70,24 @@ def enable(path: str | os.PathLike | None) -> None:
         _DIR = None
         return
     _DIR = Path(path).expanduser()
+    _prune(_DIR, max_bytes)
+
+
+def _prune(directory: Path, max_bytes: int) -> None:
+    """Delete the least recently used programs until the directory holds at most ``max_bytes``."""
+    files = []
+    for p in directory.glob(f"*{_SUFFIX}"):
+        try:
+            st = p.stat()
+        except OSError:  # deleted meanwhile by another process
+            continue
+        files.append((st.st_mtime, st.st_size, p))
+    total = sum(size for _, size, _ in files)
+    for _, size, p in sorted(files, key=lambda f: f[0]):
+        if total <= max_bytes:
+            break
+        p.unlink(missing_ok=True)
+        total -= size
 
 
 def directory() -> Path | None:
@@ -155,6 +180,10 @@ def _load_or_export(key: str, jitted, args, kwargs, statics) -> Callable:
         try:
             exported = jax.export.deserialize(bytearray(path.read_bytes()))
             _STATS["hits"] += 1
+            try:
+                os.utime(path)  # used now: pruned last
+            except OSError:
+                pass
             return jax.jit(exported.call)
         except Exception as e:  # a truncated or foreign file: trace again
             _STATS["errors"] += 1

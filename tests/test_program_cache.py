@@ -171,3 +171,29 @@ def test_a_call_during_prepare_on_another_thread_waits_for_it(cache_dir, rng):
     thread.join()
     assert len(traces) == 1
     np.testing.assert_array_equal(np.asarray(out), np.asarray(x * 3.0))
+
+
+def test_enable_prunes_the_least_recently_used_programs(tmp_path, rng):
+    import os
+
+    directory = tmp_path / "programs"
+    program_cache.enable(directory)
+    try:
+        f = program_cache.stage(_scaled, static_argnames=("factor",))
+        x = jnp.asarray(rng.standard_normal((3, 4)), jnp.float32)
+        paths = {}
+        for factor in (1, 2, 3):
+            before = set(directory.glob("*.jaxexport"))
+            f(x, factor=factor, offset=0.5)
+            (paths[factor],) = set(directory.glob("*.jaxexport")) - before
+        for age, factor in enumerate((3, 2, 1)):  # last used: factor 3 longest ago
+            os.utime(paths[factor], (1e9 + 1000 * age, 1e9 + 1000 * age))
+        # Reading a program from disk marks it used, so factor 2's is now the oldest.
+        program_cache.stage(_scaled, static_argnames=("factor",))(x, factor=3, offset=0.5)
+        keep = paths[1].stat().st_size + paths[3].stat().st_size
+        program_cache.enable(directory, max_bytes=keep)
+        assert set(directory.glob("*.jaxexport")) == {paths[1], paths[3]}
+        program_cache.enable(directory, max_bytes=0)
+        assert not list(directory.glob("*.jaxexport"))
+    finally:
+        program_cache.enable(None)
