@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sensorimotor_jax.counts import _CARRY_BITS, counts_from_total
+from sensorimotor_jax.counts import _join_words, counts_from_total
 from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import ModelFileError, _read_npz, atomic_savez
 
@@ -165,9 +165,7 @@ def load_checkpoint(run_dir: str | os.PathLike, config: dict, *, backend: str = 
     if "counts" in z:  # version 1
         total = z["counts"]
     else:
-        total = z["counts_low"].astype(np.int64)
-        if "counts_high" in z:
-            total += z["counts_high"].astype(np.int64) << _CARRY_BITS
+        total = _join_words(z["counts_low"], z.get("counts_high"))
     counts = counts_from_total(total, tuple(int(n) for n in z["n_states"]), backend=backend)
     progress = Progress(int(z["env"]), int(z["chunk"]), counts, int(z["n_uniform"]), int(z["n_views"]))
     log.info("resuming from %s at environment %d, chunk %d", path, progress.env, progress.chunk)

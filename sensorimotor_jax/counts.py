@@ -445,9 +445,14 @@ def _carry(state: CountsState) -> CountsState:
 
 def counts_total(state: CountsState) -> np.ndarray:
     """The exact totals as a (Q, S, S) int64 NumPy array."""
-    total = np.asarray(state.low).astype(np.int64)
-    if state.high is not None:
-        total += np.asarray(state.high).astype(np.int64) << _CARRY_BITS
+    return _join_words(state.low, state.high)
+
+
+def _join_words(low, high) -> np.ndarray:
+    """int64 totals from the accumulator's int32 words (``high`` may be None)."""
+    total = np.asarray(low).astype(np.int64)
+    if high is not None:
+        total += np.asarray(high).astype(np.int64) << _CARRY_BITS
     return total
 
 
