@@ -1,7 +1,7 @@
 """Exactness checks of the kernels against independent NumPy references, on any backend.
 
 * counts: every backend of :func:`transition_counts` (numba, onehot, scatter) and the
-  chunked :func:`counts_update` path against the blocked NumPy bincount, on random
+  chunked :meth:`Counter.update` path against the blocked NumPy bincount, on random
   states of the paper's layout (the one-hot matrices run on the accelerator when there
   is one);
 * MI: jitted float32 :func:`normalized_mutual_information` against float64 NumPy, on the
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import lean_numpy_pipeline as lean
-from sensorimotor_jax.counts import BACKENDS, counts_init, counts_total, counts_update, transition_counts
+from sensorimotor_jax.counts import BACKENDS, counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.retina import RetinaLayout
 
@@ -59,13 +59,14 @@ def check_counts(t: int, seed: int = 0) -> list[dict]:
             ok, err = False, f"{type(e).__name__}: {e}"
         out.append({"check": f"transition_counts backend={backend} vs blocked bincount", "T": t, "exact": ok,
                     "seconds": time.perf_counter() - t0, "error": err})
-    # The chunked accumulation (counts_update), uneven chunks, vs one call.
-    state = counts_init(n_states, q)
+    # The chunked accumulation (Counter.update), uneven chunks, vs one call.
+    c = counter(n_states, q)
+    state = c.init()
     edges = [0, t // 7, t // 3, t // 2 + 1, t]
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        state = counts_update(state, pre[lo:hi], post[lo:hi], motor[lo:hi])
-    out.append({"check": f"counts_update in 4 uneven chunks (backend={state.backend}) vs blocked bincount", "T": t,
-                "exact": bool(np.array_equal(counts_total(state), ref))})
+        state = c.update(state, pre[lo:hi], post[lo:hi], motor[lo:hi])
+    out.append({"check": f"Counter.update in 4 uneven chunks (backend={c.name}) vs blocked bincount", "T": t,
+                "exact": bool(np.array_equal(c.total(state), ref))})
     # Weighted rows (as the pipeline counts distinct saccades), some past one bf16 digit, vs
     # the bincount of the rows repeated.
     tw = max(t // 50, 1)

@@ -8,7 +8,7 @@ Stages (``--stages``, comma separated; default all), one module each in
   ``KMeans`` one RF at a time, on the same samples;
 * ``exploration``: :func:`explore_chunk` vs the lean NumPy chunk, its two halves alone, one
   environment's :func:`state_map`, and :func:`explore` as the pipeline calls it;
-* ``counts``: :func:`transition_counts` and the pipeline's ``counts_update`` path vs the
+* ``counts``: :func:`transition_counts` and the pipeline's ``Counter.update`` path vs the
   blocked NumPy bincount, on realistic and on random states, and the other backends;
 * ``information``: jitted :func:`normalized_mutual_information` vs vectorised float64 NumPy;
 * ``search``: :func:`search_policy` + :func:`run_search` vs NumPy;

@@ -52,13 +52,22 @@ run:
   # auto: look states up in a map of every retina position of each environment when that
   # needs fewer views than the saccades (same transitions); true / false: always / never.
   state_map: auto
+  # GiB the counts table may take; a run whose (Q, S, S) table needs more streams it:
+  # transitions spooled to the run dir, counted one slab of saccades at a time, the
+  # counts written to counts.zarr (one chunk per saccade) instead of into model.npz.
+  counts_memory_gb: 1.0
   # The app's:
   checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
   progress_bar: null     # null: only on a terminal
   figures: true
-  # Call jax.distributed.initialize() first (one process per host, e.g. one SLURM task per
-  # node); with devices=0 the mesh then spans every host's devices.
-  distributed: false
+  # Several processes, one run (one process per host or GPU, e.g. SLURM tasks): each calls
+  # jax.distributed.initialize() first; with devices=0 the mesh then spans every process's
+  # devices. Only process 0 writes files. The last three null: detected (SLURM, Open MPI, TPU).
+  distributed:
+    enabled: false
+    coordinator_address: null  # host:port of process 0, e.g. 127.0.0.1:12345
+    num_processes: null
+    process_id: null           # 0 .. num_processes - 1
   # Compiled XLA programs are kept here, so that every run after the first skips
   # compilation. null: no cache.
   compilation_cache: ~/.cache/sensorimotor_jax/xla

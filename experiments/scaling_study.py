@@ -10,7 +10,12 @@ the second, warm-cache run is reported (``compile_s`` is the difference). Four s
 * ``saccade_set``: layer1 against all, on 7x7 and 9x9;
 * ``saccades``: 7x7 with 5e3 to 4e4 saccades per environment;
 * ``devices``: 7x7 on 1 and 2 devices (forced host devices on a CPU);
+* ``streaming``: peak memory against Q at a fixed ``run.counts_memory_gb`` (9x9, 11x11
+  and 15x15, layer1 and all saccades): the counts are streamed in slabs of saccades, so
+  the peak should not grow with Q;
 * ``counting_kernel``: the counting kernel alone, against A and T.
+
+``--series a,b`` runs only those series.
 
 Writes DIR/scaling.csv, DIR/scaling.json and DIR/scaling_<series>.png.
 """
@@ -79,7 +84,7 @@ def counting_kernel_series(quick: bool) -> list[dict]:
     """
     import numpy as np
 
-    from sensorimotor_jax.counts import counts_init, counts_update
+    from sensorimotor_jax.counts import counter
     from sensorimotor_jax.retina import RetinaLayout, saccade_set
 
     layouts = {7: RetinaLayout(), 9: RetinaLayout(9, 12, (1, 2, 3, 4, 6), (60, 30, 20, 15, 10)),
@@ -95,25 +100,35 @@ def counting_kernel_series(quick: bool) -> list[dict]:
         post = rng.integers(0, n[None, :], size=(t, lay.n_rf)).astype(np.int32)
         q = len(saccade_set(lay, "layer1"))
         motor = rng.integers(0, q, size=t).astype(np.int32)
-        state = counts_update(counts_init(lay.rf_n_states, q), pre[:10], post[:10], motor[:10])  # compile
+        c = counter(lay.rf_n_states, q)
+        state = c.update(c.init(), pre[:10], post[:10], motor[:10])  # compile
         best = float("inf")
         for _ in range(3):
             t0 = time.perf_counter()
-            state = counts_update(state, pre, post, motor, validate=False)
+            state = c.update(state, pre, post, motor, validate=False)
             best = min(best, time.perf_counter() - t0)
         increments = t * lay.n_rf**2
-        rows.append({"series": "counting_kernel", "backend": state.backend, "grid": grid, "n_rf": lay.n_rf,
+        rows.append({"series": "counting_kernel", "backend": c.name, "grid": grid, "n_rf": lay.n_rf,
                      "n_saccades": t, "increments": increments, "time_counts": best,
                      "ns_per_increment": 1e9 * best / increments})
         print("   ", rows[-1], flush=True)
     return rows
 
 
+def _plot(rows: list[dict], path: Path, **kw) -> None:
+    """plot_sweep, for a series that was run (``--series`` may leave some out)."""
+    if rows:
+        plot_sweep(rows, path, **kw)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="docs/scaling")
     p.add_argument("--quick", action="store_true", help="fewer saccades and points (minutes, not tens of minutes)")
+    p.add_argument("--series", default=None, help="comma-separated series to run (default: all)")
+    p.add_argument("--counts-memory-gb", type=float, default=0.25, help="the streaming series' run.counts_memory_gb")
     args = p.parse_args(argv)
+    wanted = None if args.series is None else set(args.series.split(","))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = 2000 if args.quick else 10_000
@@ -131,10 +146,18 @@ def main(argv=None) -> int:
     for d in (1, 2):
         plan.append(("devices", {"grid": 7, "devices": d}, [f"run.devices={d}", "run.counts_backend=scatter"],
                      {"XLA_FLAGS": f"--xla_force_host_platform_device_count={d}"}))
-    rows = counting_kernel_series(args.quick)
+    for g in (9,) if args.quick else (9, 11, 15):
+        for kind in ("layer1", "all"):
+            plan.append(("streaming", {"grid": g, "n_rf": g * g, "saccades": kind},
+                         RETINAS[g] + [f"saccades={kind}", f"run.counts_memory_gb={args.counts_memory_gb}"], None))
+    if wanted is not None:
+        plan = [item for item in plan if item[0] in wanted]
+    rows = counting_kernel_series(args.quick) if wanted is None or "counting_kernel" in wanted else []
     for series, keys, overrides, env_vars in plan:
         print(f"[{series}] {keys} ...", flush=True)
         row = {"series": series, "n_saccades": n, "saccades": "layer1", **keys}
+        if series == "streaming":
+            row["n_motors"] = {"layer1": 8}.get(keys["saccades"], keys["n_rf"] - 1)
         row.update(measure(base + overrides, env_vars=env_vars))
         row["exploration_us_per_saccade"] = 1e6 * row["time_exploration"] / (2 * row["n_saccades"])
         print("   ", {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
@@ -145,22 +168,27 @@ def main(argv=None) -> int:
         return [r for r in rows if r["series"] == name or (name == "saccade_set" and
                                   r["series"] == "rfs" and r["grid"] in (7, 9))]
     stages = [f"time_{k}" for k in STAGES]
-    plot_sweep(series_of("rfs"), out / "scaling_rfs.png", x="n_rf", series=stages + ["wall_s"],
+    _plot(series_of("rfs"), out / "scaling_rfs.png", x="n_rf", series=stages + ["wall_s"],
                title="time vs number of RFs (layer-1 saccades)", ylabel="seconds")
-    plot_sweep(series_of("rfs"), out / "scaling_rfs_memory.png", x="n_rf", series=["peak_rss_mib"],
+    _plot(series_of("rfs"), out / "scaling_rfs_memory.png", x="n_rf", series=["peak_rss_mib"],
                title="peak memory vs number of RFs", ylabel="MiB")
-    plot_sweep(series_of("saccade_set"), out / "scaling_saccade_set.png", x="n_rf",
+    _plot(series_of("saccade_set"), out / "scaling_saccade_set.png", x="n_rf",
                series=["time_exploration", "wall_s", "peak_rss_mib"], group="saccades",
                title="layer1 vs all saccades")
-    plot_sweep(series_of("saccades"), out / "scaling_saccades.png", x="n_saccades",
+    _plot(series_of("saccades"), out / "scaling_saccades.png", x="n_saccades",
                series=["time_exploration", "wall_s"], title="time vs saccades per environment", ylabel="seconds")
+    if series_of("streaming"):
+        _plot(series_of("streaming"), out / "scaling_streaming_memory.png", x="n_motors",
+                   series=["peak_rss_mib"], group="grid",
+                   title=f"peak memory vs Q, counts streamed (run.counts_memory_gb={args.counts_memory_gb})",
+                   ylabel="MiB")
     kernel = [r for r in rows if r["series"] == "counting_kernel"]
-    plot_sweep([r for r in kernel if r["n_saccades"] == 20_000], out / "scaling_counts_rfs.png", x="n_rf",
+    _plot([r for r in kernel if r["n_saccades"] == 20_000], out / "scaling_counts_rfs.png", x="n_rf",
                series=["time_counts"], title="counting 2e4 saccades vs RFs",
                ylabel="seconds", logx=True)
-    plot_sweep([r for r in kernel if r["grid"] == 7], out / "scaling_counts_saccades.png", x="n_saccades",
+    _plot([r for r in kernel if r["grid"] == 7], out / "scaling_counts_saccades.png", x="n_saccades",
                series=["time_counts"], title="counting vs saccades (7x7)", ylabel="seconds", logx=True)
-    plot_sweep(series_of("devices"), out / "scaling_devices.png", x="devices",
+    _plot(series_of("devices"), out / "scaling_devices.png", x="devices",
                series=["time_exploration", "wall_s"], title="time vs devices (CPU host devices)", ylabel="seconds")
     print(f"wrote {out}")
     return 0

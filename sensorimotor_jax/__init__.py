@@ -2,10 +2,9 @@
 
 from sensorimotor_jax.counts import (
     BACKENDS,
+    Counter,
     CountsState,
-    counts_init,
-    counts_total,
-    counts_update,
+    counter,
     transition_counts,
 )
 from sensorimotor_jax.environment import make_environments, noise_environment, squares_environment
@@ -25,6 +24,7 @@ __version__ = "0.1.0"
 __all__ = [
     "BACKENDS",
     "BlockStatistics",
+    "Counter",
     "CountsState",
     "ExperimentConfig",
     "KMeansState",
@@ -37,9 +37,7 @@ __all__ = [
     "Sensor",
     "benjamini_yekutieli",
     "block_statistics",
-    "counts_init",
-    "counts_total",
-    "counts_update",
+    "counter",
     "coupled_targets",
     "continuity_map",
     "coupling_metrics",

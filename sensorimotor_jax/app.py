@@ -3,17 +3,29 @@
 A thin layer over :func:`sensorimotor_jax.pipeline.run`: it builds the config, resumes
 from a checkpoint in the run dir if there is one, runs, and writes ``results.json``,
 ``model.npz``, ``fig3.png`` and ``fig4.png`` (the log is written by Hydra).
+
+With ``run.distributed.enabled=true`` several processes (one per host or GPU) run the
+same experiment together: each joins the others before anything touches a device, the
+exploration's mesh spans all their devices, and every process computes the same
+metrics. Only process 0 (the writer) locks the run dir and writes into it; the others
+write nothing but their log, ``process_<i>.log`` (Hydra's ``.hydra/`` records are
+written by every process, with the same content up to their own overrides).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
+import hashlib
 import importlib
 import json
 import logging
+import logging.handlers
 import os
 import platform
+import shutil
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -22,6 +34,7 @@ from typing import NoReturn
 
 import hydra
 import jax
+import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
 from hydra.experimental.callback import Callback
@@ -29,7 +42,7 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from sensorimotor_jax import program_cache
+from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointWriter, load_checkpoint
 from sensorimotor_jax.model_file import Model, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
@@ -122,14 +135,53 @@ def experiment_config(cfg: DictConfig) -> ExperimentConfig:
 
 
 def run_options(cfg: DictConfig) -> RunOptions:
-    """The library's :class:`RunOptions` from the config's ``run`` node."""
+    """The library's :class:`RunOptions` from the config's ``run`` node.
+
+    With several processes, ``run.devices`` must be 0 (every device of every process), 1
+    (each process computes alone) or the number of devices of all of them: a mesh of the
+    first few devices would leave some processes out.
+    """
     options = RunOptions(
         counts_backend=_str(cfg, "run.counts_backend"),
         devices=_int(cfg, "run.devices"),
         state_map=_auto_bool(_value(cfg, "run.state_map"), "run.state_map"),
+        counts_memory_gb=_value(cfg, "run.counts_memory_gb"),
     )
     check_options(options)
+    if distributed.process_count() > 1 and options.devices not in (0, 1, jax.device_count()):
+        raise ValueError(
+            f"run.devices = {options.devices}, but with {distributed.process_count()} processes the mesh must span "
+            f"all {jax.device_count()} devices: use run.devices=0 (or 1, every process computing alone)."
+        )
     return options
+
+
+DISTRIBUTED_KEYS = ("enabled", "coordinator_address", "num_processes", "process_id")
+
+
+def distributed_settings(cfg: DictConfig) -> tuple[bool, str | None, int | None, int | None]:
+    """``(enabled, coordinator_address, num_processes, process_id)`` from ``run.distributed``, checked.
+
+    Raises:
+      ValueError: naming the key: the old boolean form, an unknown key, a non-boolean
+        ``enabled``, or settings that cannot form a cluster
+        (:func:`sensorimotor_jax.distributed.check_settings`).
+    """
+    node = _value(cfg, "run.distributed")
+    if not isinstance(node, DictConfig):
+        raise ValueError(f"run.distributed must be a node; got {node!r}. Use run.distributed.enabled=true (with "
+                         f"run.distributed.coordinator_address, num_processes and process_id, or none of them "
+                         f"to detect the cluster).")
+    unknown = sorted(set(node) - set(DISTRIBUTED_KEYS))
+    if unknown:
+        raise ValueError(f"run.distributed.{unknown[0]} is not a setting; the settings are {DISTRIBUTED_KEYS}.")
+    enabled = _bool(cfg, "run.distributed.enabled")
+    address = _value(cfg, "run.distributed.coordinator_address")
+    n, pid = (None if _value(cfg, f"run.distributed.{k}") is None else _int(cfg, f"run.distributed.{k}")
+              for k in ("num_processes", "process_id"))
+    if enabled:
+        distributed.check_settings(address, n, pid)
+    return enabled, address, n, pid
 
 
 def science_fingerprint(cfg: DictConfig) -> dict:
@@ -138,19 +190,21 @@ def science_fingerprint(cfg: DictConfig) -> dict:
 
 
 def save_results(
-    result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True, t_start: float | None = None
+    result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True, t_start: float | None = None,
+    write: bool = True,
 ) -> dict:
     """Write model.npz, the figures and results.json into ``out_dir``; return the JSON dict.
 
     ``t_start`` (a ``time.perf_counter()`` value) adds ``timings["total"]``, up to the JSON.
+    ``write=False`` (a process other than the writer) only builds the dict.
     """
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
     # The model file is written (and fsynced) on a thread while the figures are drawn.
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        saved = pool.submit(save_model, out_dir / "model.npz", model)
+        saved = pool.submit(save_model, out_dir / "model.npz", model) if write else None
         timings = dict(result.timings)
-        if figures:
+        if figures and write:
             from sensorimotor_jax import plots
 
             t0 = time.perf_counter()
@@ -162,7 +216,8 @@ def save_results(
                 plot_feature_matches(result.grounding["feature_matches"], out_dir / "fig_features.png")
                 plots.plot_visual_field_maps(result, out_dir / "fig_maps.png")
             timings["figures"] = time.perf_counter() - t0
-        saved.result()
+        if saved is not None:
+            saved.result()
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,
@@ -176,13 +231,15 @@ def save_results(
             "jax": jax.__version__,
             "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()],
+            "processes": jax.process_count(),
             "python": platform.python_version(),
             "counts_backend": result.options.counts_backend,
         },
     }
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
-    (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
+    if write:
+        (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
     return payload
 
 
@@ -191,32 +248,61 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
 
     Resumes from ``out_dir/checkpoint.npz`` when it exists and was written by a run with
     the same science (any ``run`` options). Returns the results.json payload.
+
+    Under ``jax.distributed`` every process calls this with the same config: they all
+    compute (and return) the same payload, but only process 0 writes files; every process
+    reads the checkpoint, and they check that they resume from the same one.
     """
     t_start = time.perf_counter()
     config, options, seed = experiment_config(cfg), run_options(cfg), run_seed(cfg)
+    # A streamed run's spool and counts store: the run dir's, or a private one off process 0.
+    private = None if distributed.is_writer() else Path(tempfile.mkdtemp(prefix="sensorimotor_jax-"))
+    options = dataclasses.replace(options, work_dir=str(out_dir if private is None else private))
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
+    write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
     fingerprint = science_fingerprint(cfg)
-    _remove_temporary_files(out_dir)
-    restored = load_checkpoint(out_dir, fingerprint, backend=options.counts_backend, layout=config.layout,
+    if write:
+        _remove_temporary_files(out_dir)
+    restored = load_checkpoint(out_dir, fingerprint, layout=config.layout,
                                n_motors=len(saccade_set(config.layout, config.saccades)),
                                n_environments=config.n_environments, n_saccades=config.n_saccades,
                                chunk_size=config.chunk_size)
     resume, prototypes = restored if restored is not None else (None, None)
+    distributed.same_on_every_process(
+        _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
+        f"must see the same run dir (a shared filesystem)")
     warm = warmup(config, options, fit_prototypes=prototypes is None)
-    if figures:  # import matplotlib while the run computes, not after it (not a daemon: see _fail)
+    if figures and write:  # import matplotlib while the run computes, not after it (not a daemon: see _fail)
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
-    writer = CheckpointWriter(out_dir, fingerprint)
+    writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
+    # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
+    saving = every >= 0 and write
     with writer:
         result = run(config, jax.random.key(seed), options=options, resume=resume, prototypes=prototypes,
-                     on_progress=(lambda p, _done, protos: writer.save(p, protos)) if every >= 0 else None,
-                     progress_every=every if every > 0 else None, progress_bar=progress_bar, warm=warm)
-    payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start)
-    (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
-    log.info("wrote %s", out_dir)
+                     on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
+                     progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
+                     warm=warm)
+    payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write)
+    if private is not None:
+        shutil.rmtree(private, ignore_errors=True)
+    if write:
+        (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
+        log.info("wrote %s", out_dir)
     return payload
+
+
+def _resume_digest(resume, prototypes) -> np.ndarray:
+    """(4,) int32 digest of what a run resumes from (zeros for a fresh start), to compare across processes."""
+    if resume is None:
+        return np.zeros(4, np.int32)
+    h = hashlib.sha256(repr((resume.env, resume.chunk, resume.n_uniform, resume.n_views)).encode())
+    h.update(np.ascontiguousarray(resume.counts, np.int64).tobytes())  # the checkpoint's totals
+    for p in prototypes:
+        h.update(np.ascontiguousarray(p, np.float32).tobytes())
+    return np.frombuffer(h.digest()[:16], np.int32).copy()
 
 
 def _remove_temporary_files(out_dir: Path) -> None:
@@ -313,7 +399,10 @@ class RunGuard(Callback):
         try:
             HydraConfig.instance().set_config(config)
             out_dir = str(OmegaConf.select(config, "hydra.run.dir"))
+            several = OmegaConf.select(config, "run.distributed.enabled") is True
         except Exception:  # an unusual run dir: main() takes the lock instead
+            return
+        if several:  # which process writes is known once they have joined: main() locks on process 0
             return
         try:
             _lock(out_dir)
@@ -339,15 +428,60 @@ class RunGuard(Callback):
               f"have the details); the other jobs finished.")
 
 
-def _initialize_distributed() -> None:
+def _lock_on_writer(out_dir: Path) -> RunDirLock | None:
+    """The run dir's lock, taken by the writer (process 0) alone; None on the other processes.
+
+    With several processes, all of them learn whether process 0 got it (a collective), so
+    that none goes on alone: the others then stop with an error as well.
+    """
+    lock, error = None, None
+    if distributed.is_writer():
+        try:
+            lock = _lock(out_dir)
+        except (ValueError, OSError) as e:
+            error = e
+    if not distributed.agree_with_writer(error is None):
+        if error is not None:
+            raise error
+        raise ValueError(f"process 0 could not take the run dir {out_dir} (its log says why), so this process "
+                         f"stops too.")
+    return lock
+
+
+def _join_processes(cfg: DictConfig, out_dir: Path) -> None:
+    """Join the other processes when ``run.distributed.enabled`` (before anything touches a
+    device; see :func:`sensorimotor_jax.distributed.initialize`). A non-writer's log then
+    moves from Hydra's file in the run dir to ``process_<i>.log`` there; until this
+    process knows its index, what it logs for that file is held back."""
+    settings = distributed_settings(cfg)
+    if not settings[0]:
+        return
+    root = logging.getLogger()
+    files = [h for h in root.handlers
+             if isinstance(h, logging.FileHandler) and Path(h.baseFilename).parent == out_dir.resolve()]
+    held = logging.handlers.MemoryHandler(capacity=1 << 20, flushLevel=logging.CRITICAL + 1)  # flushed below
+    for handler in files:
+        root.removeHandler(handler)
+    root.addHandler(held)
     try:
-        jax.distributed.initialize()
-    except Exception as e:
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ValueError(
-            f"run.distributed=true, but jax.distributed.initialize() found no cluster ({first}). On one machine, run "
-            f"without run.distributed=true; on a cluster, launch one process per host (e.g. SLURM tasks)."
-        ) from None
+        distributed.initialize(*settings)
+    finally:
+        root.removeHandler(held)
+        targets = files
+        if not distributed.is_writer():
+            targets = []
+            for handler in files:
+                own = logging.FileHandler(out_dir / f"process_{jax.process_index()}.log")
+                own.setFormatter(handler.formatter)
+                own.setLevel(handler.level)
+                handler.close()
+                targets.append(own)
+        for handler in targets:
+            root.addHandler(handler)
+            for record in held.buffer:
+                if record.levelno >= handler.level:
+                    handler.handle(record)
+        held.close()
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
@@ -357,16 +491,18 @@ def main(cfg: DictConfig) -> float:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     single = HydraConfig.get().mode == RunMode.RUN
     try:
-        lock = _lock(out_dir)
-        if lock.describe_stale():
+        _join_processes(cfg, out_dir)  # before anything touches a device; a no-op unless run.distributed.enabled
+        if distributed.process_count() > 1:
+            log.info("%s", distributed.describe())
+        lock = _lock_on_writer(out_dir)
+        if lock is not None and lock.describe_stale():
             log.warning("%s", lock.describe_stale())
         try:
             enable_caches(cfg)
-            if _bool(cfg, "run.distributed"):  # one process per host; SLURM/MPI environments are detected by JAX
-                _initialize_distributed()
             payload = run_from_config(cfg, out_dir)
         finally:
-            lock.release()
+            if lock is not None:
+                lock.release()
     except Exception as e:
         message = error_message(e)
         if single:
@@ -375,11 +511,16 @@ def main(cfg: DictConfig) -> float:
             _fail(message)
         # A multirun goes on with its other jobs; RunGuard reports the failures at the end.
         log.exception("job failed")
-        _record_failure(out_dir, message or f"{type(e).__name__}: {e}", traceback.format_exc())
+        if distributed.is_writer():
+            _record_failure(out_dir, message or f"{type(e).__name__}: {e}", traceback.format_exc())
         return float("nan")
-    (out_dir / ERROR_NAME).unlink(missing_ok=True)
+    if distributed.is_writer():
+        (out_dir / ERROR_NAME).unlink(missing_ok=True)
     m = payload["metrics"]
     log.info("structure_recovery=%.4f search_success_rate=%.4f uncoupled_mi_mean=%.4f",
              m["structure_recovery"], m["search_success_rate"], m["uncoupled_mi_mean"])
+    if distributed.process_count() > 1:  # every process computed them; the same, exactly
+        log.info("metrics of process %d of %d: %s", jax.process_index(), distributed.process_count(),
+                 json.dumps(m, sort_keys=True))
     _single_run_done = single
     return float(m["structure_recovery"])

@@ -2,8 +2,12 @@
 
 A checkpoint is ``checkpoint.npz`` in the run dir, holding the exploration
 :class:`~sensorimotor_jax.exploration.Progress` (next environment and chunk, the exact
-count totals as the accumulator's int32 low and high words, the uniform-view tally), the
-K-means prototypes, and a fingerprint of the configuration. Resuming with another
+count totals, the uniform-view tally), the K-means prototypes, and a fingerprint of the
+configuration. The totals are a (Q, S, S) integer array: a
+:class:`~sensorimotor_jax.counts.Counter` gives them (``total``) and takes them back
+(``restore``). A streamed run's checkpoint holds instead its
+:class:`~sensorimotor_jax.streaming.SpoolState` (the rows and weights spooled per slab);
+its transitions are in the spool's files in the run dir. Resuming with another
 configuration is refused.
 """
 
@@ -18,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sensorimotor_jax.counts import _join_words, counts_from_total
 from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import ModelFileError, _Members, atomic_savez
 from sensorimotor_jax.npz_reader import NpzError, NpzReader
 from sensorimotor_jax.retina import RetinaLayout
+from sensorimotor_jax.streaming import SpoolState
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +40,9 @@ __all__ = [
 ]
 
 CHECKPOINT_NAME = "checkpoint.npz"
-CHECKPOINT_VERSION = 2  # 2: counts as the accumulator's int32 words; 1: int64 totals (still read)
+# 3: "counts", the totals in the narrowest of int32 / int64; 2: the accumulator's int32
+# words; 1: int64 totals (all still read).
+CHECKPOINT_VERSION = 3
 
 
 class CheckpointMismatch(ValueError):
@@ -48,13 +54,18 @@ def fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def save_checkpoint(run_dir: str | os.PathLike, progress: Progress, prototypes, config: dict) -> Path:
+def save_checkpoint(
+    run_dir: str | os.PathLike, progress: Progress, prototypes, config: dict, n_states: tuple[int, ...]
+) -> Path:
     """Write the exploration state atomically (temporary file, fsync, rename).
+
+    ``progress.counts`` is the (Q, S, S) integer totals (``Counter.total`` of the state),
+    ``n_states`` the per-RF numbers of states.
 
     Raises:
       FileWriteError: the checkpoint could not be written; the previous one is intact.
     """
-    return atomic_savez(Path(run_dir) / CHECKPOINT_NAME, _checkpoint_arrays(progress, prototypes, config))
+    return atomic_savez(Path(run_dir) / CHECKPOINT_NAME, _checkpoint_arrays(progress, prototypes, config, n_states))
 
 
 class CheckpointWriter:
@@ -67,14 +78,14 @@ class CheckpointWriter:
     :meth:`close` before reading or deleting the checkpoint.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, config: dict):
+    def __init__(self, run_dir: str | os.PathLike, config: dict, n_states: tuple[int, ...]):
         self.path = Path(run_dir) / CHECKPOINT_NAME
-        self.config = config
+        self.config, self.n_states = config, tuple(int(n) for n in n_states)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
 
     def save(self, progress: Progress, prototypes) -> None:
-        arrays = _checkpoint_arrays(progress, prototypes, self.config)
+        arrays = _checkpoint_arrays(progress, prototypes, self.config, self.n_states)
         self.wait()
         # Not a daemon: an exit while a daemon thread is inside C code can abort the interpreter.
         self._thread = threading.Thread(target=self._write, args=(arrays,), name="checkpoint")
@@ -107,7 +118,24 @@ class CheckpointWriter:
             self._thread.join()
 
 
-def _checkpoint_arrays(progress: Progress, prototypes, config: dict) -> dict:
+def _checkpoint_arrays(progress: Progress, prototypes, config: dict, n_states) -> dict:
+    if isinstance(progress.counts, SpoolState):  # a streamed run: its transitions are in the spool's files
+        return {**_common_arrays(progress, prototypes, config, n_states),
+                "spool_rows": np.array(progress.counts.rows, np.int64),
+                "spool_weight": np.array(progress.counts.weight, np.int64)}
+    if isinstance(progress.counts, tuple):  # e.g. a CountsState
+        raise ValueError(f"progress.counts must be the (Q, S, S) integer totals (Counter.total of the state); got a "
+                         f"{type(progress.counts).__name__}.")
+    total = np.asarray(progress.counts)
+    if total.ndim != 3 or not np.issubdtype(total.dtype, np.integer) or total.shape[1] != sum(n_states):
+        raise ValueError(f"progress.counts must be the (Q, S, S) integer totals (Counter.total) with S = "
+                         f"sum(n_states) = {sum(n_states)}; got {total.dtype} of shape {total.shape}.")
+    # Copied here, so the caller may go on counting while the file is written.
+    dtype = np.int32 if total.max(initial=0) <= np.iinfo(np.int32).max else np.int64
+    return {**_common_arrays(progress, prototypes, config, n_states), "counts": np.array(total, dtype)}
+
+
+def _common_arrays(progress: Progress, prototypes, config: dict, n_states) -> dict:
     arrays = {
         "checkpoint_version": np.int64(CHECKPOINT_VERSION),
         "config_json": np.asarray(json.dumps(config, sort_keys=True, default=str)),
@@ -116,13 +144,8 @@ def _checkpoint_arrays(progress: Progress, prototypes, config: dict) -> dict:
         "chunk": np.int64(progress.chunk),
         "n_uniform": np.int64(progress.n_uniform),
         "n_views": np.int64(progress.n_views),
-        "n_states": np.asarray(progress.counts.n_states, np.int64),
-        # The accumulator's own int32 words (half the bytes of int64 totals): copied here,
-        # so the caller may go on updating its buffers while the file is written.
-        "counts_low": np.array(progress.counts.low, np.int32),
+        "n_states": np.asarray(n_states, np.int64),
     }
-    if progress.counts.high is not None:
-        arrays["counts_high"] = np.array(progress.counts.high, np.int32)
     for layer, p in enumerate(prototypes):
         arrays[f"prototypes_{layer}"] = np.array(p)
     return arrays
@@ -141,7 +164,7 @@ def _diff(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 
 def load_checkpoint(
-    run_dir: str | os.PathLike, config: dict, *, backend: str = "auto", layout: RetinaLayout | None = None,
+    run_dir: str | os.PathLike, config: dict, *, layout: RetinaLayout | None = None,
     n_motors: int | None = None, n_environments: int | None = None, n_saccades: int | None = None,
     chunk_size: int | None = None,
 ):
@@ -157,7 +180,6 @@ def load_checkpoint(
     Args:
       run_dir: the run directory.
       config: the current run's configuration (must match the checkpoint's).
-      backend: counts kernel for the restored :class:`~sensorimotor_jax.counts.CountsState`.
       layout: the run's retina: ``n_states`` must be its ``rf_n_states`` and the
         prototypes of layer l must have shape (A_l, N_l, d_l).
       n_motors: the run's number of saccades Q (the counts are (Q, S, S)).
@@ -165,7 +187,8 @@ def load_checkpoint(
         the position must lie in it and the counts hold exactly the saccades before it.
 
     Returns:
-      ``(progress, prototypes)``, or None when there is no checkpoint.
+      ``(progress, prototypes)`` with ``progress.counts`` the (Q, S, S) int64 totals (for
+      ``Counter.restore``), or None when there is no checkpoint.
 
     Raises:
       CheckpointMismatch: the checkpoint was written with another configuration.
@@ -182,7 +205,7 @@ def load_checkpoint(
     try:
         with NpzReader(path, "checkpoint") as npz:
             m = _Members(npz, path, "checkpoint")
-            progress, prototypes = _read_checkpoint(m, config, backend, layout, n_motors, schedule)
+            progress, prototypes = _read_checkpoint(m, config, layout, n_motors, schedule)
     except NpzError as e:
         raise ModelFileError(f"{path}: {str(e).rstrip('.')}. {hint}") from None
     except ModelFileError as e:
@@ -232,13 +255,13 @@ def _prototype_shapes(m: _Members, n_states: tuple[int, ...], layout: RetinaLayo
     return shapes
 
 
-def _read_checkpoint(m: _Members, config: dict, backend: str, layout, n_motors, schedule):
+def _read_checkpoint(m: _Members, config: dict, layout, n_motors, schedule):
     npz = m.npz
     if "checkpoint_version" not in npz:
         raise m.error("no checkpoint_version: not a checkpoint written by this library.")
     version = m.scalar("checkpoint_version", -(2**63))
-    if version not in (1, CHECKPOINT_VERSION):
-        raise m.error(f"unknown checkpoint version {version} (this library reads 1 and {CHECKPOINT_VERSION}).")
+    if version not in (1, 2, CHECKPOINT_VERSION):
+        raise m.error(f"unknown checkpoint version {version} (this library reads 1 to {CHECKPOINT_VERSION}).")
     _check_fingerprint(m, config)
 
     head = m.check("n_states", None, "i")
@@ -247,7 +270,9 @@ def _read_checkpoint(m: _Members, config: dict, backend: str, layout, n_motors, 
     n_states = tuple(int(n) for n in m.ints("n_states", None, np.int64, 1))
     if layout is not None and n_states != layout.rf_n_states:
         raise m.error(f"n_states {list(n_states)} does not match this run's retina {list(layout.rf_n_states)}.")
-    words = ("counts",) if version == 1 else ("counts_low", "counts_high")
+    if version == CHECKPOINT_VERSION and "spool_rows" in npz:
+        return _read_spooled(m, n_states, layout, schedule)
+    words = ("counts_low", "counts_high") if version == 2 else ("counts",)
     head = m.check(words[0], None, "i")
     s = sum(n_states)
     if len(head.shape) != 3 or head.shape[0] < 1 or head.shape[1:] != (s, s):
@@ -261,13 +286,43 @@ def _read_checkpoint(m: _Members, config: dict, backend: str, layout, n_motors, 
     m.only({"checkpoint_version", "config_json", "fingerprint", "env", "chunk", "n_uniform", "n_views", "n_states",
             *words, *(f"prototypes_{l}" for l in range(len(shapes)))})
 
-    env, chunk, n_uniform, n_views = (m.scalar(k) for k in ("env", "chunk", "n_uniform", "n_views"))
-    if version == 1:
+    env, chunk, n_uniform, n_views = _position(m)
+    if version != 2:
         total = m.ints("counts", None, np.int64, 0)
     else:
-        high = m.ints("counts_high", None, np.int32, 0) if "counts_high" in npz else None
-        total = _join_words(m.ints("counts_low", None, np.int32, 0), high)
-    n_seen = _saccades_counted(m, total, n_states)
+        total = m.ints("counts_low", None, np.int32, 0).astype(np.int64)
+        if "counts_high" in npz:
+            total += m.ints("counts_high", None, np.int32, 0).astype(np.int64) << 30
+    _check_position(m, (env, chunk, n_uniform, n_views), _saccades_counted(m, total, n_states), schedule)
+    prototypes = tuple(m.floats(f"prototypes_{l}", None) for l in range(len(shapes)))
+    return Progress(env, chunk, total, n_uniform, n_views), prototypes
+
+
+def _read_spooled(m: _Members, n_states, layout, schedule):
+    """A streamed run's checkpoint: the spool's rows and weights per slab (its transitions are in the files)."""
+    head = m.check("spool_rows", None, "i")
+    if len(head.shape) != 1 or head.shape[0] < 1:
+        raise m.error(f"spool_rows must be a list of slabs' row counts; got shape {head.shape}.")
+    m.check("spool_weight", head.shape, "i")
+    shapes = _prototype_shapes(m, n_states, layout)
+    m.only({"checkpoint_version", "config_json", "fingerprint", "env", "chunk", "n_uniform", "n_views", "n_states",
+            "spool_rows", "spool_weight", *(f"prototypes_{l}" for l in range(len(shapes)))})
+    rows, weight = m.ints("spool_rows", None, np.int64, 0), m.ints("spool_weight", None, np.int64, 0)
+    if (weight < rows).any():  # every spooled row has a weight of at least 1
+        raise m.error("spool_weight is below spool_rows for a slab: every spooled transition weighs at least 1.")
+    position = _position(m)
+    _check_position(m, position, int(weight.sum()), schedule)
+    prototypes = tuple(m.floats(f"prototypes_{l}", None) for l in range(len(shapes)))
+    return Progress(position[0], position[1], SpoolState(rows, weight), *position[2:]), prototypes
+
+
+def _position(m: _Members) -> tuple[int, int, int, int]:
+    return tuple(m.scalar(k) for k in ("env", "chunk", "n_uniform", "n_views"))
+
+
+def _check_position(m: _Members, position, n_seen: int, schedule) -> None:
+    """The position and the uniform-view tally fit ``n_seen`` counted saccades (and the schedule)."""
+    env, chunk, n_uniform, n_views = position
     if n_views != 2 * n_seen or n_uniform > n_views:
         raise m.error(f"n_views = {n_views} and n_uniform = {n_uniform} do not fit counts of {n_seen} saccades "
                       f"(n_views must be 2 x {n_seen}, n_uniform at most n_views).")
@@ -280,9 +335,6 @@ def _read_checkpoint(m: _Members, config: dict, backend: str, layout, n_motors, 
         if n_seen != env * n_sac + chunk * size:
             raise m.error(f"counts of {n_seen} saccades, but {env * n_sac + chunk * size} come before environment "
                           f"{env}, chunk {chunk} in this run.")
-    prototypes = tuple(m.floats(f"prototypes_{l}", None) for l in range(len(shapes)))
-    counts = counts_from_total(total, n_states, backend=backend)
-    return Progress(env, chunk, counts, n_uniform, n_views), prototypes
 
 
 def _saccades_counted(m: _Members, total: np.ndarray, n_states: tuple[int, ...]) -> int:

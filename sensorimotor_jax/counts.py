@@ -14,9 +14,11 @@ Kernels (``backend=``):
   matrix units, exact while a chunk has fewer than 2^24 saccades. The default on GPU/TPU.
 * ``"scatter"``: plain JAX ``.at[].add``; portable reference, jittable.
 
-Totals over many chunks are held in a :class:`CountsState` as two int32 arrays
+Totals over many batches: :func:`counter` gives the kernel's :class:`Counter`, whose
+``init`` / ``update`` / ``total`` are pure functions over a :class:`CountsState` of
+arrays only (as optax transformations are over their states): two int32 words per cell
 (``low`` and ``high``, value = high * 2^30 + low), so a cell stays exact far past 2^31
-without 64-bit JAX.
+without 64-bit JAX. The scatter and onehot counters work inside ``jit`` and ``lax.scan``.
 
 Bad input. Concrete arrays are checked (shapes, dtypes, ranges, weights) and refused with
 a ``ValueError``. Under ``jit`` only shapes and dtypes are known: there every kernel drops
@@ -41,10 +43,9 @@ from jaxtyping import Array, Int
 
 __all__ = [
     "BACKENDS",
+    "Counter",
     "CountsState",
-    "counts_init",
-    "counts_update",
-    "counts_total",
+    "counter",
     "default_backend",
     "device_mesh",
     "transition_counts",
@@ -196,7 +197,7 @@ def _check_structure(pre, post, motor, n_states, n_motors, allow_empty, weight) 
     if pre.shape[0] == 0 and not allow_empty:
         raise ValueError("pre, post and motor are empty (T = 0): there are no transitions to count.")
     if pre.shape[0] > _MAX_TOTAL:
-        raise ValueError("at most 2^31 - 2 transitions per call; split the data and use counts_update.")
+        raise ValueError("at most 2^31 - 2 transitions per call; split the data and use Counter.update.")
     for name, x in (("pre", pre), ("post", post), ("motor", motor)):
         if not _is_int_dtype(x.dtype):
             raise ValueError(f"{name} must be an integer array; got dtype {x.dtype}.")
@@ -542,7 +543,7 @@ def transition_counts(
     traced = any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight))
     if weight is not None and not isinstance(weight, jax.core.Tracer) and _total_weight(weight) > _MAX_TOTAL:
         raise ValueError("the weights sum to 2^31 - 1 or more, past int32 counts; split the data and use "
-                         "counts_update.")
+                         "Counter.update.")
     backend = _resolve(backend, mesh)
     if traced and backend == "numba":
         raise ValueError("the numba backend counts concrete host arrays and cannot run under jit or vmap; "
@@ -557,141 +558,246 @@ def transition_counts(
 
 # --------------------------------------------------------------------- accumulation
 class CountsState(NamedTuple):
-    """Running totals of transition counts over many batches.
+    """Running totals of transition counts: arrays only (a pytree), value = high * 2^30 + low.
 
     low: (Q, S, S) int32, the totals modulo 2^30 since the last carry (a NumPy array on
       the numba backend, a JAX array otherwise).
-    high: (Q, S, S) int32 multiples of 2^30, or None until the first carry.
-    since_carry: saccades added to ``low`` since its last carry; it bounds every cell.
-    n_seen: saccades counted in all.
-    backend: the resolved kernel name.
-    n_states: the per-RF numbers of states (A ints).
-    mesh: the device mesh the counting is split over, or None.
+    high: (Q, S, S) int32 multiples of 2^30.
+    since_carry: () int32, the weight added to ``low`` since its last carry (below 2^30);
+      it bounds every cell of ``low``.
+
+    Made, updated and read by a :class:`Counter` (see :func:`counter`).
     """
 
     low: Any
     high: Any
-    since_carry: int
-    n_seen: int
-    backend: str
-    n_states: tuple[int, ...]
-    mesh: Any = None
+    since_carry: Any
 
 
-def counts_init(
+class Counter:
+    """A counting backend, in the style of an optax transformation: pure functions over a
+    :class:`CountsState`, which holds arrays only.
+
+    ``state = c.init()``, then ``state = c.update(state, pre, post, motor)`` per batch, and
+    ``c.total(state)`` for the exact (Q, S, S) int64 totals. Made by :func:`counter`; one
+    subclass per kernel, each owning its exactness and its padding: a padded row
+    (motor = Q, weight 0) counts nothing, on every kernel.
+
+    Attributes:
+      name: the kernel (``"numba"``, ``"onehot"`` or ``"scatter"``).
+      n_states: the per-RF numbers of states (A ints).
+      n_motors: the number of saccades Q.
+      mesh: the device mesh every batch's saccades are split over, or None.
+    """
+
+    name = ""
+    jittable = True  # update works on traced batches and states (inside jit and lax.scan)
+
+    def __init__(self, n_states: tuple[int, ...], n_motors: int, mesh=None):
+        self.n_states, self.n_motors, self.mesh = n_states, n_motors, mesh
+        s = sum(n_states)
+        self.shape = (n_motors, s, s)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n_states={self.n_states}, n_motors={self.n_motors}, mesh={self.mesh})"
+
+    # What a kernel provides.
+    def _zeros(self):
+        return jnp.zeros(self.shape, jnp.int32)
+
+    def _add(self, low, pre, post, motor, weight):
+        """low + the batch's counts (``weight`` may be None); consumes ``low``."""
+        raise NotImplementedError
+
+    # The interface.
+    def init(self) -> CountsState:
+        """Zero totals."""
+        zeros = self._zeros()
+        xp = np if isinstance(zeros, np.ndarray) else jnp
+        return CountsState(zeros, xp.zeros_like(zeros), xp.zeros((), xp.int32))
+
+    def update(
+        self, state: CountsState, pre: Array, post: Array, motor: Array, *, weight: Array | None = None,
+        n_valid: int | None = None, validate: bool = True,
+    ) -> CountsState:
+        """Add a batch of transitions to the totals.
+
+        The state's buffers are consumed (donated, or updated in place on numba): do not
+        reuse ``state`` afterwards.
+
+        Args:
+          state: from :meth:`init`, :meth:`restore` or a previous update.
+          pre, post: (T, A) integer states; motor: (T,) integer saccades.
+          weight: optional (T,) integers in [0, 2^31 - 1]: saccade t counts ``weight[t]`` times.
+          n_valid: rows from ``n_valid`` on are padding of a fixed-size batch (motor = Q,
+            which every kernel ignores, e.g. a ragged last chunk). Only without ``weight``
+            and ``validate`` (padding would not pass validation).
+          validate: check the values of the states and motors (skip only for trusted,
+            internal data). Shapes, dtypes and weights are always checked. Without it, an
+            out-of-range entry is never written outside the table, but with the numba
+            kernel an out-of-range state that stays inside the table counts in another
+            RF's cell. An empty batch (T = 0) is a no-op. Under ``jit`` only shapes and
+            dtypes can be checked, and out-of-range entries are dropped (see
+            :func:`transition_counts`).
+
+        Returns:
+          The new :class:`CountsState`.
+
+        Raises:
+          ValueError: as :func:`validate_transitions`, for a total weight of 2^30 or more,
+            and for the numba kernel under a trace.
+        """
+        padded = n_valid is not None and n_valid < int(pre.shape[0])
+        if padded and (validate or weight is not None or n_valid < 0):
+            raise ValueError(f"n_valid = {n_valid} marks padding, which needs validate=False and no weight.")
+        if validate:
+            validate_transitions(pre, post, motor, n_states=self.n_states, n_motors=self.n_motors, allow_empty=True,
+                                 weight=weight)
+        else:
+            _check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
+        traced = any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight, *state))
+        if traced and not self.jittable:
+            raise ValueError(f"the {self.name} backend counts concrete host arrays and cannot run under jit or "
+                             f"vmap; use counter(..., backend='scatter') or 'onehot'.")
+        t = int(pre.shape[0])
+        if padded and self.name == "numba":  # the host kernel just reads fewer rows
+            pre, post, motor, t = pre[:n_valid], post[:n_valid], motor[:n_valid], int(n_valid)
+        if t == 0:
+            return state
+        if weight is None:
+            total = t if n_valid is None else min(t, int(n_valid))
+        elif isinstance(weight, jax.core.Tracer):
+            total = _saturating_sum(jnp.maximum(_to_int32(weight), 0))
+        else:
+            total = _total_weight(weight)
+        if not isinstance(total, jax.core.Tracer) and total >= _CARRY_LIMIT:
+            raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
+        state = self._carry_before(state, total, traced)
+        low = self._add(state.low, pre, post, motor, weight)
+        return CountsState(low, state.high, state.since_carry + jnp.minimum(total, _CARRY_LIMIT - 1) if traced
+                           else np.asarray(int(state.since_carry) + total, np.int32))
+
+    def _carry_before(self, state: CountsState, total, traced: bool) -> CountsState:
+        """The state with its low words carried into the high words when adding ``total``
+        could take a cell of ``low`` past 2^31 - 1."""
+        def carry(s):
+            xp = np if isinstance(s.low, np.ndarray) else jnp
+            return CountsState(s.low & (_CARRY_LIMIT - 1), s.high + (s.low >> _CARRY_BITS), xp.zeros((), xp.int32))
+
+        if not traced:
+            return carry(state) if int(state.since_carry) + total >= _CARRY_LIMIT else state
+        need = state.since_carry + jnp.minimum(total, _CARRY_LIMIT - 1) >= _CARRY_LIMIT  # no int32 overflow
+        return jax.lax.cond(need, carry, lambda s: CountsState(*(jnp.asarray(v) for v in s)), state)
+
+    def total(self, state: CountsState) -> np.ndarray:
+        """The exact totals as a (Q, S, S) int64 NumPy array."""
+        total = _to_host(state.low).astype(np.int64)
+        high = _to_host(state.high)
+        if high.any():  # zero until the first carry: no int64 temporaries then
+            total += high.astype(np.int64) << _CARRY_BITS
+        return total
+
+    def n_seen(self, state: CountsState) -> int:
+        """The saccades counted (their total weight): every one adds a count to each A x A block."""
+        n0 = self.n_states[0]
+        low = int(np.sum(_to_host(state.low[:, :n0, :n0]), dtype=np.int64))
+        return low + (int(np.sum(_to_host(state.high[:, :n0, :n0]), dtype=np.int64)) << _CARRY_BITS)
+
+    def restore(self, total: np.ndarray) -> CountsState:
+        """A state holding given (Q, S, S) integer totals, in [0, 2^61) (to resume a run)."""
+        total = np.asarray(total)
+        if total.ndim != 3 or total.shape != self.shape:
+            raise ValueError(f"total must have shape (Q, S, S) = {self.shape}; got {total.shape}.")
+        if not _is_int_dtype(total.dtype):
+            raise ValueError(f"total must be an integer array; got dtype {total.dtype}.")
+        if total.size and (int(total.min()) < 0 or int(total.max()) >= 2**61):
+            bad = tuple(int(i) for i in np.argwhere((total < 0) | (total >= 2**61))[0])
+            raise ValueError(f"total{list(bad)} = {int(total[bad])} is not a count in [0, 2^61).")
+        total = total.astype(np.int64)
+        state = self.init()
+        low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)
+        high = (total >> _CARRY_BITS).astype(np.int32)
+        if not isinstance(state.low, np.ndarray):
+            low, high = jnp.asarray(low), jnp.asarray(high)
+            if self.mesh is not None:
+                place = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
+                low, high = jax.device_put(low, place), jax.device_put(high, place)
+        # Cells of low are below 2^30: a full carry budget is left.
+        return CountsState(low, high, state.since_carry)
+
+
+class NumbaCounter(Counter):
+    """The compiled CPU loop, one thread per pre-saccadic RF; the table is a NumPy array
+    updated in place (so ``update`` consumes the state). Not jittable."""
+
+    name = "numba"
+    jittable = False
+
+    def _zeros(self):
+        _numba_kernel()  # load it now, e.g. while the device computes something else
+        return np.zeros(self.shape, np.int32)
+
+    def _add(self, low, pre, post, motor, weight):
+        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "numba", None, weight)
+
+
+class OnehotCounter(Counter):
+    """Multi-hot bf16 matrix products with float32 accumulation (the matrix units), in
+    chunks of rows that keep every sum exact; jittable, and sharded over ``mesh``."""
+
+    name = "onehot"
+
+    def _add(self, low, pre, post, motor, weight):
+        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "onehot", self.mesh, weight)
+
+
+class ScatterCounter(Counter):
+    """Plain JAX scatter-add: the portable reference; jittable, and sharded over ``mesh``."""
+
+    name = "scatter"
+
+    def _zeros(self):
+        _check_table(self.shape, "scatter")
+        return super()._zeros()
+
+    def _add(self, low, pre, post, motor, weight):
+        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "scatter", self.mesh, weight)
+
+
+_COUNTERS = {c.name: c for c in (NumbaCounter, OnehotCounter, ScatterCounter)}
+
+
+def counter(
     n_states: Sequence[int], n_motors: int, *, backend: str = "auto", mesh: jax.sharding.Mesh | None = None
-) -> CountsState:
-    """Zero totals for RFs with ``n_states`` states and ``n_motors`` saccades.
+) -> Counter:
+    """The :class:`Counter` of a kernel, for RFs with ``n_states`` states and ``n_motors`` saccades.
 
-    ``mesh`` (see :func:`device_mesh`) splits every batch's saccades over its devices.
+    Args:
+      n_states: A positive ints.
+      n_motors: Q >= 1.
+      backend: one of :data:`BACKENDS` (``"auto"``: :func:`default_backend`, or scatter /
+        onehot on a mesh of several devices).
+      mesh: a 1-D device mesh (see :func:`device_mesh`) to split every batch's saccades
+        over (not with ``"numba"``, which runs on the host).
+
+    Raises:
+      ValueError: for bad sizes, an unknown backend, or numba on a mesh.
     """
     n_states = _as_sizes(n_states)
     n_motors = _as_n_motors(n_motors)
-    backend = _resolve(backend, mesh)
-    if backend == "numba":
-        _numba_kernel()  # load it now, e.g. while the device computes something else
-    s = sum(n_states)
-    return CountsState(_zeros((n_motors, s, s), backend), None, 0, 0, backend, n_states, mesh)
+    name = _resolve(backend, mesh)
+    if mesh is not None and mesh.size == 1:
+        mesh = None
+    return _COUNTERS[name](n_states, n_motors, mesh)
 
 
-def counts_update(
-    state: CountsState, pre: Array, post: Array, motor: Array, *, validate: bool = True,
-    weight: Array | None = None, n_valid: int | None = None,
-) -> CountsState:
-    """Add a batch of transitions to the totals.
+def _to_host(x) -> np.ndarray:
+    """A NumPy copy of an array, also of a global one that spans other processes' devices
+    (replicated, as the counting's psum leaves it, or gathered)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        if x.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        from jax.experimental import multihost_utils
 
-    The state's buffers are consumed (donated): do not reuse ``state`` afterwards.
-
-    Args:
-      state: from :func:`counts_init` or a previous update.
-      pre, post: (T, A) integer states; motor: (T,) integer saccades.
-      validate: check the values of the states and motors (skip only for trusted,
-        internal data). Shapes, dtypes and weights are always checked (no pass over the
-        states). Without it, an out-of-range entry is never written outside the table
-        and padded rows (motor = Q) count nothing, but with the numba kernel an
-        out-of-range state that stays inside the table counts in another RF's cell.
-        An empty batch (T = 0) is a no-op here, unlike in :func:`transition_counts`.
-      weight: optional (T,) integers in [0, 2^31 - 1]: saccade t counts ``weight[t]``
-        times (``n_seen`` grows by their sum).
-      n_valid: rows from ``n_valid`` on are padding of a fixed-size batch (motor = Q,
-        which every kernel ignores, e.g. a ragged last chunk): they count in no total.
-        Only without ``weight`` and ``validate`` (padding would not pass validation).
-
-    Returns:
-      The new :class:`CountsState`.
-
-    Raises:
-      ValueError: as :func:`validate_transitions`, and for a total weight of 2^30 or more.
-    """
-    n_motors = state.low.shape[0]
-    padded = n_valid is not None and n_valid < int(pre.shape[0])
-    if padded and (validate or weight is not None or n_valid < 0):
-        raise ValueError(f"n_valid = {n_valid} marks padding, which needs validate=False and no weight.")
-    if validate:
-        validate_transitions(pre, post, motor, n_states=state.n_states, n_motors=n_motors, allow_empty=True,
-                             weight=weight)
-    else:
-        _check_structure(pre, post, motor, state.n_states, n_motors, True, weight)
-    t = int(pre.shape[0])
-    if padded and state.backend == "numba":  # the host kernel just reads fewer rows
-        pre, post, motor, t = pre[:n_valid], post[:n_valid], motor[:n_valid], int(n_valid)
-    if t == 0:
-        return state
-    total = (t if n_valid is None else min(t, int(n_valid))) if weight is None else _total_weight(weight)
-    if total >= _CARRY_LIMIT:
-        raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
-    if state.since_carry + total >= _CARRY_LIMIT:
-        state = _carry(state)
-    low = _add_batch(state.low, pre, post, motor, state.n_states, n_motors, state.backend, state.mesh, weight)
-    return state._replace(low=low, since_carry=state.since_carry + total, n_seen=state.n_seen + total)
-
-
-def _carry(state: CountsState) -> CountsState:
-    xp = np if isinstance(state.low, np.ndarray) else jnp
-    high = xp.zeros_like(state.low) if state.high is None else state.high
-    high = high + (state.low >> _CARRY_BITS)
-    return state._replace(low=state.low & (_CARRY_LIMIT - 1), high=high, since_carry=0)
-
-
-def counts_total(state: CountsState) -> np.ndarray:
-    """The exact totals as a (Q, S, S) int64 NumPy array."""
-    return _join_words(state.low, state.high)
-
-
-def _join_words(low, high) -> np.ndarray:
-    """int64 totals from the accumulator's int32 words (``high`` may be None)."""
-    total = np.asarray(low).astype(np.int64)
-    if high is not None:
-        total += np.asarray(high).astype(np.int64) << _CARRY_BITS
-    return total
-
-
-def counts_from_total(
-    total: np.ndarray, n_states: Sequence[int], *, backend: str = "auto", mesh: jax.sharding.Mesh | None = None
-) -> CountsState:
-    """A :class:`CountsState` holding given (Q, S, S) int64 totals (to resume a run).
-
-    ``n_seen`` is inferred: every saccade adds one count to each of the A x A blocks.
-    """
-    n_states = _as_sizes(n_states)
-    s = sum(n_states)
-    total = np.asarray(total)
-    if total.ndim != 3 or total.shape[1:] != (s, s) or total.shape[0] < 1:
-        raise ValueError(f"total must have shape (Q, S, S) with S = sum(n_states) = {s}; got {total.shape}.")
-    if not _is_int_dtype(total.dtype):
-        raise ValueError(f"total must be an integer array; got dtype {total.dtype}.")
-    if total.size and (int(total.min()) < 0 or int(total.max()) >= 2**61):
-        bad = tuple(int(i) for i in np.argwhere((total < 0) | (total >= 2**61))[0])
-        raise ValueError(f"total{list(bad)} = {int(total[bad])} is not a count in [0, 2^61).")
-    total = total.astype(np.int64)
-    backend = _resolve(backend, mesh)
-    _check_table(total.shape, backend)
-    low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)
-    high = (total >> _CARRY_BITS).astype(np.int32)
-    n_rf = len(n_states)
-    # Python ints from the two words: an int64 sum of large totals could overflow.
-    n_seen = ((int(high.sum(dtype=np.int64)) << _CARRY_BITS) + int(low.sum(dtype=np.int64))) // (n_rf * n_rf)
-    has_high = bool(high.any())
-    if backend != "numba":
-        low, high = jnp.asarray(low), jnp.asarray(high)
-    return CountsState(low, high if has_high else None, 0, n_seen, backend, n_states, mesh)
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)

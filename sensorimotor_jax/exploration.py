@@ -1,8 +1,10 @@
 """Motor babbling: random saccades over environments, encoded and quantised to states.
 
-The work is split into fixed-size chunks; each chunk is one jitted call that draws
-positions and saccades, reads only the sampled pixels, encodes them and finds each
-RF's nearest prototype. The transitions are then added to a :class:`CountsState`.
+The work is split into fixed-size chunks (a :class:`Schedule`); each chunk is one jitted
+call that draws positions and saccades, reads only the sampled pixels, encodes them and
+finds each RF's nearest prototype. A driver (:func:`explore_sensed`,
+:func:`explore_mapped`) adds the transitions to a counter and yields a
+:class:`Progress` at each report point; the caller owns checkpoints and progress bars.
 Only one chunk of views exists at a time. Saccade ``t`` of environment ``e`` is drawn
 from the key ``fold_in(fold_in(key, e), t)``, so the counts do not depend on the chunk
 size or the number of devices, and a run can resume at any chunk boundary.
@@ -18,15 +20,15 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Callable
-from typing import NamedTuple
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
-from sensorimotor_jax.counts import CountsState, counts_update
+from sensorimotor_jax.distributed import place
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import RetinaLayout
@@ -46,7 +48,13 @@ __all__ = [
     "explore_chunk",
     "saccade_histogram",
     "histogram_transitions",
+    "Progress",
+    "Schedule",
+    "schedule",
+    "explore_sensed",
+    "explore_mapped",
     "explore",
+    "run_to_end",
 ]
 
 
@@ -357,36 +365,189 @@ def _replicate_on(mesh) -> Callable:
     if mesh is None:
         return lambda tree: tree
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    return lambda tree: jax.device_put(tree, replicated)
-
-
-class _Tasks:
-    """The (environment, chunk) pairs from ``first`` on, in order, as a lazy sequence."""
-
-    def __init__(self, first: tuple[int, int], n: int, n_chunks: int):
-        self._base, self._n, self._n_chunks = first[0] * n_chunks + first[1], n, n_chunks
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, i: int) -> tuple[int, int]:
-        if not 0 <= i < self._n:
-            raise IndexError(i)
-        return divmod(self._base + i, self._n_chunks)
-
-    def __iter__(self):
-        return (self[i] for i in range(self._n))
+    return lambda tree: place(tree, replicated)  # also onto other processes' devices (jax.distributed)
 
 
 class Progress(NamedTuple):
-    """Where an exploration stands: next environment and chunk, and what was counted."""
+    """Where an exploration stands: the next environment and chunk, and what was counted.
+
+    env, chunk: the next (environment, chunk) to explore; every earlier one is counted.
+    counts: the sink's state (a :class:`~sensorimotor_jax.counts.CountsState` for a
+      :class:`~sensorimotor_jax.counts.Counter`).
+    n_uniform, n_views: views in which every pixel is equal, and views in all.
+    """
 
     env: int
     chunk: int
-    counts: CountsState
+    counts: Any
     n_uniform: int
     n_views: int
 
+
+class Schedule(NamedTuple):
+    """The exploration's chunks: ``n_saccades`` per environment in chunks of ``chunk_size``
+    (the last one masked), pre-saccadic positions in [lo, hi]^2."""
+
+    n_environments: int
+    n_saccades: int
+    chunk_size: int
+    lo: int
+    hi: int
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_saccades // self.chunk_size)
+
+    def n_valid(self, chunk: int) -> int:
+        """Saccades of ``chunk`` that count (fewer in the last chunk)."""
+        return min(self.chunk_size, self.n_saccades - chunk * self.chunk_size)
+
+    def chunks(self, start: tuple[int, int] = (0, 0)) -> Iterator[tuple[int, int]]:
+        """The chunk iterator: every (environment, chunk) from ``start`` on, in order."""
+        for flat in range(start[0] * self.n_chunks + start[1], self.n_environments * self.n_chunks):
+            yield divmod(flat, self.n_chunks)
+
+
+def schedule(n_environments: int, n_saccades: int, chunk_size: int, env_size: int, layout: RetinaLayout,
+             margin: int) -> Schedule:
+    """The checked :class:`Schedule` of an exploration.
+
+    Raises:
+      ValueError: for sizes below 1, or an environment too small for the retina.
+    """
+    if n_saccades < 1:
+        raise ValueError(f"exploration.n_saccades must be >= 1; got {n_saccades}.")
+    if chunk_size < 1:
+        raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
+    lo, hi = position_range(env_size, layout, margin)
+    return Schedule(int(n_environments), int(n_saccades), int(chunk_size), lo, hi)
+
+
+class _EnvironmentData:
+    """Per environment, its exploration key, uniform-view map and (optionally) state map,
+    dispatched (not waited for) the first time it is asked for; two are kept at a time."""
+
+    def __init__(self, key, envs, readout, centroids, layout, block: int, with_state_map: bool, place):
+        self._args = key, envs, readout, centroids, layout, block, with_state_map, place
+        self._cache: dict[int, tuple] = {}
+
+    def __call__(self, e: int) -> tuple:
+        key, envs, readout, centroids, layout, block, with_map, place = self._args
+        if e not in self._cache:
+            if len(self._cache) > 1:
+                self._cache.pop(min(self._cache))
+            smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=block) if with_map else None
+            self._cache[e] = place((jax.random.fold_in(key, e), uniform_view_map(envs[e], size=layout.size_px), smap))
+        return self._cache[e]
+
+
+def _report_points(plan: Schedule, every: int | None):
+    """``(e, c) -> bool``: whether every chunk up to and including (e, c) is reported
+    after it: the last chunk of each environment, and every ``every`` chunks within one
+    (counted from where the driver started)."""
+    every = every if every is not None and every > 0 else None
+    since = 0
+
+    def report(c: int) -> bool:
+        nonlocal since
+        since += 1
+        if c == plan.n_chunks - 1 or (every is not None and since >= every):
+            since = 0
+            return True
+        return False
+
+    return report
+
+
+def explore_sensed(
+    key: PRNGKeyArray, envs, readout: Readout, centroids, shifts_px: np.ndarray, layout: RetinaLayout, sink,
+    progress: Progress, plan: Schedule, *, progress_every: int | None = None,
+) -> Iterator[Progress]:
+    """The driver that senses every view: each chunk is one :func:`explore_chunk`, counted
+    into ``sink`` while the next one computes.
+
+    Args:
+      key: PRNG key of the exploration; envs, readout, centroids, layout: as :func:`explore`.
+      shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
+      sink: a :class:`~sensorimotor_jax.counts.Counter` (or anything with its ``update``);
+        on a mesh, ``sink.mesh`` splits each chunk's saccades over its devices.
+      progress: where to start (its ``counts`` is the sink's state, consumed).
+      plan: the :class:`Schedule`.
+      progress_every: chunks between reports within an environment (None: only at its end).
+
+    Yields:
+      A :class:`Progress` at each report point: the end of every environment, and every
+      ``progress_every`` chunks within one.
+    """
+    mesh = getattr(sink, "mesh", None)
+    place = _replicate_on(mesh)
+    envs, readout, centroids, shifts = place((envs, readout, centroids, jnp.asarray(shifts_px, jnp.int32)))
+    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, False, place)
+    report = _report_points(plan, progress_every)
+
+    def launch(e, c):
+        env_key, uniform, _ = data(e)
+        return explore_chunk(env_key, envs, jnp.int32(e), uniform, readout, centroids, shifts,
+                             jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)), layout=layout,
+                             chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi, mesh=mesh)
+
+    tasks = plan.chunks((progress.env, progress.chunk))
+    task = next(tasks, None)
+    pending = None if task is None else launch(*task)
+    state, n_uniform, n_views = progress.counts, progress.n_uniform, progress.n_views
+    while task is not None:
+        (e, c), current = task, pending
+        task = next(tasks, None)
+        pending = None if task is None else launch(*task)  # computes while this one is counted
+        valid = plan.n_valid(c)
+        state = sink.update(state, current.pre, current.post, current.motor, validate=False, n_valid=valid)
+        n_uniform, n_views = n_uniform + int(current.n_uniform), n_views + 2 * valid
+        if report(c):
+            yield Progress(*_next_chunk(plan, e, c), state, n_uniform, n_views)
+
+
+def explore_mapped(
+    key: PRNGKeyArray, envs, readout: Readout, centroids, shifts_px: np.ndarray, layout: RetinaLayout, sink,
+    progress: Progress, plan: Schedule, *, progress_every: int | None = None,
+) -> Iterator[Progress]:
+    """The driver that looks the states up in a :func:`state_map` of each environment.
+
+    The chunks only tally their (saccade, position) pairs (:func:`saccade_histogram`);
+    at each report point the distinct pairs are counted with their multiplicities
+    (:func:`histogram_transitions`), in pieces of ``chunk_size`` rows. Same arguments and
+    reports as :func:`explore_sensed`, and the same counts.
+    """
+    place = _replicate_on(getattr(sink, "mesh", None))
+    envs, readout, centroids = place((envs, readout, centroids))
+    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, True, place)
+    report = _report_points(plan, progress_every)
+    shifts_px = np.asarray(shifts_px)
+    state, n_uniform, n_views = progress.counts, progress.n_uniform, progress.n_views
+    hist = None
+    for e, c in plan.chunks((progress.env, progress.chunk)):
+        env_key, uniform, smap = data(e)
+        if hist is None:
+            hist = jnp.zeros((len(shifts_px), *uniform.shape), jnp.int32)
+        hist = saccade_histogram(env_key, hist, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)),
+                                 chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi)
+        n_views += 2 * plan.n_valid(c)
+        if not report(c):
+            continue
+        if c == plan.n_chunks - 1 and e + 1 < plan.n_environments:
+            data(e + 1)  # the next map computes while this one is counted
+        pre, post, motor, weight, pos = histogram_transitions(hist, np.asarray(smap), shifts_px)
+        hist = None
+        u, sh = np.asarray(uniform), shifts_px[motor]
+        n_uniform += int(np.sum(weight * (u[pos[:, 0], pos[:, 1]].astype(np.int64)
+                                          + u[pos[:, 0] + sh[:, 0], pos[:, 1] + sh[:, 1]])))
+        for b in range(0, len(motor), plan.chunk_size):  # bounded memory on any kernel
+            sl = slice(b, b + plan.chunk_size)
+            state = sink.update(state, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
+        yield Progress(*_next_chunk(plan, e, c), state, n_uniform, n_views)
+
+
+def _next_chunk(plan: Schedule, e: int, c: int) -> tuple[int, int]:
+    return (e + 1, 0) if c == plan.n_chunks - 1 else (e, c + 1)
 
 
 def explore(
@@ -396,140 +557,58 @@ def explore(
     centroids: tuple[Float[Array, "rf k d"], ...],
     shifts_px: np.ndarray,
     layout: RetinaLayout,
-    counts: CountsState,
+    sink,
+    progress: Progress | None = None,
     *,
     n_saccades: int,
     chunk_size: int,
     margin: int,
-    start: tuple[int, int] = (0, 0),
-    n_uniform: int = 0,
-    n_views: int = 0,
-    on_progress: Callable[[Progress, bool], None] | None = None,
     progress_every: int | None = None,
-    progress_bar: bool | None = None,
     states: bool | None = None,
-) -> Progress:
+) -> Iterator[Progress]:
     """Explore every environment for ``n_saccades`` saccades and count the transitions.
 
-    A thin host driver. Without a state map, each chunk is sensed by :func:`explore_chunk`
-    and counted while the next one computes. With one, the chunks only tally their
-    (saccade, position) pairs (:func:`saccade_histogram`), and the distinct pairs are
-    counted with their multiplicities (:func:`histogram_transitions`) at the end of each
-    environment and every ``progress_every`` chunks. Either way the counts are those of
-    every saccade, one by one.
+    Picks the driver (:func:`explore_sensed` or :func:`explore_mapped`) and runs it; the
+    counts are those of every saccade, one by one, either way. The caller owns the
+    checkpoints and the progress bar: iterate, and the last :class:`Progress` is the result.
 
     Args:
       key: PRNG key of the exploration.
       envs: (E, H, W) environments, explored one after the other.
       readout, centroids, layout: the sensor tables, prototypes and retina.
       shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
-      counts: the :class:`CountsState` to add to (consumed).
+      sink: the :class:`~sensorimotor_jax.counts.Counter` to count with.
+      progress: where to resume (its ``counts`` is the sink's state, consumed); None: from
+        the start, with ``sink.init()``.
       n_saccades: saccades per environment.
       chunk_size: saccades per jitted chunk (static shape; the last chunk is masked).
       margin: pixels kept free around the retina for the saccades.
-      start: (env, chunk) to resume from; earlier chunks are taken as already counted.
-      n_uniform, n_views: uniform-view tally so far (when resuming).
-      on_progress: called as ``on_progress(progress, env_done)`` whenever every chunk up
-        to ``progress`` is counted (e.g. to write a checkpoint): after the last chunk of
-        each environment, and after every ``progress_every`` chunks within one.
-      progress_every: chunks between those calls within an environment (None or < 1:
-        only at the end of each environment).
-      progress_bar: show a bar (None: only when stderr is a terminal).
+      progress_every: chunks between reports within an environment (None or < 1: only
+        at the end of each environment).
       states: look the states up in a :func:`state_map` of each environment instead of
-        sensing every view (same transitions); None: when that is cheaper
-        (:func:`use_state_map`).
+        sensing every view; None: when that is cheaper (:func:`use_state_map`).
 
     Returns:
-      The final :class:`Progress`.
+      The driver, an iterator that yields a :class:`Progress` whenever every chunk up to
+      it is counted (e.g. to write a checkpoint): after the last chunk of each
+      environment, and every ``progress_every`` chunks within one.
+
+    Raises:
+      ValueError: for sizes below 1 or an environment too small for the retina (at once,
+        not on the first ``next``).
     """
-    from tqdm.auto import tqdm
-
-    if n_saccades < 1:
-        raise ValueError(f"exploration.n_saccades must be >= 1; got {n_saccades}.")
-    if chunk_size < 1:
-        raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
-    n_env, size = envs.shape[0], envs.shape[1]
-    lo, hi = position_range(size, layout, margin)
-    n_chunks = -(-n_saccades // chunk_size)
-    shifts = jnp.asarray(shifts_px, jnp.int32)
-    first = tuple(start)
-    n_tasks = max(0, n_env * n_chunks - (first[0] * n_chunks + first[1]))
-    tasks = _Tasks(first, n_tasks, n_chunks)
+    plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin)
+    if progress is None:
+        progress = Progress(0, 0, sink.init(), 0, 0)
     if states is None:
-        states = use_state_map(n_saccades, size, layout)
-    every = progress_every if progress_every is not None and progress_every > 0 else None
-    maps: dict[int, tuple] = {}
-    place = _replicate_on(counts.mesh)
-    envs, readout, centroids, shifts = place((envs, readout, centroids, shifts))
+        states = use_state_map(n_saccades, envs.shape[1], layout)
+    driver = explore_mapped if states else explore_sensed
+    return driver(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
+                  progress_every=progress_every)
 
-    def n_valid(c):
-        return min(chunk_size, n_saccades - c * chunk_size)
 
-    def env_maps(e):  # dispatched (not waited for) the first time environment e is needed
-        if e not in maps:
-            if len(maps) > 1:
-                maps.pop(min(maps))
-            smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=chunk_size) \
-                if states else None
-            maps[e] = place((jax.random.fold_in(key, e), uniform_view_map(envs[e], size=layout.size_px), smap))
-        return maps[e]
-
-    def launch(e, c):
-        env_key, uniform, smap = env_maps(e)
-        return explore_chunk(
-            env_key, envs, jnp.int32(e), uniform, readout, centroids, shifts,
-            jnp.int32(c * chunk_size), jnp.int32(n_valid(c)),
-            layout=layout, chunk_size=chunk_size, lo=lo, hi=hi, mesh=counts.mesh,
-        )
-
-    def count_tally(counts, hist, e):
-        """Counts plus the tallied pairs of environment e; and their uniform views."""
-        _, uniform, smap = env_maps(e)
-        pre, post, motor, weight, pos = histogram_transitions(hist, np.asarray(smap), shifts_px)
-        u = np.asarray(uniform)
-        sh = np.asarray(shifts_px)[motor]
-        n_uni = int(np.sum(weight * (u[pos[:, 0], pos[:, 1]].astype(np.int64) + u[pos[:, 0] + sh[:, 0],
-                                                                                  pos[:, 1] + sh[:, 1]])))
-        for b in range(0, len(motor), chunk_size):  # bounded memory on any kernel
-            sl = slice(b, b + chunk_size)
-            counts = counts_update(counts, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
-        return counts, n_uni
-
-    bar = tqdm(total=n_env * n_chunks, initial=n_env * n_chunks - len(tasks), unit="chunk",
-               desc="exploration", disable=(not progress_bar) if progress_bar is not None else None)
-    state = Progress(*start, counts, n_uniform, n_views)
-    hist = None
-    since = 0
-    pending = launch(*tasks[0]) if tasks and not states else None
-    for i, (e, c) in enumerate(tasks):
-        valid = n_valid(c)
-        env_done = c == n_chunks - 1
-        since += 1
-        report = env_done or (every is not None and since >= every)
-        counts, n_uni = state.counts, 0
-        if states:
-            if hist is None:
-                hist = jnp.zeros((len(shifts_px), *env_maps(e)[1].shape), jnp.int32)
-            hist = saccade_histogram(env_maps(e)[0], hist, jnp.int32(c * chunk_size), jnp.int32(valid),
-                                     chunk_size=chunk_size, lo=lo, hi=hi)
-            if report:
-                if env_done and i + 1 < len(tasks):
-                    env_maps(tasks[i + 1][0])  # the next map computes while this one is counted
-                counts, n_uni = count_tally(counts, hist, e)
-                hist = None
-        else:
-            current = pending
-            pending = launch(*tasks[i + 1]) if i + 1 < len(tasks) else None
-            counts = counts_update(counts, current.pre, current.post, current.motor, validate=False, n_valid=valid)
-            n_uni = int(current.n_uniform)
-        nxt = (e + 1, 0) if env_done else (e, c + 1)
-        state = Progress(*nxt, counts, state.n_uniform + n_uni, state.n_views + 2 * valid)
-        bar.update(1)
-        if env_done:
-            log.info("environment %d/%d explored (%d saccades)", e + 1, n_env, n_saccades)
-        if report:
-            since = 0
-            if on_progress is not None:
-                on_progress(state, env_done)
-    bar.close()
-    return state
+def run_to_end(drive: Iterator[Progress], progress: Progress | None = None) -> Progress:
+    """The last :class:`Progress` a driver yields (``progress`` when it yields none)."""
+    for progress in drive:  # noqa: B007
+        pass
+    return progress

@@ -39,6 +39,7 @@ import numpy as np
 
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
+from sensorimotor_jax.streaming import StreamedCounts
 
 __all__ = [
     "DIRECTIONS",
@@ -197,7 +198,7 @@ def permutation_chance(predicted: np.ndarray, true: np.ndarray) -> float:
 
 # --------------------------------------------------------------------------- matches
 def _check_inputs(counts, layout: RetinaLayout, saccades) -> tuple[np.ndarray, np.ndarray]:
-    counts = np.asarray(counts)
+    counts = counts if isinstance(counts, StreamedCounts) else np.asarray(counts)
     saccades = np.asarray(saccades)
     if saccades.ndim != 2 or saccades.shape[1] != 2:
         raise ValueError(f"saccades must have shape (Q, 2); got {saccades.shape}.")

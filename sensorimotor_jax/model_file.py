@@ -4,6 +4,11 @@ Keys: ``format_version``, ``grid``, ``rf_size``, ``decimation``, ``n_states`` (p
 layer), ``rf_n_states`` (per RF), ``saccades`` (Q, 2), ``counts`` (Q, S, S) int64,
 ``mutual_information`` (Q, A, A) float32, ``prototypes_<l>`` (A_l, N_l, d_l) per layer,
 ``alpha``, ``beta`` (R, R) and ``perm_<l>`` (A_l, d_l) for the sensor.
+
+Format version 2 (this library writes it; version 1 is still read): a streamed run's
+counts are too large for one array, so instead of ``counts`` the file holds
+``counts_store``, the path (relative to the file's directory) of a zarr counts store
+(:mod:`sensorimotor_jax.counts_store`), and :func:`load_model` opens it lazily.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ __all__ = [
     "FORMAT_VERSION", "Model", "save_model", "load_model", "ModelFileError", "FileWriteError", "leftover_temporaries",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_READS = (1, 2)
 _MAX_LAYERS = 256  # bounds the layout built from a file before its arrays are checked
 
 
@@ -43,7 +49,11 @@ class FileWriteError(OSError):
 
 
 class Model(NamedTuple):
-    """A learned model, as saved: layout, saccades, sensor, prototypes, counts and MI."""
+    """A learned model, as saved: layout, saccades, sensor, prototypes, counts and MI.
+
+    ``counts`` is a (Q, S, S) integer array, or a
+    :class:`~sensorimotor_jax.streaming.StreamedCounts` backed by a counts store.
+    """
 
     layout: RetinaLayout
     saccades: np.ndarray
@@ -72,7 +82,7 @@ def save_model(path: str | os.PathLike, model: Model) -> Path:
         "n_states": np.asarray(lay.n_states, np.int64),
         "rf_n_states": np.asarray(lay.rf_n_states, np.int64),
         "saccades": np.asarray(model.saccades, np.int32),
-        "counts": np.asarray(model.counts, np.int64),
+        **_counts_member(path, model.counts),
         "mutual_information": np.asarray(model.mutual_information, np.float32),
         "alpha": np.asarray(model.sensor.alpha, np.float32),
         "beta": np.asarray(model.sensor.beta, np.float32),
@@ -81,6 +91,20 @@ def save_model(path: str | os.PathLike, model: Model) -> Path:
         arrays[f"prototypes_{layer}"] = np.asarray(proto, np.float32)
         arrays[f"perm_{layer}"] = np.asarray(perm, np.int32)
     return atomic_savez(path, arrays)
+
+
+def _counts_member(path: Path, counts) -> dict:
+    """``{"counts": int64 array}``, or ``{"counts_store": relative path}`` for counts in a store."""
+    from sensorimotor_jax.streaming import StreamedCounts
+
+    if not isinstance(counts, StreamedCounts):
+        return {"counts": np.asarray(counts, np.int64)}
+    store = Path(str(counts.array.store.root)).resolve()
+    try:
+        rel = os.path.relpath(store, path.resolve().parent)
+    except ValueError:  # another drive
+        rel = str(store)
+    return {"counts_store": np.asarray(rel)}
 
 
 _TMP_SUFFIX = ".tmp"  # atomic_savez writes <name>.<pid>-<thread>-<hex>.tmp beside <name>
@@ -160,7 +184,9 @@ def load_model(path: str | os.PathLike) -> Model:
     describe before any large array is read; unknown members are refused unread. Then the
     values are checked: counts non-negative integers, MI finite in [0, 1], sensor maps and
     prototypes finite, each ``perm`` row a permutation of its RF's pixels, and saccades
-    distinct displacements that stay inside the retina.
+    distinct displacements that stay inside the retina. Counts in a store (format
+    version 2) are checked one saccade at a time, and returned as a lazy
+    :class:`~sensorimotor_jax.streaming.StreamedCounts`.
 
     Raises:
       ModelFileError: for a missing, non-regular, truncated or corrupt file, another format
@@ -174,6 +200,19 @@ def load_model(path: str | os.PathLike) -> Model:
         raise ModelFileError(f"{path}: {e}") from None
     except MemoryError:
         raise ModelFileError(f"{path}: out of memory while reading the model file.") from None
+
+
+def _open_store(m: _Members, where: str, layout: RetinaLayout, q: int):
+    """The model's counts store, opened read-only and checked (metadata, and every value)."""
+    from sensorimotor_jax.counts_store import CountsStoreError, open_counts_store
+    from sensorimotor_jax.streaming import StreamedCounts
+
+    path = m.path.resolve().parent / where
+    try:
+        array, n_states = open_counts_store(path, n_states=layout.rf_n_states, n_motors=q, check_values=True)
+    except CountsStoreError as e:
+        raise m.error(f"its counts_store: {e}") from None
+    return StreamedCounts(array, n_states)
 
 
 class _Members:
@@ -257,16 +296,17 @@ def _load_model(npz: NpzReader, m: _Members) -> Model:
     if "format_version" not in npz:
         raise m.error("no format_version: not a model file written by save_model.")
     version = m.scalar("format_version", -(2**63))
-    if version != FORMAT_VERSION:
-        raise m.error(f"format version {version}, but this library reads version {FORMAT_VERSION}.")
+    if version not in _READS:
+        raise m.error(f"format version {version}, but this library reads versions {list(_READS)}.")
     layout = _model_layout(m)
     a, s, r = layout.n_rf, layout.total_states, layout.size_px
     head = m.check("saccades", None, "i")
     if len(head.shape) != 2 or head.shape[1] != 2 or not 1 <= head.shape[0] <= a - 1:
         raise m.error(f"saccades has shape {head.shape}, expected (Q, 2) with 1 <= Q <= {a - 1} for this layout.")
     q = head.shape[0]
-    expect = {"counts": ((q, s, s), "i"), "mutual_information": ((q, a, a), "f"), "alpha": ((r, r), "f"),
-              "beta": ((r, r), "f")}
+    in_store = version >= 2 and "counts_store" in npz
+    expect = {"counts_store": ((), "U")} if in_store else {"counts": ((q, s, s), "i")}
+    expect |= {"mutual_information": ((q, a, a), "f"), "alpha": ((r, r), "f"), "beta": ((r, r), "f")}
     for layer in range(layout.n_layers):
         n_rf, d = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
         expect[f"prototypes_{layer}"] = ((n_rf, layout.n_states[layer], d), "f")
@@ -290,6 +330,9 @@ def _load_model(npz: NpzReader, m: _Members) -> Model:
         perms.append(jnp.asarray(perm))
     sensor = Sensor(jnp.asarray(m.floats("alpha", None)), jnp.asarray(m.floats("beta", None)), tuple(perms))
     prototypes = tuple(m.floats(f"prototypes_{l}", None) for l in range(layout.n_layers))
-    counts = m.ints("counts", None, np.int64, 0)
+    if in_store:
+        counts = _open_store(m, str(npz.read("counts_store")[()]), layout, q)
+    else:
+        counts = m.ints("counts", None, np.int64, 0)
     mi = m.floats("mutual_information", None, 0.0, 1.0)
     return Model(layout, saccades, sensor, prototypes, counts, mi)

@@ -12,6 +12,7 @@ import dataclasses
 import functools
 import logging
 import os
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -24,25 +25,25 @@ import numpy as np
 
 from sensorimotor_jax import visual_field
 from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.counts import (
-    BACKENDS,
-    counts_from_total,
-    counts_init,
-    counts_total,
-    counts_update,
-    device_mesh,
-)
+from sensorimotor_jax.counts import BACKENDS, Counter, counter, device_mesh
 from sensorimotor_jax.environment import make_environments, squares_environment
-from sensorimotor_jax.exploration import Progress, explore, fixation_states, position_range, sample_sensory_vectors
+from sensorimotor_jax.exploration import (
+    Progress,
+    explore,
+    fixation_states,
+    position_range,
+    sample_sensory_vectors,
+)
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
 from sensorimotor_jax.metrics import coupling_metrics, search_metrics, structure_metrics
 from sensorimotor_jax.program_cache import stage
-from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, saccade_set
+from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, saccade_set
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
+from sensorimotor_jax.streaming import Spool, SpoolState, StreamedCounts, choose_slab_size, count_slabs, slab_memory
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +156,7 @@ MAX_SACCADES_PER_ENVIRONMENT = (1 << 30) - 1
 def memory_budget() -> int:
     """Bytes a run may use: the device's memory limit off the CPU, else the host's RAM (or
     the cgroup limit, when lower)."""
-    device = jax.devices()[0]
+    device = jax.local_devices()[0]  # this process's (under jax.distributed, jax.devices()[0] may be remote)
     if device.platform != "cpu":
         try:
             return int(device.memory_stats()["bytes_limit"])
@@ -171,7 +172,16 @@ def memory_budget() -> int:
     return int(total)
 
 
-def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None) -> dict[str, int]:
+def table_rows(config: ExperimentConfig, options: RunOptions | None = None) -> int:
+    """Saccades per counts table: all Q, or a slab of them when the table would take more
+    than ``options.counts_memory_gb`` (the run then streams; :mod:`~sensorimotor_jax.streaming`)."""
+    options = RunOptions() if options is None else options
+    q = len(saccade_set(config.layout, config.saccades))
+    return choose_slab_size(q, config.layout.total_states, int(options.counts_memory_gb * 2**30))
+
+
+def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
+                    options: RunOptions | None = None) -> dict[str, int]:
     """An upper estimate of a run's largest allocations, in bytes, by the config key that sets each.
 
     Calibrated on XLA's memory analysis of the programs (per sensed view at most
@@ -180,6 +190,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     Args:
       config: the run.
       env_shape: (H, W) of one environment (default: traced from ``config.environment``).
+      options: how it runs (the counts' memory allowance; default :class:`RunOptions`).
 
     Returns:
       ``{hydra key: bytes}`` for the environments, the counts table, one exploration
@@ -194,9 +205,11 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     dims = sum(len(rfs) * lay.layer_dim(l) for l, rfs in enumerate(lay.rfs_of_layer))
     view = 4 * (dims + s)
     chunk = min(int(config.chunk_size), int(config.n_saccades))
+    rows = table_rows(config, options)  # below Q: the blocks the analyses read are kept too
     return {
         "exploration.n_environments": 2 * int(config.n_environments) * h * w,
-        "retina / saccades (the (Q, S, S) counts)": 24 * q * s * s,
+        "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
+            slab_memory(table_rows(config, options), s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
         "exploration.chunk_size": 2 * chunk * view,
         "exploration.state_map": 8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
         "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
@@ -205,7 +218,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     }
 
 
-def check_config(config: ExperimentConfig) -> None:
+def check_config(config: ExperimentConfig, options: RunOptions | None = None) -> None:
     """Fail fast, before any heavy work, on a configuration that cannot run.
 
     Refuses non-integer sizes, values out of range, and runs whose estimated memory
@@ -239,7 +252,7 @@ def check_config(config: ExperimentConfig) -> None:
         raise ValueError(f"the environment must be a square (H, W) image; the generator gives shape {shape}.")
     saccades = saccade_set(config.layout, config.saccades)
     position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
-    need = estimate_memory(config, tuple(shape))
+    need = estimate_memory(config, tuple(shape), options)
     budget = memory_budget()
     if sum(need.values()) > budget:
         key, top = max(need.items(), key=lambda kv: kv[1])
@@ -305,11 +318,21 @@ class RunOptions:
       1: no sharding). Under ``jax.distributed`` this spans every host's devices.
     state_map: look the exploration's states up in a per-environment map of every
       retina position (True), sense every view (False), or whichever is cheaper (None).
+    counts_memory_gb: GiB the counts table may take. When the whole (Q, S, S) table
+      needs more (:func:`~sensorimotor_jax.streaming.slab_memory`), the run streams:
+      the exploration spools its transitions to disk and they are counted one slab of
+      saccades at a time (:mod:`~sensorimotor_jax.streaming`), the counts going to a
+      zarr store.
+    work_dir: where a streamed run puts its spool (deleted once counted) and its counts
+      store ``counts.zarr`` (kept: ``RunResult.counts`` reads it). None: a new
+      temporary directory.
     """
 
     counts_backend: str = "auto"
     devices: int = 1
     state_map: bool | None = None
+    counts_memory_gb: float = 1.0
+    work_dir: str | None = None
 
 
 def check_options(options: RunOptions) -> int:
@@ -324,6 +347,9 @@ def check_options(options: RunOptions) -> int:
         raise ValueError(f"run.devices must be an integer >= 0; got {options.devices!r}.")
     if options.state_map not in (None, True, False):
         raise ValueError(f"run.state_map must be auto, true or false; got {options.state_map!r}.")
+    gb = options.counts_memory_gb
+    if isinstance(gb, bool) or not isinstance(gb, int | float) or not np.isfinite(gb) or gb <= 0:
+        raise ValueError(f"run.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
     n_dev = len(jax.devices()) if options.devices == 0 else options.devices
     if not 1 <= n_dev <= len(jax.devices()):
         raise ValueError(f"run.devices = {options.devices}, but {len(jax.devices())} devices are available.")
@@ -381,10 +407,10 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
                                                     tol=config.kmeans_tol)))
     if options.devices == 1 and options.counts_backend in ("auto", "numba"):
         # Resolving the backend loads numba's kernel when it is the one used (see counts_init).
-        jobs.append(("counts", lambda: counts_init(layout.rf_n_states, 1, backend=options.counts_backend)))
+        jobs.append(("counts", lambda: counter(layout.rf_n_states, 1, backend=options.counts_backend).init()))
     # The information stage reads the int32 totals (see _information) while no cell has passed 2^30.
     s = layout.total_states
-    table = jax.ShapeDtypeStruct((len(saccade_set(layout, config.saccades)), s, s), jnp.int32)
+    table = jax.ShapeDtypeStruct((table_rows(config, options), s, s), jnp.int32)
     jobs.append(("information", lambda: (_mutual_information.prepare(table, n_states=layout.rf_n_states),
                                          _block_statistics.prepare(table, n_states=layout.rf_n_states))))
     return Warmup(jobs)
@@ -450,59 +476,144 @@ def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tup
     return tuple(s.centroids for s in states)
 
 
-def _explore(config, options, keys, setup, centroids, host_centroids, mesh, resume, on_progress, progress_every,
-             progress_bar) -> Progress:
-    layout = config.layout
-    n_motors = len(setup.saccades)
+def _explore(config, options, keys, setup, centroids, host_centroids, counts: Counter, resume, on_progress,
+             progress_every, progress_bar) -> Progress:
+    """Drive the exploration to its end; the bar and the ``on_progress`` calls are here."""
+    from tqdm.auto import tqdm
+
     if resume is None:
-        resume = Progress(0, 0, counts_init(layout.rf_n_states, n_motors, backend=options.counts_backend, mesh=mesh),
-                          0, 0)
+        resume = Progress(0, 0, counts.init(), 0, 0)
     else:  # re-home the restored totals on this run's kernel and devices
-        restored = counts_from_total(counts_total(resume.counts), layout.rf_n_states,
-                                     backend=options.counts_backend, mesh=mesh)
-        resume = resume._replace(counts=restored)
+        resume = resume._replace(counts=counts.restore(resume.counts))
+    drive = explore(keys.explore, setup.envs, setup.readout, centroids, setup.shifts, config.layout, counts, resume,
+                    n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=setup.margin,
+                    progress_every=progress_every, states=options.state_map)
+    n_chunks = -(-config.n_saccades // config.chunk_size)
+    done = resume.env * n_chunks + resume.chunk
+    progress = resume
+    with tqdm(total=config.n_environments * n_chunks, initial=done, unit="chunk", desc="exploration",
+              disable=(not progress_bar) if progress_bar is not None else None) as bar:
+        for progress in drive:
+            bar.update(progress.env * n_chunks + progress.chunk - done)
+            done = progress.env * n_chunks + progress.chunk
+            env_done = progress.chunk == 0
+            if env_done:
+                log.info("environment %d/%d explored (%d saccades)", progress.env, config.n_environments,
+                         config.n_saccades)
+            if on_progress is not None:
+                on_progress(progress._replace(counts=counts.total(progress.counts)), env_done, host_centroids())
+    return progress
 
-    def reached(p, done):
-        on_progress(p, done, host_centroids())
 
-    return explore(
-        keys.explore, setup.envs, setup.readout, centroids, setup.shifts, layout, resume.counts,
-        n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=setup.margin,
-        start=(resume.env, resume.chunk), n_uniform=resume.n_uniform, n_views=resume.n_views,
-        on_progress=None if on_progress is None else reached, progress_every=progress_every,
-        progress_bar=progress_bar, states=options.state_map,
-    )
-
-
-def _information(layout: RetinaLayout, totals) -> tuple[np.ndarray, BlockStatistics, np.ndarray]:
+def _information(layout: RetinaLayout, counts: Counter, totals) -> tuple[np.ndarray, BlockStatistics, np.ndarray]:
     """(plug-in NMI, every block's statistics, int64 counts) from the exploration's count totals."""
-    # Straight from the int32 totals while no cell has passed 2^30 (no int64 copy). On the
-    # host first, so that the programs (and their float rounding) are the same on any mesh.
-    table = np.asarray(totals.low) if totals.high is None else counts_total(totals).astype(np.float32)
-    mi = np.asarray(_mutual_information(table, n_states=layout.rf_n_states))
-    stats = jax.tree.map(np.asarray, _block_statistics(table, n_states=layout.rf_n_states))
-    del table
-    return mi, stats, counts_total(totals)
+    table = counts.total(totals)
+    del totals
+    narrow = _narrow(table)
+    mi = np.asarray(_mutual_information(narrow, n_states=layout.rf_n_states))
+    stats = jax.tree.map(np.asarray, _block_statistics(narrow, n_states=layout.rf_n_states))
+    return mi, stats, table
+
+
+def _narrow(table: np.ndarray) -> np.ndarray:
+    """The int64 counts as int32 while no cell has passed 2^30 (a quarter of the float64
+    bytes), else float32: what the information programs read, the same on any kernel or mesh."""
+    return table.astype(np.int32 if table.max(initial=0) < 2**30 else np.float32)
+
+
+def _head(x, n: int) -> np.ndarray:
+    return np.asarray(x)[:n]
+
+
+def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled, backend: str, store_path: Path,
+                          n_saccades_total: int, progress_bar: bool | None):
+    """(plug-in NMI, statistics, :class:`StreamedCounts`, number of transitions) from the
+    spooled transitions, one slab of saccades at a time.
+
+    Each slab's table is reduced (MI, statistics), its blocks that the search, the
+    feature matches and the figures read are kept (per (q, a): (a, a), (a, its true
+    target), (a, its argmax-MI RF); per a: (a, fovea) of its best saccade), and it is
+    written to the zarr store at ``store_path`` on a background thread.
+    """
+    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store
+
+    n_states, fovea = layout.rf_n_states, layout.fovea
+    off = np.concatenate([[0], np.cumsum(n_states)])
+    target = coupled_targets(layout, saccades)
+    dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
+    store = create_counts_store(store_path, n_states, len(saccades), dtype)
+    mis, stats, blocks, n_transitions = [], [], {}, 0
+    best_mi, into_fovea = np.full(layout.n_rf, -np.inf), {}
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting", disable=None if progress_bar is None
+               else not progress_bar)
+    with StoreWriter(store) as writer, bar:
+        for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
+            n = q1 - q0
+            narrow = _narrow(table)
+            mi = np.asarray(_mutual_information(narrow, n_states=n_states))[:n]
+            mis.append(mi)
+            stats.append(jax.tree.map(functools.partial(_head, n=n), _block_statistics(narrow, n_states=n_states)))
+            del narrow
+            table = table[:n].astype(dtype)
+            n_transitions += int(table.sum(dtype=np.int64))
+            for i, q in enumerate(range(q0, q1)):
+                for a in range(layout.n_rf):
+                    for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:
+                        blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]].copy()
+            # Into the fovea, only the block of each RF's best saccade so far (the search's;
+            # the first on ties, as np.argmax over every saccade).
+            best = np.argmax(mi[:, :, fovea], axis=0)
+            for a in np.flatnonzero(mi[best, np.arange(layout.n_rf), fovea] > best_mi):
+                best_mi[a] = mi[best[a], a, fovea]
+                block = table[best[a], off[a] : off[a + 1], off[fovea] : off[fovea + 1]]
+                into_fovea[a] = (q0 + int(best[a]), block.copy())
+            writer.write(q0, table)
+            del table
+            bar.update(1)
+            if (k + 1) % max(1, spool.n_slabs // 10) == 0 or k + 1 == spool.n_slabs:
+                log.info("counted saccades %d..%d of %d (slab %d/%d)", q0, q1 - 1, len(saccades), k + 1,
+                         spool.n_slabs)
+    for a, (q, block) in into_fovea.items():
+        blocks.setdefault((q, a, fovea), block)
+    stats = jax.tree.map(lambda *parts: np.concatenate(parts), *stats)
+    return np.concatenate(mis), stats, StreamedCounts(store, n_states, blocks), n_transitions
 
 
 def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centroids) -> np.ndarray:
     """(S, S) int64 joint counts of every pair of RFs' states at the same instant, over
     ``config.n_fixations`` random fixations of each environment."""
     layout = config.layout
-    state = counts_init(layout.rf_n_states, 1)
+    stay = counter(layout.rf_n_states, 1)
+    state = stay.init()
     motor = np.zeros(config.n_fixations, np.int32)
     for e in range(config.n_environments):
         states = np.asarray(fixation_states(jax.random.fold_in(key, e), setup.envs, jnp.int32(e), setup.readout,
                                             centroids, layout=layout, n=config.n_fixations, lo=setup.lo,
                                             hi=setup.hi))
-        state = counts_update(state, states, states, motor, validate=False)
-    return counts_total(state)[0]
+        state = stay.update(state, states, states, motor, validate=False)
+    return stay.total(state)[0]
 
 
-def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, stay: np.ndarray):
-    """Both maps of the visual field, and their scores against the true RF centres."""
+def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, stay: np.ndarray, graph):
+    """Both maps of the visual field, and their scores against the true RF centres.
+
+    The structure map is fitted to the argmax-z coupling of every (q, a) that the coupling
+    graph (``graph``, [q, a, b] rows significant under Benjamini-Yekutieli) holds: a (q, a)
+    whose content leaves the retina has no partner, and its argmax is noise that the map
+    would otherwise have to trim (thousands of refits at 15 x 15 with every saccade).
+    Without enough of them for a layout, every argmax coupling is used.
+    """
     couplings, weights = visual_field.argmax_couplings(np.asarray(stats.z))
-    structure = visual_field.structure_map(couplings, layout.n_rf, len(saccades), weights)
+    detected = np.zeros(np.shape(stats.z), bool)
+    if len(graph):
+        detected[tuple(np.asarray(graph, np.int64).T)] = True
+    keep = detected[couplings[:, 0], couplings[:, 1], couplings[:, 2]]
+    try:
+        structure = visual_field.structure_map(couplings[keep], layout.n_rf, len(saccades), weights[keep])
+    except ValueError:  # too few significant couplings for a 2-D layout
+        structure = visual_field.structure_map(couplings, layout.n_rf, len(saccades), weights)
     continuity = visual_field.continuity_map(stay, layout.rf_n_states)
     true = np.asarray(layout.rf_rowcol, np.float64)
     metrics = {}
@@ -557,12 +668,16 @@ def run(
       config: the :class:`ExperimentConfig` (what is computed).
       key: PRNG key; split once here into one key per stage.
       options: :class:`RunOptions` (how it is computed; the results do not depend on them).
-      resume: exploration progress to continue from (see :mod:`sensorimotor_jax.checkpoint`).
+      resume: exploration progress to continue from, its ``counts`` the (Q, S, S) totals, or
+        the spool state of a streamed run with the same ``work_dir`` (see
+        :mod:`sensorimotor_jax.checkpoint`).
       prototypes: per layer (A_l, N_l, d_l) K-means centres to use instead of fitting
         them (e.g. from a checkpoint).
       on_progress: called as ``on_progress(progress, env_done, prototypes)`` whenever the
         exploration's counts are complete up to ``progress`` (at the end of each
-        environment and every ``progress_every`` chunks), e.g. to write checkpoints.
+        environment and every ``progress_every`` chunks), e.g. to write checkpoints;
+        ``progress.counts`` is then the (Q, S, S) int64 totals, or for a streamed run the
+        :class:`~sensorimotor_jax.streaming.SpoolState` of its spool in ``options.work_dir``.
       progress_every: chunks between those calls within an environment (None: only at
         the end of each environment).
       progress_bar: show the exploration bar (None: only on a terminal).
@@ -572,8 +687,21 @@ def run(
     Returns:
       A :class:`RunResult`.
     """
-    check_config(config)
     n_dev = check_options(options)
+    check_config(config, options)
+    slab = table_rows(config, options)
+    if slab < len(saccade_set(config.layout, config.saccades)):
+        need = slab_memory(len(saccade_set(config.layout, config.saccades)), config.layout.total_states) / 2**30
+        why = f"the (Q, S, S) counts need {need:.3g} GiB, past run.counts_memory_gb = {options.counts_memory_gb}"
+        if n_dev > 1:
+            raise ValueError(f"{why}, so the run streams them, on one device: raise run.counts_memory_gb or use "
+                             f"run.devices=1.")
+        if resume is not None and not isinstance(resume.counts, SpoolState):
+            raise ValueError(f"{why}, so the run streams them, but the checkpoint holds a table: resume with the "
+                             f"run.counts_memory_gb it was written with, or start again in a new run dir.")
+    elif resume is not None and isinstance(resume.counts, SpoolState):
+        raise ValueError("the checkpoint is of a streamed run, but this one holds its counts in one table: resume "
+                         "with the run.counts_memory_gb it was written with, or start again in a new run dir.")
     keys = _stage_keys(key)
     mesh = device_mesh(options.devices) if n_dev > 1 else None
     if config.chunk_size % n_dev:
@@ -589,24 +717,40 @@ def run(
             centroids = tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
     host_centroids = functools.cache(lambda: tuple(np.asarray(c) for c in centroids))
     with timed("exploration"):
-        progress = _explore(config, options, keys, setup, centroids, host_centroids, mesh, resume, on_progress,
+        n_motors, n_states = len(setup.saccades), config.layout.rf_n_states
+        counts_backend = counter(n_states, n_motors, backend=options.counts_backend, mesh=mesh)
+        sink, work_dir = counts_backend, None
+        if slab < n_motors:
+            work_dir = Path(options.work_dir) if options.work_dir is not None else Path(
+                tempfile.mkdtemp(prefix="sensorimotor_jax-"))
+            sink = Spool(work_dir / "spool", n_states, n_motors, slab)
+            log.info("streaming the counts: %d slabs of %d saccades (%.3g GiB each) under %s", sink.n_slabs, slab,
+                     slab_memory(slab, config.layout.total_states) / 2**30, work_dir)
+        progress = _explore(config, options, keys, setup, centroids, host_centroids, sink, resume, on_progress,
                             progress_every, progress_bar)
         n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts
         del progress
     with timed("information"):
-        mi, stats, counts = _information(config.layout, totals)
+        if work_dir is None:
+            mi, stats, counts = _information(config.layout, counts_backend, totals)
+            n_transitions = int(counts.sum())
+        else:
+            mi, stats, counts, n_transitions = _information_streamed(
+                config.layout, setup.saccades, sink, totals, counts_backend.name, work_dir / "counts.zarr",
+                config.n_saccades * config.n_environments, progress_bar)
+            sink.remove()
         del totals
-    log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], int(counts.sum()))
+    log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], n_transitions)
     with timed("search"):
         trials = _search(config, keys, setup, centroids, mi, counts)
     with timed("grounding"):
         matches = feature_matches(counts, host_centroids(), setup.sensor, config.layout, setup.saccades)
         groups = feature_groups(matches, config.layout)
         stay = _stay_counts(config, jax.random.fold_in(key, _STAY_STREAM), setup, centroids)
-        maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay)
+        coupling = coupling_metrics(stats, config.layout, setup.saccades)
+        coupling_graph = coupling.pop("coupling_graph")
+        maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay, coupling_graph)
 
-    coupling = coupling_metrics(stats, config.layout, setup.saccades)
-    coupling_graph = coupling.pop("coupling_graph")
     metrics = {
         **structure_metrics(mi, config.layout, setup.saccades),
         **coupling,
@@ -615,7 +759,7 @@ def run(
         **groups.summary,
         **map_metrics,
         "uniform_view_fraction": n_uniform / max(n_views, 1),
-        "n_transitions": int(counts.sum()),
+        "n_transitions": n_transitions,
         "n_saccades_total": int(config.n_saccades * config.n_environments),
     }
     log.info("metrics: %s", {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})

@@ -420,19 +420,25 @@ def _frame_pair(v: np.ndarray, known: np.ndarray) -> tuple[int, int] | None:
     return int(ids[i]), int(ids[j])
 
 
-def _trimmed_fit(cp, w, inl, v, n_rf, n_motors, eps):
+_MAX_REFITS = 300  # per trimmed fit; the paper's runs need fewer than 30, 15 x 15 with every saccade thousands
+
+
+def _trimmed_fit(cp, w, inl, v, n_rf, n_motors, eps, tau=np.inf):
     """Joint least squares of p and v on the couplings ``inl``, trimmed until they agree exactly.
 
     The affine frame is fixed by holding the two saccade vectors of largest area at their
     current values (the others and every position are free). While a residual exceeds ``eps``,
-    the coupling with the largest studentised residual |e_k| / sqrt(1 - h_kk) is dropped
-    (h: the leverage; a coupling of leverage 1 is never dropped, its residual is 0).
+    the couplings of each saccade with the largest studentised residuals |e_k| / sqrt(1 - h_kk)
+    (a tenth of them, at least one) are dropped, where those are at least half the largest of
+    all or off by more than ``tau`` (h: the leverage; a coupling of leverage 1 is never
+    dropped, its residual is 0).
+    Dropped couplings that the final, exact fit satisfies are inliers again.
 
     Returns (p, v, inl), p defined on the RFs the inliers touch (0 elsewhere), v NaN where no
-    inlier fixes it.
+    inlier fixes it; None when no exact subset is found within ``_MAX_REFITS`` refits.
     """
-    inl = inl.copy()
-    while True:
+    candidates, inl = inl, inl.copy()
+    for _ in range(_MAX_REFITS):
         idx = np.flatnonzero(inl)
         known = np.zeros(n_motors, bool)
         known[cp[idx, 0]] = True
@@ -448,37 +454,88 @@ def _trimmed_fit(cp, w, inl, v, n_rf, n_motors, eps):
         col_rf[rf_ids] = np.arange(len(rf_ids))
         col_q = -np.ones(n_motors, np.int64)
         col_q[free_q] = len(rf_ids) + np.arange(len(free_q))
-        n = len(idx)
-        design = np.zeros((n, len(rf_ids) + len(free_q)))
-        rows = np.arange(n)
-        np.add.at(design, (rows, col_rf[cp[idx, 2]]), 1.0)
-        np.add.at(design, (rows, col_rf[cp[idx, 1]]), -1.0)
+        n, m = len(idx), len(rf_ids) + len(free_q)
         fixed = np.isin(cp[idx, 0], [q0, q1])
-        design[rows[~fixed], col_q[cp[idx[~fixed], 0]]] = -1.0
+        # The design, sparse: each row is +1 at b, -1 at a and -1 at its saccade (unless fixed).
+        cols = np.stack([col_rf[cp[idx, 2]], col_rf[cp[idx, 1]], np.where(fixed, 0, col_q[cp[idx, 0]])], axis=1)
+        vals = np.stack([np.ones(n), -np.ones(n), np.where(fixed, 0.0, -1.0)], axis=1)
         rhs = np.zeros((n, 2))
         rhs[fixed] = v[cp[idx[fixed], 0]]
         sw = np.sqrt(w[idx])[:, None]
-        a_w, b_w = design * sw, rhs * sw
-        # pseudo-inverse from the Gram matrix (the design is rank-deficient by the translation)
-        evals, evecs = np.linalg.eigh(a_w.T @ a_w)
-        keep = evals > max(evals[-1], 1e-300) * 1e-12
-        proj = (a_w @ evecs[:, keep]) / np.sqrt(evals[keep])  # orthonormal basis of the design's range
-        z = evecs[:, keep] @ ((proj.T @ b_w) / np.sqrt(evals[keep])[:, None])
-        err = a_w @ z - b_w  # weighted residuals
+        a_w, b_w = vals * sw, rhs * sw
+        gram = sum(np.bincount(cols[:, i] * m + cols[:, j], a_w[:, i] * a_w[:, j], m * m)
+                   for i in range(3) for j in range(3)).reshape(m, m)
+        pinv = _gram_pinv(gram, len(rf_ids))
+        z = pinv @ _design_t(cols, a_w, b_w, m)
+        err = _design(cols, a_w, z) - b_w  # weighted residuals
         plain = np.linalg.norm(err, axis=1) / sw[:, 0]
         if plain.max() <= eps:
-            z = np.linalg.lstsq(a_w, b_w, rcond=None)[0]  # the final solve to full precision
+            for _ in range(2):  # iterative refinement: the final solve to full precision
+                z = z - pinv @ _design_t(cols, a_w, _design(cols, a_w, z) - b_w, m)
             break
-        lev = np.sum(proj**2, axis=1)
+        lev = sum(a_w[:, i] * a_w[:, j] * pinv[cols[:, i], cols[:, j]] for i in range(3) for j in range(3))
         stud = np.linalg.norm(err, axis=1) / np.sqrt(np.maximum(1.0 - lev, 1e-12))
         stud[lev > 1.0 - 1e-9] = 0.0
-        inl[idx[np.argmax(stud)]] = False
+        # The worst tenth (at least one) of each saccade's couplings within a factor 2 of the
+        # worst of all go at once: some tens of refits, not one per outlier (thousands at
+        # 11 x 11), and never most of one saccade's, whose vector the others then fix.
+        q = cp[idx, 0]
+        bad = (stud >= 0.5 * stud.max()) | (plain > tau)
+        order = np.lexsort((-stud, q))  # by saccade, worst first
+        rank = np.arange(n) - np.searchsorted(q[order], q[order])  # rank within its saccade
+        quota = np.maximum(1, np.bincount(q, minlength=n_motors) // 10)
+        drop = order[(rank < quota[q[order]]) & bad[order]]
+        inl[idx[drop]] = False
+    else:  # no exact subset within the budget: this round keeps its placement (see _consensus)
+        return None
     p = np.zeros((n_rf, 2))
     p[rf_ids] = z[: len(rf_ids)]
     v_new = np.full((n_motors, 2), np.nan)
     v_new[[q0, q1]] = v[[q0, q1]]
     v_new[free_q] = z[len(rf_ids):]
-    return p, v_new, inl
+    # A coupling dropped with a batch but agreeing with the exact fit comes back.
+    fixed_by_fit = rf[cp[:, 1]] & rf[cp[:, 2]] & np.isfinite(v_new[cp[:, 0]]).all(axis=1)
+    back = candidates & ~inl & fixed_by_fit
+    back[back] = np.linalg.norm(p[cp[back, 2]] - p[cp[back, 1]] - v_new[cp[back, 0]], axis=1) <= eps
+    return p, v_new, inl | back
+
+
+def _gram_pinv(gram: np.ndarray, n_positions: int) -> np.ndarray:
+    """A generalised inverse of the design's Gram matrix whose fit, residuals and leverages
+    are the pseudo-inverse's.
+
+    The design is rank-deficient by the translation of the positions. Holding the first
+    position at 0 removes one column that the others span, so the range (and with it every
+    residual and leverage) is the same; the rest is then positive definite when the
+    couplings connect every position, and Cholesky inverts it. Otherwise (more null
+    directions), the eigendecomposition does.
+    """
+    m = len(gram)
+    if n_positions >= 1 and m > 1:
+        try:
+            chol = np.linalg.cholesky(gram[1:, 1:])
+        except np.linalg.LinAlgError:
+            chol = None
+        pivots = None if chol is None else np.diag(chol) ** 2
+        if pivots is not None and pivots.min() > 1e-10 * pivots.max():  # not singular in floating point
+            inv = np.linalg.inv(chol)
+            pinv = np.zeros_like(gram)
+            pinv[1:, 1:] = inv.T @ inv
+            return pinv
+    evals, evecs = np.linalg.eigh(gram)
+    keep = evals > max(evals[-1], 1e-300) * 1e-12
+    return (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T
+
+
+def _design(cols, vals, z):
+    """A @ z for the sparse (n, m) design of rows ``vals`` at ``cols`` (n, 3)."""
+    return sum(vals[:, i, None] * z[cols[:, i]] for i in range(cols.shape[1]))
+
+
+def _design_t(cols, vals, r, m: int):
+    """A^T @ r, (m, 2), for the sparse design of :func:`_design` and residuals r (n, 2)."""
+    return np.stack([sum(np.bincount(cols[:, i], vals[:, i] * r[:, d], m) for i in range(cols.shape[1]))
+                     for d in range(r.shape[1])], axis=1)
 
 
 def _incidence(cp, w, n_rf) -> list[np.ndarray]:
@@ -506,10 +563,14 @@ def _best_site(pos, wc, p, occupied, tau):
     """
     if len(pos) == 0:
         return None
-    close = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1) < tau
+    diff = pos[:, None, :] - pos[None, :, :]
+    close = np.einsum("ijk,ijk->ij", diff, diff) < tau * tau
     score = close.astype(np.float64) @ wc
     best = None
-    for i in np.flatnonzero(score >= score.max() * (1 - 1e-12)):
+    tied = np.flatnonzero(score >= score.max() * (1 - 1e-12))
+    # Ties of the same cluster give the same site: each distinct cluster once, at its first tie.
+    tied = tied[np.sort(np.unique(np.packbits(close[tied], axis=1), axis=0, return_index=True)[1])]
+    for i in tied:
         site = pos[close[i]].mean(axis=0)
         free = not np.any(np.linalg.norm(p[occupied] - site, axis=1) < tau)
         key = (float(score[i]), free)
@@ -574,7 +635,7 @@ def _consensus(cp, w, use, p, placed, v, tau, eps, max_rounds):
         resid[ok] = np.linalg.norm(p[cp[ok, 2]] - p[cp[ok, 1]] - v[cp[ok, 0]], axis=1)
         new = ok & (resid < tau)
         new &= _largest_component(cp[new, 1], cp[new, 2], n_rf)[cp[:, 1]]
-        fit = _trimmed_fit(cp, w, new, v, n_rf, n_motors, eps)
+        fit = _trimmed_fit(cp, w, new, v, n_rf, n_motors, eps, tau)
         if fit is None:
             break
         p, v_fit, new = fit

@@ -50,6 +50,9 @@ BAD_OVERRIDES = [
     (["seed=9223372036854775808"], "seed", 1),
     (["seed=abc"], "seed", 1),
     (["run.distributed=true"], "run.distributed", 1),
+    (["run.distributed.enabled=true"], "run.distributed", 1),
+    (["run.distributed.enabled=true", "run.distributed.process_id=3", "run.distributed.num_processes=2"],
+     "run.distributed.process_id", 1),
     (["retina.grid=5.9"], "retina.grid", 1),
     (["retina.rf_size=6.5"], "retina.rf_size", 1),
     (["exploration.n_saccades=2.5"], "exploration.n_saccades", 1),
@@ -171,11 +174,50 @@ def test_the_memory_estimate_bounds_what_xla_allocates():
 
 
 def test_a_huge_saccade_count_allocates_no_task_list():
-    tasks = exploration._Tasks((3, 5), 10**12, 7)
-    assert len(tasks) == 10**12 and tasks[0] == (3, 5) and tasks[2] == (4, 0) and tasks[10**12 - 1] == divmod(
-        3 * 7 + 5 + 10**12 - 1, 7)
-    with pytest.raises(IndexError):
-        tasks[10**12]
+    """The chunk plan is lazy: 10^12 saccades per environment is no list of (environment, chunk) pairs."""
+    import itertools
+
+    plan = exploration.Schedule(n_environments=10**6, n_saccades=10**12, chunk_size=7, lo=0, hi=1)
+    n_chunks = -(-10**12 // 7)
+    assert plan.n_chunks == n_chunks and plan.n_valid(n_chunks - 1) == 10**12 - 7 * (n_chunks - 1) == 1
+    tasks = plan.chunks((3, n_chunks - 2))
+    assert not isinstance(tasks, (list, tuple))
+    assert list(itertools.islice(tasks, 3)) == [(3, n_chunks - 2), (3, n_chunks - 1), (4, 0)]
+    assert list(plan.chunks((10**6 - 1, n_chunks - 2))) == [(10**6 - 1, n_chunks - 2), (10**6 - 1, n_chunks - 1)]
+    assert list(plan.chunks((10**6, 0))) == []
+
+
+@pytest.mark.parametrize("states", [False, True], ids=["sensed", "mapped"])
+def test_the_drivers_build_no_task_list(states):
+    """Both drivers yield their first report without a list of every (environment, chunk) pair:
+    10^6 one-saccade chunks in each of 2 environments would be 2 * 10^6 tuples (about 200 MB of
+    Python objects); the first Progress must come with a few MB of Python allocations."""
+    import tracemalloc
+
+    import numpy as np
+
+    from sensorimotor_jax.counts import counter
+
+    layout = RetinaLayout(grid=3, rf_size=4, decimation=(1, 2), n_states=(3, 2))
+    readout = readout_tables(init_sensor(jax.random.key(0), layout), layout)
+    rng = np.random.default_rng(0)
+    envs = jnp.asarray(rng.integers(0, 256, (2, 24, 24)), jnp.uint8)
+    centroids = tuple(jnp.asarray(rng.uniform(0, 255, (len(layout.rfs_of_layer[l]), layout.n_states[l],
+                                                        layout.layer_dim(l))), jnp.float32)
+                      for l in range(layout.n_layers))
+    shifts = np.array([[0, 2], [2, 0]], np.int32)
+    sink = counter(layout.rf_n_states, 2, backend="scatter")
+    kw = dict(n_saccades=10**6, chunk_size=1, margin=2, progress_every=1, states=states)
+    first = next(exploration.explore(jax.random.key(1), envs, readout, centroids, shifts, layout, sink, **kw))
+    assert (first.env, first.chunk, first.n_views) == (0, 1, 2)  # compiled; now measure a fresh driver
+    tracemalloc.start()
+    try:
+        first = next(exploration.explore(jax.random.key(1), envs, readout, centroids, shifts, layout, sink, **kw))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert (first.env, first.chunk, first.n_views) == (0, 1, 2) and sink.n_seen(first.counts) == 1
+    assert peak < 20 * 2**20, f"{peak / 2**20:.0f} MiB of Python allocations before the first report"
 
 
 # ------------------------------------------------------------------ no daemon thread at exit

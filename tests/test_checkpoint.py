@@ -17,12 +17,13 @@ from omegaconf import OmegaConf
 
 from sensorimotor_jax.checkpoint import (
     CHECKPOINT_NAME,
+    CHECKPOINT_VERSION,
     CheckpointMismatch,
     CheckpointWriter,
     load_checkpoint,
     save_checkpoint,
 )
-from sensorimotor_jax.counts import counts_from_total, counts_init, counts_total, counts_update
+from sensorimotor_jax.counts import counter
 from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import FileWriteError, ModelFileError, atomic_savez, load_model
 from sensorimotor_jax.retina import RetinaLayout
@@ -69,7 +70,10 @@ def test_kill_and_resume_gives_identical_counts(tmp_path):
                                   n_environments=tiny.exploration.n_environments, n_saccades=30000, chunk_size=250)
     assert (restored.env, restored.chunk) == progress
 
-    resumed = subprocess.run(_cmd(killed), env=_env(), capture_output=True, text=True, timeout=600)
+    # Resumed on another counting kernel and without state maps (run.* keys are outside the fingerprint):
+    # the int64 totals of the checkpoint are restored onto a scatter counter.
+    resumed = subprocess.run(_cmd(killed, "run.counts_backend=scatter", "run.state_map=false"), env=_env(),
+                             capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming from" in (killed / "run.log").read_text()
     a, b = load_model(full / "model.npz"), load_model(killed / "model.npz")
@@ -112,30 +116,58 @@ def _totals(rng, n_saccades, q=2, n_states=N_STATES, weight=None):
     return total, int(w.sum())
 
 
-def _progress(env, chunk, total, n_seen, n_states=N_STATES):
-    return Progress(env, chunk, counts_from_total(total, n_states, backend="numba"), n_seen // 3, 2 * n_seen)
+def _progress(env, chunk, total, n_seen):
+    """A Progress as pipeline.run hands it to a checkpoint: its counts are the int64 totals."""
+    return Progress(env, chunk, np.array(total, np.int64), n_seen // 3, 2 * n_seen)
+
+
+def _n_seen(total, n_states=N_STATES):
+    """The saccades in loaded totals, through a counter (as a resumed run sees them)."""
+    c = counter(n_states, total.shape[0], backend="numba")
+    return c.n_seen(c.restore(total))
+
+
+def _as_version(run_dir, version, words=None, high=None):
+    """Rewrite a checkpoint as an older version: 1 holds int64 "counts"; 2 the int32 words
+    "counts_low" and "counts_high" (value = high * 2^30 + low; ``words`` gives them, else they are
+    split from the totals). Version 2 wrote no high words before the first carry: ``high`` says
+    whether to write them (None: when any is nonzero)."""
+    path = run_dir / CHECKPOINT_NAME
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    total = arrays.pop("counts").astype(np.int64)
+    arrays["checkpoint_version"] = np.int64(version)
+    if version == 1:
+        arrays["counts"] = total
+    else:
+        low, hi = words if words is not None else (total & (2**30 - 1), total >> 30)
+        arrays["counts_low"] = np.asarray(low, np.int32)
+        if high or (high is None and np.asarray(hi).any()):
+            arrays["counts_high"] = np.asarray(hi, np.int32)
+    atomic_savez(path, arrays)
 
 
 def test_background_writer_leaves_the_last_checkpoint(tmp_path, rng):
     config = {"seed": 1}
     protos = tuple(rng.standard_normal((1, n, 4)).astype(np.float32) for n in N_STATES)  # 2 layers of 1 RF
     totals = [_totals(rng, 50 + 10 * i) for i in range(3)]
-    with CheckpointWriter(tmp_path, config) as writer:
+    with CheckpointWriter(tmp_path, config, N_STATES) as writer:
         for i, (total, n) in enumerate(totals):
             progress = _progress(0, i, total, n)
             writer.save(progress, protos)
-            progress.counts.low[:] = -1  # the caller may reuse its buffers at once: save() copied them
+            progress.counts[:] = -1  # the caller may reuse its buffers at once: save() copied them
     progress, restored = load_checkpoint(tmp_path, config)
     assert (progress.env, progress.chunk, progress.n_views) == (0, 2, 2 * totals[-1][1])
-    np.testing.assert_array_equal(counts_total(progress.counts), totals[-1][0])
-    assert progress.counts.n_seen == totals[-1][1]
+    assert isinstance(progress.counts, np.ndarray) and progress.counts.dtype == np.int64
+    np.testing.assert_array_equal(progress.counts, totals[-1][0])
+    assert _n_seen(progress.counts) == totals[-1][1]
     for a, b in zip(restored, protos, strict=True):
         np.testing.assert_array_equal(a, b)
     assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_background_writer_raises_a_failed_write(tmp_path, rng):
-    writer = CheckpointWriter(tmp_path / "missing" / "dir", {"seed": 1})
+    writer = CheckpointWriter(tmp_path / "missing" / "dir", {"seed": 1}, N_STATES)
     writer.save(_progress(0, 0, *_totals(rng, 9)), ())
     with pytest.raises(FileWriteError, match="cannot write .*checkpoint.npz") as info:
         writer.wait()
@@ -147,7 +179,7 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tmp_path, rng, monkeypatch):
     """Issue 10, defect 11: ENOSPC while writing a checkpoint is one clear error; the last good one survives."""
     config = {"seed": 1}
     first, second = _totals(rng, 40), _totals(rng, 80)
-    writer = CheckpointWriter(tmp_path, config)
+    writer = CheckpointWriter(tmp_path, config, N_STATES)
     writer.save(_progress(0, 1, *first), ())
     writer.wait()
 
@@ -163,43 +195,98 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tmp_path, rng, monkeypatch):
     monkeypatch.undo()
     progress, _ = load_checkpoint(tmp_path, config)
     assert progress.chunk == 1
-    np.testing.assert_array_equal(counts_total(progress.counts), first[0])
+    np.testing.assert_array_equal(progress.counts, first[0])
     assert sorted(p.name for p in tmp_path.iterdir()) == [CHECKPOINT_NAME]
 
 
-def test_totals_past_the_carry_and_version_1_files_restore_exactly(tmp_path, rng):
+def test_version_3_holds_the_totals_in_the_narrowest_integers(tmp_path, rng):
+    config = {"seed": 2}
+    total, n = _totals(rng, 30)
+    save_checkpoint(tmp_path, _progress(1, 4, total, n), (), config, N_STATES)
+    with np.load(tmp_path / CHECKPOINT_NAME) as z:
+        assert int(z["checkpoint_version"]) == CHECKPOINT_VERSION == 3
+        assert z["counts"].dtype == np.int32 and not any(k.startswith("counts_") for k in z.files)
+        np.testing.assert_array_equal(z["counts"], total)
+    progress, _ = load_checkpoint(tmp_path, config)
+    assert progress.counts.dtype == np.int64
+    np.testing.assert_array_equal(progress.counts, total)
+    # 2^31 - 1 is the largest int32; one more needs int64.
+    for top, dtype in ((2**31 - 1, np.int32), (2**31, np.int64)):
+        big = total.copy()
+        big[0, 0, 0] = top
+        save_checkpoint(tmp_path, _progress(1, 4, big, n), (), config, N_STATES)
+        with np.load(tmp_path / CHECKPOINT_NAME) as z:
+            assert z["counts"].dtype == dtype, top
+            np.testing.assert_array_equal(z["counts"], big)
+
+
+@pytest.mark.parametrize("counts, match", [
+    (np.zeros((2, 5, 5), np.float64), "integer totals"),
+    (np.zeros((2, 4, 4), np.int64), r"S = sum\(n_states\) = 5"),
+    (np.zeros((5, 5), np.int64), r"\(Q, S, S\)"),
+    (counter((2, 3), 2, backend="numba").init(), "got a CountsState"),
+], ids=["float", "other-S", "2d", "a-state"])
+def test_save_refuses_what_is_not_the_totals(tmp_path, counts, match):
+    with pytest.raises(ValueError, match=match):
+        save_checkpoint(tmp_path, Progress(0, 0, counts, 0, 0), (), {"seed": 1}, N_STATES)
+    with pytest.raises(ValueError, match=match):
+        CheckpointWriter(tmp_path, {"seed": 1}, N_STATES).save(Progress(0, 0, counts, 0, 0), ())
+    assert not (tmp_path / CHECKPOINT_NAME).exists()
+
+
+def test_totals_past_the_carry_and_version_1_and_2_files_restore_exactly(tmp_path, rng):
     config = {"seed": 2}
     weight = rng.integers(1, 50, 30)
     weight[7] = 3 * 2**31 + 7  # needs the high word
     total, n = _totals(rng, 30, weight=weight)
-    save_checkpoint(tmp_path, _progress(1, 4, total, n), (), config)
+    save_checkpoint(tmp_path, _progress(1, 4, total, n), (), config, N_STATES)
     with np.load(tmp_path / CHECKPOINT_NAME) as z:
-        assert z["counts_low"].dtype == np.int32 and "counts_high" in z
-        v2 = {k: z[k] for k in z.files}
+        assert z["counts"].dtype == np.int64
     progress, _ = load_checkpoint(tmp_path, config)
-    np.testing.assert_array_equal(counts_total(progress.counts), total)
+    np.testing.assert_array_equal(progress.counts, total)
+    assert _n_seen(progress.counts) == n
+    # A version-2 checkpoint (the accumulator's int32 words) is still read.
+    _as_version(tmp_path, 2)
+    with np.load(tmp_path / CHECKPOINT_NAME) as z:
+        assert z["counts_low"].dtype == z["counts_high"].dtype == np.int32 and "counts" not in z
+    progress, _ = load_checkpoint(tmp_path, config)
+    assert progress.counts.dtype == np.int64
+    np.testing.assert_array_equal(progress.counts, total)
     # A version-1 checkpoint (int64 totals) is still read.
-    v1 = {k: v for k, v in v2.items() if not k.startswith("counts_")}
-    v1.update(checkpoint_version=np.int64(1), counts=total)
-    atomic_savez(tmp_path / CHECKPOINT_NAME, v1)
+    save_checkpoint(tmp_path, _progress(1, 4, total, n), (), config, N_STATES)
+    _as_version(tmp_path, 1)
     progress, _ = load_checkpoint(tmp_path, config)
-    np.testing.assert_array_equal(counts_total(progress.counts), total)
+    np.testing.assert_array_equal(progress.counts, total)
+    # A version-2 checkpoint written before the first carry has no high words.
+    small, n = _totals(rng, 30)
+    save_checkpoint(tmp_path, _progress(1, 4, small, n), (), config, N_STATES)
+    _as_version(tmp_path, 2)
+    with np.load(tmp_path / CHECKPOINT_NAME) as z:
+        assert "counts_high" not in z
+    progress, _ = load_checkpoint(tmp_path, config)
+    np.testing.assert_array_equal(progress.counts, small)
 
 
 def test_low_words_past_2_30_are_valid(tmp_path):
-    """Between carries the low word holds up to 2^31 - 2: a loader that wants it below 2^30 refuses real runs."""
-    state = counts_init(N_STATES, 2, backend="numba")
+    """Between carries the low word holds up to 2^31 - 2: a loader that wants it below 2^30 refuses real
+    runs. The totals of such a state (version 3), and its words as a version-2 file, load exactly."""
+    c = counter(N_STATES, 2, backend="numba")
     one = np.zeros((1, 2), np.int32)
-    state = counts_update(state, one, one, np.zeros(1, np.int32), weight=np.array([2**30 - 1]))
-    state = counts_update(state, one, one, np.zeros(1, np.int32), weight=np.array([2**29]))
-    assert state.low.max() > 2**30
+    state = c.update(c.init(), one, one, np.zeros(1, np.int32), weight=np.array([2**30 - 1]))
+    state = c.update(state, one, one, np.zeros(1, np.int32), weight=np.array([2**29]))
+    assert np.asarray(state.low).max() > 2**30 and not np.asarray(state.high).any()  # no carry yet
     n = 2**30 - 1 + 2**29
-    save_checkpoint(tmp_path, Progress(0, 1, state, 0, 2 * n), (), {"seed": 3})
-    progress, _ = load_checkpoint(tmp_path, {"seed": 3})
     expect = np.zeros((2, 5, 5), np.int64)
     for a, b in [(0, 0), (0, 2), (2, 0), (2, 2)]:
         expect[0, a, b] = n
-    np.testing.assert_array_equal(counts_total(progress.counts), expect)
+    save_checkpoint(tmp_path, Progress(0, 1, c.total(state), 0, 2 * n), (), {"seed": 3}, N_STATES)
+    progress, _ = load_checkpoint(tmp_path, {"seed": 3})
+    np.testing.assert_array_equal(progress.counts, expect)
+    _as_version(tmp_path, 2, words=(np.asarray(state.low), np.asarray(state.high)))
+    with np.load(tmp_path / CHECKPOINT_NAME) as z:
+        assert z["counts_low"].max() > 2**30
+    progress, _ = load_checkpoint(tmp_path, {"seed": 3})
+    np.testing.assert_array_equal(progress.counts, expect)
 
 
 # ------------------------------------------------------------------ issue 10, defects 2b and 12: invalid checkpoints
@@ -210,9 +297,19 @@ def saved(tmp_path, rng):
     protos = (rng.standard_normal((1, 3, 4)).astype(np.float32), rng.standard_normal((8, 2, 1)).astype(np.float32))
     total, n = _totals(rng, 2 * 50, q=8, n_states=layout.rf_n_states)
     config = {"seed": 4}
-    save_checkpoint(tmp_path, _progress(0, 2, total, n, layout.rf_n_states), protos, config)
+    save_checkpoint(tmp_path, _progress(0, 2, total, n), protos, config, layout.rf_n_states)
     schedule = {"n_environments": 2, "n_saccades": 120, "chunk_size": 50}
     return tmp_path, config, layout, schedule
+
+
+@pytest.fixture
+def saved_v2(saved):
+    """The same checkpoint as a version-2 file, with its int32 low and (zero) high words, as version 2
+    wrote them after a carry that left every cell below 2^30."""
+    _as_version(saved[0], 2, high=True)
+    with np.load(saved[0] / CHECKPOINT_NAME) as z:
+        assert "counts_high" in z and "counts" not in z
+    return saved
 
 
 def _rewrite(run_dir, **changes):
@@ -240,12 +337,13 @@ def _nan(x):
 
 
 BAD_CHECKPOINTS = {  # name -> (member changes, expected message)
-    "counts of fewer states": ({"counts_low": lambda x: x[:, :-1, :-1]}, r"counts_low has shape \(8, 18, 18\)"),
-    "counts of another Q": ({"counts_low": lambda x: x[:5]}, "counts of 5 saccades; this run has 8"),
-    "high words of another shape": ({"counts_high": np.zeros((8, 3, 3), np.int32)}, "counts_high has shape"),
-    "float counts": ({"counts_low": lambda x: x - 0.5}, "counts_low must be an integer"),
-    "negative low word": ({"counts_low": _neg}, "counts_low holds -1"),
-    "inconsistent blocks": ({"counts_low": lambda x: x + np.eye(19, dtype=np.int32)}, "counts are inconsistent"),
+    "counts of fewer states": ({"counts": lambda x: x[:, :-1, :-1]}, r"counts has shape \(8, 18, 18\)"),
+    "counts of another Q": ({"counts": lambda x: x[:5]}, "counts of 5 saccades; this run has 8"),
+    "float counts": ({"counts": lambda x: x - 0.5}, "counts must be an integer"),
+    "negative count": ({"counts": _neg}, "counts holds -1"),
+    "inconsistent blocks": ({"counts": lambda x: x + np.eye(19, dtype=np.int32)}, "counts are inconsistent"),
+    "missing counts": ({"counts": None}, "missing array 'counts'"),
+    "version 2 words in version 3": ({"counts_low": np.zeros((8, 19, 19), np.int32)}, "unexpected array 'counts_low'"),
     "n_states shorter": ({"n_states": lambda x: x[:-1]}, "does not match this run's retina"),
     "n_states of another retina": ({"n_states": lambda x: np.sort(x)[::-1].copy()}, "does not match this run's retina"),
     "n_states zero": ({"n_states": lambda x: x * 0}, "n_states holds 0"),
@@ -267,10 +365,20 @@ BAD_CHECKPOINTS = {  # name -> (member changes, expected message)
 }
 
 
-@pytest.mark.parametrize("case", list(BAD_CHECKPOINTS))
-def test_invalid_checkpoints_are_refused_with_a_fix(saved, case):
-    run_dir, config, layout, schedule = saved
-    changes, message = BAD_CHECKPOINTS[case]
+BAD_V2_CHECKPOINTS = {  # the same for the int32 words of a version-2 file
+    "counts of fewer states": ({"counts_low": lambda x: x[:, :-1, :-1]}, r"counts_low has shape \(8, 18, 18\)"),
+    "counts of another Q": ({"counts_low": lambda x: x[:5]}, "counts of 5 saccades; this run has 8"),
+    "high words of another shape": ({"counts_high": np.zeros((8, 3, 3), np.int32)}, "counts_high has shape"),
+    "float counts": ({"counts_low": lambda x: x - 0.5}, "counts_low must be an integer"),
+    "negative low word": ({"counts_low": _neg}, "counts_low holds -1"),
+    "negative high word": ({"counts_high": _neg}, "counts_high holds -1"),
+    "inconsistent blocks": ({"counts_low": lambda x: x + np.eye(19, dtype=np.int32)}, "counts are inconsistent"),
+    "missing low words": ({"counts_low": None}, "missing array 'counts_low'"),
+    "version 3 counts in version 2": ({"counts": np.zeros((8, 19, 19), np.int32)}, "unexpected array 'counts'"),
+}
+
+
+def _refused_with_a_fix(run_dir, config, layout, schedule, changes, message):
     _rewrite(run_dir, **changes)
     with pytest.raises(ModelFileError, match=message) as info:
         load_checkpoint(run_dir, config, layout=layout, n_motors=8, **schedule)
@@ -280,11 +388,30 @@ def test_invalid_checkpoints_are_refused_with_a_fix(saved, case):
     assert "model file" not in text and "\n" not in text
 
 
+@pytest.mark.parametrize("case", list(BAD_CHECKPOINTS))
+def test_invalid_checkpoints_are_refused_with_a_fix(saved, case):
+    _refused_with_a_fix(*saved, *BAD_CHECKPOINTS[case])
+
+
+@pytest.mark.parametrize("case", list(BAD_V2_CHECKPOINTS))
+def test_invalid_version_2_checkpoints_are_refused_with_a_fix(saved_v2, case):
+    _refused_with_a_fix(*saved_v2, *BAD_V2_CHECKPOINTS[case])
+
+
+def test_a_valid_version_2_checkpoint_loads(saved_v2):
+    run_dir, config, layout, schedule = saved_v2
+    with np.load(run_dir / CHECKPOINT_NAME) as z:
+        expect = z["counts_low"].astype(np.int64) + (z["counts_high"].astype(np.int64) << 30)
+    progress, _ = load_checkpoint(run_dir, config, layout=layout, n_motors=8, **schedule)
+    assert (progress.env, progress.chunk, progress.n_views) == (0, 2, 200)
+    np.testing.assert_array_equal(progress.counts, expect)
+
+
 @pytest.mark.parametrize("changes, message", [
-    ({"counts_low": lambda x: x[:, :-1, :-1]}, "counts_low has shape"),
-    ({"n_states": lambda x: x[:-1]}, "counts_low has shape"),
+    ({"counts": lambda x: x[:, :-1, :-1]}, "counts has shape"),
+    ({"n_states": lambda x: x[:-1]}, "counts has shape"),
     ({"prototypes_1": lambda x: x[:5]}, "do not fit n_states"),
-    ({"counts_low": lambda x: x + np.eye(19, dtype=np.int32)}, "counts are inconsistent"),
+    ({"counts": lambda x: x + np.eye(19, dtype=np.int32)}, "counts are inconsistent"),
     ({"n_views": lambda x: x - 2}, "n_views = 198"),
 ], ids=["counts", "n_states", "prototypes", "blocks", "n_views"])
 def test_internal_consistency_is_checked_without_the_keywords(saved, changes, message):
@@ -350,9 +477,9 @@ def test_a_valid_checkpoint_passes_every_check(saved, rng):
     assert [p.shape for p in protos] == [(1, 3, 4), (8, 2, 1)]
     # The end of the last environment is a valid position too.
     total, n = _totals(rng, 2 * 120, q=8, n_states=layout.rf_n_states)
-    save_checkpoint(run_dir, _progress(2, 0, total, n, layout.rf_n_states), protos, config)
+    save_checkpoint(run_dir, _progress(2, 0, total, n), protos, config, layout.rf_n_states)
     progress, _ = load_checkpoint(run_dir, config, layout=layout, n_motors=8, **schedule)
-    np.testing.assert_array_equal(counts_total(progress.counts), total)
+    np.testing.assert_array_equal(progress.counts, total)
 
 
 def test_a_zip_with_an_unreadable_member_is_a_model_file_error(saved):
@@ -360,7 +487,7 @@ def test_a_zip_with_an_unreadable_member_is_a_model_file_error(saved):
     path = run_dir / CHECKPOINT_NAME
     data = bytearray(path.read_bytes())
     with zipfile.ZipFile(path) as z:
-        info = z.getinfo("counts_low.npy")
+        info = z.getinfo("counts.npy")
     data[info.header_offset + 30 + len(info.filename) + 200] ^= 0xFF  # a bit flip in the data: bad CRC
     path.write_bytes(bytes(data))
     with pytest.raises(ModelFileError, match="CRC"):

@@ -34,14 +34,16 @@ def test_science_builds_the_experiment_config_through_its_target(compose_cfg):
 def test_run_options(compose_cfg):
     cfg = compose_cfg(["run.counts_backend=scatter", "run.state_map=false"])
     assert run_options(cfg) == RunOptions("scatter", 1, False)
-    assert set(OmegaConf.to_container(cfg.run)) >= set(RunOptions.__dataclass_fields__)
+    # Every option is a key, but work_dir: the app sets it to the run dir.
+    assert set(OmegaConf.to_container(cfg.run)) >= set(RunOptions.__dataclass_fields__) - {"work_dir"}
     with pytest.raises(ValueError, match=r"run\.devices"):
         run_options(compose_cfg(["run.devices=1.5"]))
 
 
 @pytest.mark.parametrize("override", ["run.counts_backend=scatter", "run.devices=0", "run.state_map=true",
                                       "run.checkpoint_every=3", "run.figures=false", "run.program_cache=null",
-                                      "run.compilation_cache=null", "run.progress_bar=true"])
+                                      "run.compilation_cache=null", "run.progress_bar=true",
+                                      "run.counts_memory_gb=0.5"])
 def test_the_fingerprint_is_the_science_alone(compose_cfg, override):
     assert science_fingerprint(compose_cfg([override])) == science_fingerprint(compose_cfg())
 

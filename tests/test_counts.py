@@ -7,11 +7,12 @@ import pytest
 
 from sensorimotor_jax import counts as counts_mod
 from sensorimotor_jax.counts import (
+    Counter,
     CountsState,
-    counts_from_total,
-    counts_init,
-    counts_total,
-    counts_update,
+    NumbaCounter,
+    OnehotCounter,
+    ScatterCounter,
+    counter,
     transition_counts,
 )
 
@@ -144,10 +145,12 @@ def test_empty_batch_is_rejected_but_a_noop_in_a_stream(backend, n_states, n_mot
     pre = np.zeros((0, a), np.int32)
     with pytest.raises(ValueError, match="empty"):
         transition_counts(pre, pre, np.zeros(0, np.int32), n_states=n_states, n_motors=n_motors, backend=backend)
-    state = counts_update(counts_init(n_states, n_motors, backend=backend), pre, pre, np.zeros(0, np.int32))
+    c = counter(n_states, n_motors, backend=backend)
+    state = c.update(c.init(), pre, pre, np.zeros(0, np.int32))
     s = sum(n_states)
-    assert counts_total(state).shape == (n_motors, s, s)
-    assert not counts_total(state).any()
+    assert c.total(state).shape == (n_motors, s, s)
+    assert not c.total(state).any()
+    assert c.n_seen(state) == 0
 
 
 @pytest.mark.parametrize("backend", JITTABLE)
@@ -238,9 +241,9 @@ def test_bad_input_raises(backend, case, rng):
     (pre, post, motor), match = _bad_inputs(rng)[case]
     with pytest.raises(ValueError, match=match):
         transition_counts(pre, post, motor, n_states=N_STATES, n_motors=2, backend=backend)
-    state = counts_init(N_STATES, 2, backend=backend)
+    c = counter(N_STATES, 2, backend=backend)
     with pytest.raises(ValueError, match=match):
-        counts_update(state, pre, post, motor)
+        c.update(c.init(), pre, post, motor)
 
 
 @pytest.mark.parametrize(
@@ -283,38 +286,45 @@ def test_chunking_gives_identical_totals(backend, rng):
     ]
     for sizes in chunkings:
         assert sum(sizes) == t
-        state = counts_init(n_states, q, backend=backend)
-        assert state.backend == backend
+        c = counter(n_states, q, backend=backend)
+        assert c.name == backend
+        state = c.init()
         start = 0
         for size in sizes:
             sl = slice(start, start + int(size))
-            state = counts_update(state, pre[sl], post[sl], motor[sl])
+            state = c.update(state, pre[sl], post[sl], motor[sl])
             start += int(size)
-        total = counts_total(state)
+        total = c.total(state)
         assert total.dtype == np.int64
-        assert state.n_seen == t
+        assert c.n_seen(state) == t
         np.testing.assert_array_equal(total, ref, err_msg=f"chunks {sizes}")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_counts_init_is_zero(backend):
-    state = counts_init((2, 3), 4, backend=backend)
-    total = counts_total(state)
-    assert total.shape == (4, 5, 5)
+def test_counter_init_is_zero(backend):
+    c = counter((2, 3), 4, backend=backend)
+    state = c.init()
+    total = c.total(state)
+    assert total.shape == (4, 5, 5) == c.shape
     assert not total.any()
-    assert state.n_seen == 0
+    assert c.n_seen(state) == 0
+    # Before any carry the high words are an all-zero int32 array (the old state had None there).
+    high = np.asarray(state.high)
+    assert high.shape == (4, 5, 5) and high.dtype == np.int32 and not high.any()
+    assert np.shape(state.since_carry) == () and int(state.since_carry) == 0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_counts_from_total_round_trip(backend, rng):
+def test_restore_round_trip(backend, rng):
     n_states = (2, 3)
     total = rng.integers(0, 2**45, size=(2, 5, 5), dtype=np.int64)
     total[0, 0, 0] = 0
     total[1, 2, 3] = 2**30 - 1
     total[1, 3, 3] = 2**30
     total[1, 4, 4] = 2**31
-    state = counts_from_total(total, n_states, backend=backend)
-    np.testing.assert_array_equal(counts_total(state), total)
+    c = counter(n_states, 2, backend=backend)
+    state = c.restore(total)
+    np.testing.assert_array_equal(c.total(state), total)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -331,11 +341,12 @@ def test_exact_past_2_31_per_cell(backend, rng):
     pre[:100] = [1, 2]
     post[:100] = [0, 1]
     motor[:100] = 0
-    state = counts_from_total(base, n_states, backend=backend)
+    c = counter(n_states, q, backend=backend)
+    state = c.restore(base)
     for lo in range(0, 500, 125):
-        state = counts_update(state, pre[lo : lo + 125], post[lo : lo + 125], motor[lo : lo + 125])
+        state = c.update(state, pre[lo : lo + 125], post[lo : lo + 125], motor[lo : lo + 125])
     expected = base + ref_counts_bincount(pre, post, motor, n_states, q)
-    total = counts_total(state)
+    total = c.total(state)
     np.testing.assert_array_equal(total, expected)
     assert total[0, 1, 0] > 3 * 2**31 + 100
     assert total.sum() > 2**33
@@ -348,28 +359,216 @@ def test_carry_prevents_int32_overflow(backend, rng):
     s = sum(n_states)
     base = np.zeros((q, s, s), np.int64)
     base[0, 1, 1] = 6 * 2**30
-    state = counts_from_total(base, n_states, backend=backend)
+    c = counter(n_states, q, backend=backend)
+    state = c.restore(base)
     low = np.asarray(state.low).copy()
     low[0, 1, 1] = 2**31 - 30  # a legal low part: at most 2^30 - 1 + since_carry
     xp = np if backend == "numba" else jnp
-    state = state._replace(low=xp.asarray(low), since_carry=2**30 - 10)
+    state = state._replace(low=xp.asarray(low), since_carry=xp.int32(2**30 - 10))
     expected = base.copy()
     expected[0, 1, 1] += 2**31 - 30
     pre = np.ones((50, 2), np.int32)
     post = np.array([[1, 0]] * 50, np.int32)
     motor = np.zeros(50, np.int32)
-    state = counts_update(state, pre, post, motor)
-    state = counts_update(state, pre, post, motor)
+    state = c.update(state, pre, post, motor)
+    state = c.update(state, pre, post, motor)
     expected += 2 * ref_counts_bincount(pre, post, motor, n_states, q)
-    np.testing.assert_array_equal(counts_total(state), expected)
-    assert counts_total(state)[0, 1, 1] == 8 * 2**30 + 70
+    np.testing.assert_array_equal(c.total(state), expected)
+    assert c.total(state)[0, 1, 1] == 8 * 2**30 + 70
 
 
 def test_counts_state_fields():
-    state = counts_init([3, 2], 2, backend="scatter")
+    c = counter([3, 2], 2, backend="scatter")
+    assert isinstance(c, Counter) and isinstance(c, ScatterCounter)
+    assert (c.n_states, c.n_motors, c.shape, c.mesh) == ((3, 2), 2, (2, 5, 5), None)
+    state = c.init()
     assert isinstance(state, CountsState)
-    assert state.n_states == (3, 2)
-    assert state.low.shape == (2, 5, 5)
+    assert CountsState._fields == ("low", "high", "since_carry")
+    assert state.low.shape == state.high.shape == (2, 5, 5)
+
+
+@pytest.mark.parametrize("backend, cls", [("numba", NumbaCounter), ("onehot", OnehotCounter),
+                                          ("scatter", ScatterCounter)])
+def test_counter_subclass_per_backend(backend, cls):
+    c = counter((2, 3), 2, backend=backend)
+    assert type(c) is cls and c.name == backend
+    assert repr(c) == f"{cls.__name__}(n_states=(2, 3), n_motors=2, mesh=None)"
+
+
+# --------------------------------------------------------------------- Counter: jit, scan, pytree state
+def ref_counts_weighted(pre, post, motor, n_states, n_motors, weight=None):
+    """np.add.at over every RF pair (a, b) of the int64 weights (1 without): the weighted reference."""
+    pre, post, motor = (np.asarray(x, np.int64) for x in (pre, post, motor))
+    w = np.ones(len(motor), np.int64) if weight is None else np.asarray(weight, np.int64)
+    off = np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(np.int64)
+    s = int(np.sum(n_states))
+    out = np.zeros((n_motors, s, s), np.int64)
+    for a in range(len(n_states)):
+        for b in range(len(n_states)):
+            np.add.at(out, (motor, off[a] + pre[:, a], off[b] + post[:, b]), w)
+    return out
+
+
+JIT_N_STATES, JIT_Q, JIT_T, JIT_BATCHES = (3, 2, 4), 3, 64, 5
+CELL = (0, 1, 3 + 1)  # (q, row, col) hit by the first rows of the first batch: RF 0 state 1 -> RF 1 state 1
+
+
+def _jit_batches(rng, weighted):
+    """JIT_BATCHES batches of JIT_T random transitions; the first 40 rows of batch 0 all hit CELL."""
+    n = JIT_BATCHES * JIT_T
+    pre, post, motor = random_transitions(rng, n, JIT_N_STATES, JIT_Q)
+    pre[:40, 0], post[:40, 1], motor[:40] = 1, 1, 0
+    weight = rng.integers(0, 1000, n).astype(np.int32) if weighted else None
+    if weighted:
+        weight[:40] = rng.integers(1, 1000, 40)
+    return pre, post, motor, weight
+
+
+def _near_carry_state(rng, c):
+    """A state one update away from a carry: since_carry = 2^30 - 10, low[CELL] = 2^31 - 30 (legal:
+    low <= 2^30 - 1 + since_carry), other low words below 2^30, random high words; and its int64
+    value, computed from the words (independent of Counter.total)."""
+    low = rng.integers(0, 2**30, c.shape).astype(np.int32)
+    low[CELL] = 2**31 - 30
+    high = rng.integers(0, 8, c.shape).astype(np.int32)
+    value = (high.astype(np.int64) << 30) + low
+    return CountsState(jnp.asarray(low), jnp.asarray(high), jnp.int32(2**30 - 10)), value
+
+
+@pytest.mark.parametrize("seed", [101, 102])
+@pytest.mark.parametrize("backend", JITTABLE)
+@pytest.mark.parametrize("weighted", [False, True], ids=["plain", "weighted"])
+@pytest.mark.parametrize("start", ["zero", "near-carry"])
+def test_update_under_jit_and_scan_matches_numpy(backend, weighted, start, rng):
+    """Counter.update inside jax.jit (one batch at a time) and inside lax.scan (all batches): the
+    exact counts of a NumPy reference. From "near-carry", adding the first batch without a carry
+    would wrap low[CELL] past 2^31 - 1: the traced carry (lax.cond) must run first."""
+    c = counter(JIT_N_STATES, JIT_Q, backend=backend)
+    pre, post, motor, weight = _jit_batches(rng, weighted)
+    expected = ref_counts_weighted(pre, post, motor, JIT_N_STATES, JIT_Q, weight)
+    n_total = len(motor) if weight is None else int(weight.sum())
+
+    def initial():
+        if start == "zero":
+            return c.init(), np.zeros(c.shape, np.int64)
+        return _near_carry_state(np.random.default_rng(7), c)
+
+    split = [x if x is None else x.reshape(JIT_BATCHES, JIT_T, *x.shape[1:]) for x in (pre, post, motor, weight)]
+
+    # jit, batch by batch
+    step = jax.jit(lambda st, p, o, m, w: c.update(st, p, o, m, weight=w))
+    state, base = initial()
+    high0 = int(np.asarray(state.high)[CELL])
+    for i in range(JIT_BATCHES):
+        state = step(state, *(x if x is None else x[i] for x in split))
+        if i == 0 and start == "near-carry":  # the carry happened, before the batch was added
+            assert int(state.since_carry) == (JIT_T if weight is None else int(weight[:JIT_T].sum()))
+            assert int(np.asarray(state.high)[CELL]) == high0 + 1
+    np.testing.assert_array_equal(c.total(state), base + expected)
+    assert all(isinstance(leaf, jax.Array) for leaf in jax.tree.leaves(state))
+    assert c.n_seen(state) == c.n_seen(c.restore(base)) + n_total
+
+    # lax.scan over the batches, the state as the carry
+    def body(st, batch):
+        p, o, m, w = batch
+        return c.update(st, p, o, m, weight=w), None
+
+    state, base = initial()
+    state, _ = jax.jit(lambda st, xs: jax.lax.scan(body, st, xs))(state, tuple(split))
+    np.testing.assert_array_equal(c.total(state), base + expected)
+    assert int(state.since_carry) == n_total  # near-carry: carried before batch 0, so only these batches
+
+
+@pytest.mark.parametrize("backend", JITTABLE)
+def test_scan_carries_in_the_middle_of_a_scan(backend, rng):
+    """since_carry so close to 2^30 that the third of five batches carries; the totals stay exact."""
+    c = counter(JIT_N_STATES, JIT_Q, backend=backend)
+    pre, post, motor, _ = _jit_batches(rng, False)
+    state, base = _near_carry_state(np.random.default_rng(8), c)
+    low = np.asarray(state.low).copy()
+    low[CELL] = 2**30 + 5  # legal with since_carry below: at most 2^30 - 1 + since_carry
+    state = CountsState(jnp.asarray(low), state.high, jnp.int32(2**30 - 1 - 2 * JIT_T - JIT_T // 2))
+    base[CELL] = (int(np.asarray(state.high)[CELL]) << 30) + int(low[CELL])
+    split = tuple(x.reshape(JIT_BATCHES, JIT_T, *x.shape[1:]) for x in (pre, post, motor))
+
+    def body(st, batch):
+        st = c.update(st, *batch)
+        return st, st.since_carry
+
+    state, since = jax.jit(lambda st, xs: jax.lax.scan(body, st, xs))(state, split)
+    np.testing.assert_array_equal(c.total(state), base + ref_counts_weighted(pre, post, motor, JIT_N_STATES, JIT_Q))
+    start = 2**30 - 1 - 2 * JIT_T - JIT_T // 2
+    np.testing.assert_array_equal(np.asarray(since), [start + JIT_T, start + 2 * JIT_T, JIT_T, 2 * JIT_T, 3 * JIT_T])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_state_is_arrays_only(backend, rng):
+    """The state is a pytree of arrays (np.ndarray or jax.Array), as made by init and restore, and
+    int32 leaves of the documented shapes after updates."""
+    c = counter((2, 3), 2, backend=backend)
+    total = rng.integers(0, 2**40, c.shape)
+    for state in (c.init(), c.restore(total)):
+        leaves = jax.tree.leaves(state)
+        assert len(leaves) == 3
+        assert all(isinstance(leaf, (np.ndarray, jax.Array)) for leaf in leaves), [type(x) for x in leaves]
+        assert [np.shape(x) for x in leaves] == [c.shape, c.shape, ()]
+        assert all(np.asarray(x).dtype == np.int32 for x in leaves)
+    pre, post, motor = random_transitions(rng, 30, (2, 3), 2)
+    state = c.update(c.restore(total), pre, post, motor)
+    leaves = jax.tree.leaves(state)
+    assert [np.shape(x) for x in leaves] == [c.shape, c.shape, ()]
+    assert all(np.asarray(x).dtype == np.int32 for x in leaves)
+    assert all(isinstance(leaf, (np.ndarray, jax.Array)) for leaf in leaves), [type(x) for x in leaves]
+    np.testing.assert_array_equal(c.total(state), total + ref_counts_weighted(pre, post, motor, (2, 3), 2))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_total_and_restore_round_trip_past_2_31(backend, rng):
+    """c.restore(c.total(state)) holds the same totals, the same n_seen, and keeps counting exactly,
+    on a state past 2^31 per cell that carried along the way."""
+    n_states, q = (2, 3), 2
+    c = counter(n_states, q, backend=backend)
+    base = rng.integers(0, 2**45, size=c.shape, dtype=np.int64)
+    base[0, 1, 1], base[0, 1, 2], base[1, 4, 4] = 2**31, 2**31 - 1, 3 * 2**31 + 2**30 - 1
+    pre, post, motor = random_transitions(rng, 40, n_states, q)
+    weight = rng.integers(2**23, 2**24, 40).astype(np.int32)  # about 2^29 per update: 4 updates carry
+    state = c.restore(base)
+    for _ in range(4):
+        state = c.update(state, pre, post, motor, weight=weight)
+    one = ref_counts_weighted(pre, post, motor, n_states, q, weight)
+    total = c.total(state)
+    assert total.dtype == np.int64 and total.max() > 2**31
+    np.testing.assert_array_equal(total, base + 4 * one)
+    n_seen = c.n_seen(state)
+    again = c.restore(total)
+    np.testing.assert_array_equal(c.total(again), total)
+    assert c.n_seen(again) == n_seen == c.n_seen(c.restore(base)) + 4 * int(weight.sum())
+    again = c.update(again, pre, post, motor, weight=weight)
+    np.testing.assert_array_equal(c.total(again), base + 5 * one)
+    top = np.zeros(c.shape, np.int64)  # the largest total restore takes
+    top[1, 2, 3] = 2**61 - 1
+    np.testing.assert_array_equal(c.total(c.restore(top)), top)
+
+
+@pytest.mark.parametrize("validate", [True, False])
+def test_numba_update_under_jit_is_refused(validate, rng):
+    """The numba counter runs on host arrays: under jit or scan its update raises a ValueError that
+    names the jittable backends, not a tracer error."""
+    c = counter((2, 3), 2, backend="numba")
+    pre, post, motor = random_transitions(rng, 8, (2, 3), 2)
+    match = r"numba backend .* cannot run under jit.*scatter.*onehot"
+    with pytest.raises(ValueError, match=match):
+        jax.jit(lambda st, p, o, m: c.update(st, p, o, m, validate=validate))(c.init(), pre, post, motor)
+    with pytest.raises(ValueError, match=match):  # only the state traced
+        jax.jit(lambda st: c.update(st, pre, post, motor, validate=validate))(c.init())
+    with pytest.raises(ValueError, match=match):  # only the batch traced
+        state = c.init()
+        jax.jit(lambda p: c.update(state, p, post, motor, validate=validate).low)(pre)
+    with pytest.raises(ValueError, match=match):
+        jax.lax.scan(lambda st, b: (c.update(st, *b, validate=validate), None), c.init(),
+                     (pre[None], post[None], motor[None]))
+    state = c.update(c.init(), pre, post, motor)  # and it still counts outside jit
+    np.testing.assert_array_equal(c.total(state), ref_counts_weighted(pre, post, motor, (2, 3), 2))
 
 
 # --------------------------------------------------------------------- large counts
@@ -410,19 +609,20 @@ def test_total_past_2_31_numba():
     expected[0, 1, 0::2] = T_BIG - 5
     np.testing.assert_array_equal(out, expected)
     assert out.astype(np.int64).sum() == T_BIG * a * a > 2**31
-    state = counts_update(counts_init(n_states, 1, backend="numba"), pre, post, motor)
-    np.testing.assert_array_equal(counts_total(state), expected)
-    assert state.n_seen == T_BIG
+    c = counter(n_states, 1, backend="numba")
+    state = c.update(c.init(), pre, post, motor)
+    np.testing.assert_array_equal(c.total(state), expected)
+    assert c.n_seen(state) == T_BIG
 
 
 def test_scatter_refuses_tables_past_its_int32_index():
     with pytest.raises(ValueError, match="2\\^30 cells"):
-        counts_init([40_000, 40_000], 2, backend="scatter")
+        counter([40_000, 40_000], 2, backend="scatter").init()
     with pytest.raises(ValueError, match="2\\^30 cells"):  # 2^30: dropped entries need room past the table
-        counts_init([2**14, 2**14], 1, backend="scatter")
+        counter([2**14, 2**14], 1, backend="scatter").init()
     with pytest.raises(ValueError, match="2\\^30 cells"):
-        counts_from_total(np.broadcast_to(np.zeros((1, 1, 1), np.int64), (1, 2**15, 2**15)), [2**15],
-                          backend="scatter")
+        counter([2**15], 1, backend="scatter").restore(
+            np.broadcast_to(np.zeros((1, 1, 1), np.int64), (1, 2**15, 2**15)))
 
 
 # --------------------------------------------------------------------- weights
@@ -442,9 +642,10 @@ def test_weighted_counts_equal_repeated_transitions(backend, max_weight, rng):
     pre, post, motor, weight, expected = _weighted_case(rng, 40, n_states, q, max_weight)
     out = transition_counts(pre, post, motor, n_states=n_states, n_motors=q, backend=backend, weight=weight)
     np.testing.assert_array_equal(np.asarray(out), expected)
-    state = counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, weight=weight)
-    np.testing.assert_array_equal(counts_total(state), expected)
-    assert state.n_seen == int(weight.sum())
+    c = counter(n_states, q, backend=backend)
+    state = c.update(c.init(), pre, post, motor, weight=weight)
+    np.testing.assert_array_equal(c.total(state), expected)
+    assert c.n_seen(state) == int(weight.sum())
 
 
 @pytest.mark.parametrize("backend", JITTABLE)
@@ -470,18 +671,21 @@ def test_bad_weights_raise(weight, match, rng):
     with pytest.raises(ValueError, match=match):
         transition_counts(pre, post, motor, n_states=N_STATES, n_motors=2, weight=weight)
     with pytest.raises(ValueError, match=match):
-        counts_update(counts_init(N_STATES, 2), pre, post, motor, weight=weight)
+        c = counter(N_STATES, 2)
+        c.update(c.init(), pre, post, motor, weight=weight)
 
 
 def test_weights_past_the_carry_limit_are_refused(rng):
     pre, post, motor = _good(rng)
     weight = np.full(6, 2**28, np.int32)  # total 1.5 * 2^30
     with pytest.raises(ValueError, match="total weight"):
-        counts_update(counts_init(N_STATES, 2), pre, post, motor, weight=weight)
+        c = counter(N_STATES, 2)
+        c.update(c.init(), pre, post, motor, weight=weight)
 
 
-def test_counts_from_total_recovers_the_number_of_saccades(rng):
+def test_restore_recovers_the_number_of_saccades(rng):
     n_states, q = (3, 1, 4), 2
     pre, post, motor = random_transitions(rng, 123, n_states, q)
-    state = counts_update(counts_init(n_states, q), pre, post, motor)
-    assert counts_from_total(counts_total(state), n_states).n_seen == state.n_seen == 123
+    c = counter(n_states, q)
+    state = c.update(c.init(), pre, post, motor)
+    assert c.n_seen(c.restore(c.total(state))) == c.n_seen(state) == 123

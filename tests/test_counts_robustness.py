@@ -14,10 +14,7 @@ from jax.experimental import checkify
 
 from sensorimotor_jax import counts as counts_mod
 from sensorimotor_jax.counts import (
-    counts_from_total,
-    counts_init,
-    counts_total,
-    counts_update,
+    counter,
     default_backend,
     transition_counts,
     validate_transitions,
@@ -67,8 +64,9 @@ def test_overflowing_weights_are_refused(backend, weight):
     with pytest.raises(ValueError, match=r"weight\[0\] = \d+ is past 2\^31 - 1"):
         transition_counts(p, p, m, **ONE_CELL, backend=backend, weight=weight)
     for validate in (True, False):
+        c = counter([1], 1, backend=backend)
         with pytest.raises(ValueError, match=r"weight\[0\] = \d+ is past 2\^31 - 1"):
-            counts_update(counts_init([1], 1, backend=backend), p, p, m, weight=weight, validate=validate)
+            c.update(c.init(), p, p, m, weight=weight, validate=validate)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -76,14 +74,15 @@ def test_refused_update_leaves_the_state_usable(backend):
     """A refused update used to leave n_seen negative, which disabled every later carry: three
     valid updates of weight 2^30 - 1 then totalled -1,073,741,826."""
     p, m = np.zeros((2, 1), np.int32), np.zeros(2, np.int32)
-    state = counts_init([1], 1, backend=backend)
+    c = counter([1], 1, backend=backend)
+    state = c.init()
     with pytest.raises(ValueError):
-        counts_update(state, p, p, m, weight=np.array([2**63 - 1, 2]))
-    assert state.n_seen == 0 and state.since_carry == 0
+        c.update(state, p, p, m, weight=np.array([2**63 - 1, 2]))
+    assert c.n_seen(state) == 0 and int(state.since_carry) == 0
     for _ in range(3):
-        state = counts_update(state, p[:1], p[:1], m[:1], weight=np.array([2**30 - 1]))
-    assert counts_total(state)[0, 0, 0] == 3 * (2**30 - 1)
-    assert state.n_seen == 3 * (2**30 - 1)
+        state = c.update(state, p[:1], p[:1], m[:1], weight=np.array([2**30 - 1]))
+    assert c.total(state)[0, 0, 0] == 3 * (2**30 - 1)
+    assert c.n_seen(state) == 3 * (2**30 - 1)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -127,7 +126,8 @@ def test_bad_weights_raise_even_without_validation(weight, match, validate, rng)
     pre = rng.integers(0, 3, size=(6, 2))
     motor = np.zeros(6, np.int32)
     with pytest.raises(ValueError, match=match):
-        counts_update(counts_init((3, 3), 1, backend="scatter"), pre, pre, motor, weight=weight, validate=validate)
+        c = counter((3, 3), 1, backend="scatter")
+        c.update(c.init(), pre, pre, motor, weight=weight, validate=validate)
 
 
 # --------------------------------------------------------------------- defect 2: numba kernel bounds
@@ -174,12 +174,12 @@ def test_numba_kernel_never_writes_outside_its_table():
 
 NUMBA_FAR_SCRIPT = """
 import numpy as np
-from sensorimotor_jax.counts import counts_init, counts_total, counts_update
-state = counts_init((2, 3), 2, backend="numba")
+from sensorimotor_jax.counts import counter
+c = counter((2, 3), 2, backend="numba")
 pre = np.array([[1, 2], [0, 0], [1, 1]], np.int32)
 motor = np.array([1, 10**8, -5], np.int32)
-state = counts_update(state, pre, pre, motor, validate=False)
-total = counts_total(state)
+state = c.update(c.init(), pre, pre, motor, validate=False)
+total = c.total(state)
 print("SUM", int(total.sum()), int(total[1].sum()))
 """
 
@@ -206,10 +206,11 @@ def test_padded_rows_are_ignored_without_validation(backend, weighted, rng):
         weight = rng.integers(1, 300, size=t + pad).astype(np.int32)
         weight[t : t + 4] = 0
     expected = ref_counts_dropping(pre[:t], post[:t], motor[:t], n_states, q, None if weight is None else weight[:t])
-    state = counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, validate=False, weight=weight)
-    np.testing.assert_array_equal(counts_total(state), expected)
+    c = counter(n_states, q, backend=backend)
+    state = c.update(c.init(), pre, post, motor, validate=False, weight=weight)
+    np.testing.assert_array_equal(c.total(state), expected)
     with pytest.raises(ValueError, match=rf"motor\[{t}\] = {q} is out of range"):
-        counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, weight=weight)
+        c.update(c.init(), pre, post, motor, weight=weight)
 
 
 # --------------------------------------------------------------------- defect 10: out of range under jit
@@ -257,8 +258,9 @@ def test_out_of_range_entries_are_dropped_without_validation(backend, rng):
     pre[11, 0] = 2**32 + 1  # wraps to 1 in int32
     motor[12] = 2**32  # wraps to 0
     expected = ref_counts_dropping(pre, post, motor, n_states, q)
-    state = counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, validate=False)
-    np.testing.assert_array_equal(counts_total(state), expected)
+    c = counter(n_states, q, backend=backend)
+    state = c.update(c.init(), pre, post, motor, validate=False)
+    np.testing.assert_array_equal(c.total(state), expected)
 
 
 @pytest.mark.parametrize("backend", JITTABLE)
@@ -333,7 +335,7 @@ def test_many_heavy_rows_in_one_cell_under_jit(backend):
 
 SHARDED_SCRIPT = """
 import jax, numpy as np
-from sensorimotor_jax.counts import counts_init, counts_total, counts_update, device_mesh, transition_counts
+from sensorimotor_jax.counts import counter, device_mesh, transition_counts
 assert len(jax.devices()) == 2, jax.devices()
 mesh = device_mesh(2)
 rows, w = {rows}, {weight}
@@ -348,8 +350,10 @@ for backend in ("onehot", "scatter"):
     p = np.concatenate([pre, np.zeros((3, 1), np.int32)])
     m = np.concatenate([motor, np.ones(3, np.int32)])
     ww = np.concatenate([weight, np.zeros(3, np.int32)])
-    state = counts_update(counts_init([2], 1, backend=backend, mesh=mesh), p, p, m, weight=ww, validate=False)
-    total = counts_total(state)
+    c = counter([2], 1, backend=backend, mesh=mesh)
+    assert c.name == backend and c.mesh is mesh
+    state = c.update(c.init(), p, p, m, weight=ww, validate=False)
+    total = c.total(state)
     print("STREAM", backend, int(total[0, 1, 1]), int(total.sum()))
 """
 
@@ -409,7 +413,7 @@ def test_bad_sizes_raise_everywhere(kwargs, match):
     with pytest.raises(ValueError, match=match):
         validate_transitions(pre, pre, motor, **kwargs)
     with pytest.raises(ValueError, match=match):
-        counts_init(kwargs["n_states"], kwargs["n_motors"])
+        counter(kwargs["n_states"], kwargs["n_motors"])
 
 
 def test_integral_float_sizes_are_accepted(rng):
@@ -426,7 +430,8 @@ def test_non_integer_states_are_refused(dtype):
     motor = np.zeros(3, np.int32)
     for validate in (True, False):
         with pytest.raises(ValueError, match="pre must be an integer array"):
-            counts_update(counts_init((2, 2), 1, backend="scatter"), bad, good, motor, validate=validate)
+            c = counter((2, 2), 1, backend="scatter")
+            c.update(c.init(), bad, good, motor, validate=validate)
     with pytest.raises(ValueError, match="motor must be an integer array"):
         transition_counts(good, good, bad[:, 0], n_states=(2, 2), n_motors=1)
 
@@ -439,7 +444,8 @@ def test_transitions_near_2_31_are_refused_without_allocating():
         transition_counts(pre, pre, motor, n_states=[1], n_motors=1)
     for validate in (True, False):
         with pytest.raises(ValueError, match="at most 2\\^31 - 2 transitions"):
-            counts_update(counts_init([1], 1), pre, pre, motor, validate=validate)
+            c = counter([1], 1)
+            c.update(c.init(), pre, pre, motor, validate=validate)
 
 
 @pytest.mark.parametrize(
@@ -451,24 +457,26 @@ def test_transitions_near_2_31_are_refused_without_allocating():
         (np.zeros((1, 2, 2), np.float64), "total must be an integer array"),
     ],
 )
-def test_counts_from_total_refuses_bad_totals(total, match):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_restore_refuses_bad_totals(total, match, backend):
     with pytest.raises(ValueError, match=match):
-        counts_from_total(total, (2,))
+        counter((2,), 1, backend=backend).restore(total)
 
 
-def test_counts_from_total_counts_saccades_past_int64_sums():
+def test_restore_counts_saccades_past_int64_sums():
     """2^60 in each of 8 cells sums past int64: the number of saccades still comes out exact."""
     total = np.full((2, 2, 2), 2**60, np.int64)
     total[0, 0, 0] += 7
     total[1, 1, 1] += 9
-    assert counts_from_total(total, (2,), backend="scatter").n_seen == 8 * 2**60 + 16
+    c = counter((2,), 2, backend="scatter")
+    assert c.n_seen(c.restore(total)) == 8 * 2**60 + 16
 
 
 def test_default_backend_is_scatter_without_numba(monkeypatch):
     monkeypatch.setattr(counts_mod, "_numba_available", lambda: False)
     expected = "scatter" if jax.default_backend() == "cpu" else "onehot"
     assert default_backend() == expected
-    assert counts_init((2,), 1).backend == expected
+    assert counter((2,), 1).name == expected
 
 
 @pytest.mark.parametrize("backend", ["numba", "scatter", "onehot"])
@@ -481,11 +489,13 @@ def test_padding_marked_by_n_valid_counts_in_no_total(backend):
     post = np.stack([rng.integers(0, n, t) for n in n_states], 1).astype(np.int32)
     motor = rng.integers(0, q, t).astype(np.int32)
     motor[valid:] = q
-    padded = counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, validate=False,
-                           n_valid=valid)
-    exact = counts_update(counts_init(n_states, q, backend=backend), pre[:valid], post[:valid], motor[:valid])
-    np.testing.assert_array_equal(counts_total(padded), counts_total(exact))
-    assert padded.n_seen == exact.n_seen == valid
+    c = counter(n_states, q, backend=backend)
+    padded = c.update(c.init(), pre, post, motor, validate=False, n_valid=valid)
+    exact = c.update(c.init(), pre[:valid], post[:valid], motor[:valid])
+    np.testing.assert_array_equal(c.total(padded), c.total(exact))
+    assert c.n_seen(padded) == c.n_seen(exact) == valid
+    # The carry budget is spent by the valid rows only (the old state's n_seen counter).
+    assert int(padded.since_carry) == int(exact.since_carry) == valid
     for kw in (dict(validate=True), dict(validate=False, weight=np.ones(t, np.int32))):
         with pytest.raises(ValueError, match="n_valid"):
-            counts_update(counts_init(n_states, q, backend=backend), pre, post, motor, n_valid=valid, **kw)
+            c.update(c.init(), pre, post, motor, n_valid=valid, **kw)

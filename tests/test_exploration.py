@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from sensorimotor_jax import RetinaLayout
-from sensorimotor_jax.exploration import quantise, state_map, use_state_map
+from sensorimotor_jax.counts import counter
+from sensorimotor_jax.exploration import Progress, explore, quantise, run_to_end, state_map, use_state_map
 from sensorimotor_jax.sensor import init_sensor, readout_tables, sense
 
 LAYOUT = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
@@ -50,42 +51,90 @@ def test_use_state_map_when_it_needs_fewer_views():
     assert not use_state_map(positions // 2 - 1, 128, LAYOUT)
 
 
+SHIFTS = np.array([[0, 6], [6, 0], [-6, -6]], np.int32)
+
+
+def _drive(setup, key, sink, states, progress=None, *, n_saccades=900, envs=None, **kw):
+    """explore() of the fixture's environments: 200-saccade chunks, 5 per environment for 900 saccades."""
+    layout, readout, all_envs, centroids = setup
+    return explore(key, all_envs if envs is None else envs, readout, centroids, SHIFTS, layout, sink, progress,
+                   n_saccades=n_saccades, chunk_size=200, margin=6, states=states, **kw)
+
+
+def _snapshots(sink, drive):
+    """Every Progress a driver yields, its counts read out as totals at once (later chunks consume
+    the state's buffers, as a checkpoint copies them)."""
+    return [p._replace(counts=sink.total(p.counts)) for p in drive]
+
+
 def test_tallied_pairs_count_like_every_saccade_and_report_complete_counts(setup, key):
     """With a map, chunks tally (saccade, position) pairs; counted with weights, the totals equal
     the per-view path's, also at every mid-environment report, and a resumed run ends the same."""
-    from sensorimotor_jax.counts import counts_from_total, counts_init, counts_total
-    from sensorimotor_jax.exploration import explore
-
-    layout, readout, envs, centroids = setup
-    shifts = np.array([[0, 6], [6, 0], [-6, -6]], np.int32)
-
-    def run(states, **kw):
-        args = dict(n_saccades=900, chunk_size=200, margin=6, states=states, progress_bar=False)
-        args.update(kw)
-        return explore(key, envs, readout, centroids, shifts, layout, counts_init(layout.rf_n_states, 3), **args)
-
-    sensed = run(False)
-    reports = []
-    # The counts buffers are consumed by later chunks: snapshot them, as a checkpoint does.
-    mapped = run(True, progress_every=2, on_progress=lambda p, done: reports.append(
-        (p._replace(counts=counts_total(p.counts)), done)))
-    np.testing.assert_array_equal(counts_total(mapped.counts), counts_total(sensed.counts))
+    layout = setup[0]
+    c = counter(layout.rf_n_states, 3)
+    sensed = run_to_end(_drive(setup, key, c, False))
+    sensed_total = c.total(sensed.counts)
+    reports = _snapshots(c, _drive(setup, key, c, True, progress_every=2))
+    mapped = reports[-1]
+    np.testing.assert_array_equal(mapped.counts, sensed_total)
     assert (mapped.n_uniform, mapped.n_views) == (sensed.n_uniform, sensed.n_views)
-    assert mapped.counts.n_seen == sensed.counts.n_seen == 2 * 900
-    # 5 chunks per environment: reports after chunks 2 and 4, and at the end of each.
-    assert [(p.env, p.chunk, done) for p, done in reports] == [
-        (0, 2, False), (0, 4, False), (1, 0, True), (1, 2, False), (1, 4, False), (2, 0, True)]
-    mid = reports[1][0]  # environment 0, chunks 0-3 counted: its first 800 saccades, sensed one by one
-    one = explore(key, envs[:1], readout, centroids, shifts, layout, counts_init(layout.rf_n_states, 3),
-                  n_saccades=800, chunk_size=200, margin=6, states=False, progress_bar=False)
-    np.testing.assert_array_equal(mid.counts, counts_total(one.counts))
+    assert c.n_seen(c.restore(mapped.counts)) == c.n_seen(sensed.counts) == 2 * 900
+    # 5 chunks per environment: reports after chunks 2 and 4, and at the end of each (chunk 0 of the next).
+    positions = [(0, 2), (0, 4), (1, 0), (1, 2), (1, 4), (2, 0)]
+    assert [(p.env, p.chunk) for p in reports] == positions
+    # The sensing driver reports at the same points with the same counts.
+    sensed_reports = _snapshots(c, _drive(setup, key, c, False, progress_every=2))
+    assert [(p.env, p.chunk) for p in sensed_reports] == positions
+    for a, b in zip(reports, sensed_reports, strict=True):
+        np.testing.assert_array_equal(a.counts, b.counts)
+        assert (a.n_uniform, a.n_views) == (b.n_uniform, b.n_views)
+    mid = reports[1]  # environment 0, chunks 0-3 counted: its first 800 saccades, sensed one by one
+    one = run_to_end(_drive(setup, key, c, False, envs=setup[2][:1], n_saccades=800))
+    np.testing.assert_array_equal(mid.counts, c.total(one.counts))
+    assert mid.n_views == 2 * 800
     # Resuming from that report gives the uninterrupted totals.
-    restored = counts_from_total(mid.counts, layout.rf_n_states)
-    resumed = explore(key, envs, readout, centroids, shifts, layout, restored, n_saccades=900, chunk_size=200,
-                      margin=6, states=True, progress_bar=False, start=(mid.env, mid.chunk),
-                      n_uniform=mid.n_uniform, n_views=mid.n_views)
-    np.testing.assert_array_equal(counts_total(resumed.counts), counts_total(sensed.counts))
-    assert resumed.n_uniform == sensed.n_uniform
+    resumed = run_to_end(_drive(setup, key, c, True, mid._replace(counts=c.restore(mid.counts))))
+    np.testing.assert_array_equal(c.total(resumed.counts), sensed_total)
+    assert (resumed.n_uniform, resumed.n_views) == (sensed.n_uniform, sensed.n_views)
+
+
+def test_reports_every_chunk_and_resume_at_any_chunk_boundary(setup, key):
+    """progress_every=1 yields a Progress after every chunk (its position the next chunk); resuming
+    from any of them, with either driver, ends with the uninterrupted run's counts and tallies."""
+    layout = setup[0]
+    c = counter(layout.rf_n_states, 3, backend="scatter")
+    full = run_to_end(_drive(setup, key, c, False))
+    total = c.total(full.counts)
+    every = _snapshots(c, _drive(setup, key, c, False, progress_every=1))
+    expected = [(0, 1), (0, 2), (0, 3), (0, 4), (1, 0), (1, 1), (1, 2), (1, 3), (1, 4), (2, 0)]
+    assert [(p.env, p.chunk) for p in every] == expected
+    n_done = [200, 400, 600, 800, 900, 1100, 1300, 1500, 1700, 1800]
+    assert [p.n_views for p in every] == [2 * n for n in n_done]
+    assert [c.n_seen(c.restore(p.counts)) for p in every] == n_done
+    np.testing.assert_array_equal(every[-1].counts, total)
+    for i, p in enumerate(every):
+        states = i % 2 == 0  # alternate the drivers
+        start = p._replace(counts=c.restore(p.counts))
+        end = run_to_end(_drive(setup, key, c, states, start), start)  # the last: nothing left to explore
+        np.testing.assert_array_equal(c.total(end.counts), total, err_msg=f"resumed at {(p.env, p.chunk)}")
+        assert (end.env, end.chunk, end.n_uniform, end.n_views) == (2, 0, full.n_uniform, full.n_views)
+
+
+def test_explore_refuses_bad_sizes_at_once(setup, key):
+    """explore returns a lazy driver, but checks its sizes when called, not on the first next()."""
+    c = counter(setup[0].rf_n_states, 3)
+    for kw, match in ((dict(n_saccades=0), "n_saccades"), (dict(chunk_size=0), "chunk_size")):
+        with pytest.raises(ValueError, match=match):
+            explore(key, setup[2], setup[1], setup[3], SHIFTS, setup[0], c, n_saccades=kw.get("n_saccades", 900),
+                    chunk_size=kw.get("chunk_size", 200), margin=6)
+    with pytest.raises(ValueError, match="too small"):
+        explore(key, setup[2], setup[1], setup[3], SHIFTS, setup[0], c, n_saccades=900, chunk_size=200, margin=20)
+
+
+def test_run_to_end_of_an_empty_driver_is_its_start():
+    start = Progress(2, 0, None, 5, 10)
+    assert run_to_end(iter(()), start) is start
+    assert run_to_end(iter(())) is None
 
 
 def test_histogram_transitions_against_a_loop(rng):
@@ -110,14 +159,13 @@ def test_histogram_transitions_against_a_loop(rng):
 
 
 @pytest.mark.parametrize("backend", ["numba", "scatter", "onehot"])
-def test_a_ragged_last_chunk_counts_only_its_saccades(setup, key, backend):
+@pytest.mark.parametrize("states", [False, True], ids=["sensed", "mapped"])
+def test_a_ragged_last_chunk_counts_only_its_saccades(setup, key, backend, states):
     """n_seen is the saccades explored on every kernel, though the last chunk is padded."""
-    from sensorimotor_jax.counts import counts_init, counts_total
-    from sensorimotor_jax.exploration import explore
-
-    layout, readout, envs, centroids = setup
-    shifts = np.array([[0, 6], [6, 0], [-6, -6]], np.int32)
-    out = explore(key, envs, readout, centroids, shifts, layout, counts_init(layout.rf_n_states, 3, backend=backend),
-                  n_saccades=450, chunk_size=200, margin=6, states=False, progress_bar=False)
-    assert out.counts.n_seen == 2 * 450
-    assert counts_total(out.counts).sum() == 2 * 450 * layout.n_rf**2
+    layout = setup[0]
+    c = counter(layout.rf_n_states, 3, backend=backend)
+    assert c.name == backend
+    out = run_to_end(_drive(setup, key, c, states, n_saccades=450))
+    assert (out.env, out.chunk, out.n_views) == (2, 0, 2 * 2 * 450)
+    assert c.n_seen(out.counts) == 2 * 450
+    assert c.total(out.counts).sum() == 2 * 450 * layout.n_rf**2

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from sensorimotor_jax.counts import counts_init, counts_total, counts_update, transition_counts
+from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_model
 
 BACKENDS = ("numba", "scatter", "onehot")
@@ -207,7 +207,7 @@ def test_transition_counts_is_exact_or_refuses(backend, case):
 @pytest.mark.parametrize("backend", BACKENDS)
 @SETTINGS
 @given(case=transition_inputs(), validate=st.booleans(), cut=st.integers(0, 8))
-def test_counts_update_is_exact_or_refuses(backend, case, validate, cut):
+def test_counter_update_is_exact_or_refuses(backend, case, validate, cut):
     """Two updates (the batch cut in two); without validation only in-range states are drawn
     (with out-of-range ones, see test_unchecked_out_of_range_is_dropped)."""
     n_states, n_motors, pre, post, motor, weight = case
@@ -220,21 +220,22 @@ def test_counts_update_is_exact_or_refuses(backend, case, validate, cut):
     valid = in_range and all(_total(None if weight is None else weight[p], len(motor[p])) < 2**30 for p in parts)
     event("valid" if valid else "refused")
     try:
-        state = counts_init(n_states, n_motors, backend=backend)
+        c = counter(n_states, n_motors, backend=backend)
+        state = c.init()
     except ValueError:
         assert not valid
         return
     if not valid:
         with pytest.raises(ValueError):
             for p in parts:
-                state = counts_update(state, pre[p], post[p], motor[p], validate=validate,
-                                      weight=None if weight is None else weight[p])
+                state = c.update(state, pre[p], post[p], motor[p], validate=validate,
+                                 weight=None if weight is None else weight[p])
         return
     for p in parts:
-        state = counts_update(state, pre[p], post[p], motor[p], validate=validate,
-                              weight=None if weight is None else weight[p])
-    np.testing.assert_array_equal(counts_total(state), ref_counts(pre, post, motor, n_states, n_motors, weight))
-    assert state.n_seen == _total(weight, pre.shape[0])
+        state = c.update(state, pre[p], post[p], motor[p], validate=validate,
+                         weight=None if weight is None else weight[p])
+    np.testing.assert_array_equal(c.total(state), ref_counts(pre, post, motor, n_states, n_motors, weight))
+    assert c.n_seen(state) == _total(weight, pre.shape[0])
 
 
 @pytest.mark.parametrize("backend", ("scatter", "onehot"))
@@ -263,9 +264,9 @@ def test_unchecked_out_of_range_is_dropped(backend, case, jit):
     else:
         w = None if weight is None else np.where(weight < 0, 0, weight)  # concrete weights are always checked
         expected = ref_counts_dropping(pre, post, motor, n_states, n_motors, w)
-        state = counts_update(counts_init(n_states, n_motors, backend=backend), pre, post, motor, validate=False,
-                              weight=w)
-        out = counts_total(state)
+        c = counter(n_states, n_motors, backend=backend)
+        state = c.update(c.init(), pre, post, motor, validate=False, weight=w)
+        out = c.total(state)
     np.testing.assert_array_equal(out, expected)
 
 

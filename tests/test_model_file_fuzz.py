@@ -25,7 +25,7 @@ import pytest
 
 from sensorimotor_jax import RetinaLayout, init_sensor, saccade_set
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointMismatch, load_checkpoint, save_checkpoint
-from sensorimotor_jax.counts import counts_from_total, counts_total
+from sensorimotor_jax.counts import counter
 from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import Model, ModelFileError, load_model, save_model
 
@@ -62,10 +62,10 @@ def _valid_checkpoint(rng, run_dir, config):
     for a in range(len(n_states)):
         for b in range(len(n_states)):
             np.add.at(total, (motor, off[a] + pre[:, a], off[b] + post[:, b]), 1)
-    progress = Progress(0, 3, counts_from_total(total, n_states, backend="numba"), 7, 2 * t)
+    progress = Progress(0, 3, total, 7, 2 * t)
     protos = tuple(rng.normal(size=(len(LAYOUT.rfs_of_layer[l]), LAYOUT.n_states[l], LAYOUT.layer_dim(l)))
                    .astype(np.float32) for l in range(LAYOUT.n_layers))
-    save_checkpoint(run_dir, progress, protos, config)
+    save_checkpoint(run_dir, progress, protos, config, n_states)
     return {"layout": LAYOUT, "n_motors": q, "n_environments": 2, "n_saccades": 100, "chunk_size": 20}
 
 
@@ -237,12 +237,18 @@ def _check_model(m: Model) -> None:
         assert proto.shape == (perm.shape[0], lay.n_states[layer], d) and np.isfinite(proto).all()
 
 
-def _check_resume(result, n_states_expected=None) -> None:
+def _check_resume(path, result, n_states_expected=None) -> None:
+    """A loaded checkpoint (``path``, as loaded into ``result``) is one a run can resume from."""
     progress, protos = result
-    total = counts_total(progress.counts)
-    n_states = progress.counts.n_states
+    total = progress.counts
+    with np.load(path) as z:  # it loaded: its n_states passed the checks
+        n_states = tuple(int(n) for n in z["n_states"])
     s = sum(n_states)
+    assert isinstance(total, np.ndarray) and total.dtype == np.int64
     assert total.ndim == 3 and total.shape[1:] == (s, s) and (total >= 0).all()
+    # The run re-homes the totals on its counter (as pipeline.run does on resume).
+    c = counter(n_states, total.shape[0], backend="numba")
+    np.testing.assert_array_equal(c.total(c.restore(total)), total)
     off = np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(int)
     blocks = [total[:, off[i] : off[i] + n_states[i], off[j] : off[j] + n_states[j]].sum(axis=(1, 2))
               for i in range(len(n_states)) for j in range(len(n_states))]
@@ -296,14 +302,15 @@ def test_mutated_checkpoints_resume_or_raise(tmp_path, seed):
     good_dir = tmp_path / "good"
     good_dir.mkdir()
     keywords = _valid_checkpoint(np.random.default_rng(seed), good_dir, config)
-    _check_resume(load_checkpoint(good_dir, config, backend="numba", **keywords))
+    _check_resume(good_dir / CHECKPOINT_NAME, load_checkpoint(good_dir, config, **keywords), LAYOUT.rf_n_states)
     path = tmp_path / CHECKPOINT_NAME
     use_keywords = random.Random(seed + 100)
 
     def load():
         kw = keywords if use_keywords.random() < 0.5 else {}
-        return load_checkpoint(tmp_path, config, backend="numba", **kw)
+        return load_checkpoint(tmp_path, config, **kw)
 
-    outcomes = _run_cases((good_dir / CHECKPOINT_NAME).read_bytes(), path, load, _check_resume,
+    outcomes = _run_cases((good_dir / CHECKPOINT_NAME).read_bytes(), path, load,
+                          lambda result: _check_resume(path, result),
                           (ModelFileError, CheckpointMismatch), seed)
     assert outcomes.get("ModelFileError", 0) > N_CASES // 2, outcomes

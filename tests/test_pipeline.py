@@ -67,6 +67,32 @@ def test_state_map_gives_the_same_counts(tiny_result, state_map):
     assert other.metrics["uniform_view_fraction"] == tiny_result.metrics["uniform_view_fraction"]
 
 
+def test_on_progress_gets_the_totals_and_resuming_from_them_gives_the_same_counts(tiny_result):
+    """on_progress(progress, env_done, prototypes) after every chunk (progress_every=1), with the
+    int64 totals as progress.counts; run(resume=...) from a mid-environment and an environment
+    boundary, on other kernels, ends with the uninterrupted counts."""
+    reports = []
+    res = run(tiny_config(), jax.random.key(0), prototypes=tiny_result.prototypes, progress_bar=False,
+              progress_every=1, on_progress=lambda p, done, protos: reports.append((p, done, protos)))
+    np.testing.assert_array_equal(res.counts, tiny_result.counts)
+    # 4 chunks of 2000 per environment: the position is the next chunk; env_done at each environment's end.
+    assert [(p.env, p.chunk, done) for p, done, _ in reports] == [
+        (0, 1, False), (0, 2, False), (0, 3, False), (1, 0, True), (1, 1, False), (1, 2, False), (1, 3, False),
+        (2, 0, True)]
+    s = TINY.total_states
+    for i, (p, _, protos) in enumerate(reports):
+        assert isinstance(p.counts, np.ndarray) and p.counts.dtype == np.int64 and p.counts.shape == (8, s, s)
+        assert p.counts.sum() == 2000 * (i + 1) * TINY.n_rf**2 and p.n_views == 2 * 2000 * (i + 1)
+        for a, b in zip(protos, tiny_result.prototypes, strict=True):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(reports[-1][0].counts, tiny_result.counts)
+    for i, options in ((2, RunOptions(counts_backend="scatter", state_map=False)), (3, RunOptions("onehot"))):
+        resumed = run(tiny_config(), jax.random.key(0), options=options, resume=reports[i][0],
+                      prototypes=tiny_result.prototypes, progress_bar=False)
+        np.testing.assert_array_equal(resumed.counts, tiny_result.counts)
+        assert resumed.metrics["uniform_view_fraction"] == tiny_result.metrics["uniform_view_fraction"]
+
+
 @pytest.mark.parametrize("backend", ["scatter", "onehot"])
 def test_backends_agree(tiny_result, backend):
     # A ragged last chunk (8000 = 5 x 1500 + 500) exercises the masked saccades too.
@@ -148,9 +174,7 @@ def test_all_black_environment_gives_finite_values(key):
     import jax.numpy as jnp
 
     from sensorimotor_jax import (
-        counts_init,
-        counts_total,
-        counts_update,
+        counter,
         fit_prototypes,
         init_sensor,
         normalized_mutual_information,
@@ -171,7 +195,8 @@ def test_all_black_environment_gives_finite_values(key):
     assert all(np.isfinite(np.asarray(c)).all() for c in centroids)
     states = quantise(samples, centroids, TINY)
     motor = jnp.asarray(np.random.default_rng(1).integers(0, 8, size=500), jnp.int32)
-    counts = counts_total(counts_update(counts_init(TINY.rf_n_states, 8), states, states, motor))
+    c = counter(TINY.rf_n_states, 8)
+    counts = c.total(c.update(c.init(), states, states, motor))
     mi = np.asarray(normalized_mutual_information(counts, n_states=TINY.rf_n_states))
     p = np.asarray(predictive_model(counts, n_states=TINY.rf_n_states))
     assert np.isfinite(mi).all() and np.isfinite(p).all()

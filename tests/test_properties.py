@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from sensorimotor_jax.counts import counts_init, counts_total, counts_update, transition_counts
+from sensorimotor_jax.counts import counter, transition_counts
 
 PROPERTY_BACKENDS = ("numba", "scatter")
 # The scatter kernel compiles once per shape (about 0.3 s each), so keep the example count modest.
@@ -63,9 +63,10 @@ def test_chunked_updates_equal_one_call(backend, batch, data):
     t = len(motor)
     cuts = sorted(data.draw(st.lists(st.integers(0, t), max_size=5), label="cuts"))
     bounds = [0, *cuts, t]
-    state = counts_init(n_states, n_motors, backend=backend)
+    c = counter(n_states, n_motors, backend=backend)
+    state = c.init()
     for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-        state = counts_update(state, pre[lo:hi], post[lo:hi], motor[lo:hi])
-    assert state.n_seen == t
+        state = c.update(state, pre[lo:hi], post[lo:hi], motor[lo:hi])
+    assert c.n_seen(state) == t
     expected = reference(pre.astype(np.int64), post.astype(np.int64), motor.astype(np.int64), n_states, n_motors)
-    np.testing.assert_array_equal(counts_total(state), expected)
+    np.testing.assert_array_equal(c.total(state), expected)

@@ -197,6 +197,22 @@ def test_structure_map_with_30_percent_wrong_couplings_is_exact():
     assert vf.procrustes_disparity(layout.rf_rowcol, plain) > 0.05
 
 
+def test_structure_map_refits_a_few_times_however_many_outliers(monkeypatch):
+    """The trimmed fit dropped one coupling per refit: 411 refits for the 1083 wrong couplings
+    of a 9 x 9 retina with every saccade, more than 10 minutes at 11 x 11. It now drops the worst
+    tenth of each saccade's at once, and still finds exactly the true couplings."""
+    layout = RetinaLayout(grid=9, rf_size=1, decimation=(1,) * 5, n_states=(2,) * 5)
+    cp, sac = true_couplings(layout, "all")
+    bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
+    calls = []
+    pinv = vf._gram_pinv  # one call per refit
+    monkeypatch.setattr(vf, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
+    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    assert len(calls) < 60, f"{len(calls)} refits for {wrong.sum()} wrong couplings"
+    np.testing.assert_array_equal(m.inliers, ~wrong)
+    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
+
+
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 2**32 - 1), frac=st.floats(0.05, 0.3))
 def test_structure_map_recovers_the_layout_whenever_two_true_couplings_per_rf_survive(seed, frac):
@@ -414,3 +430,39 @@ def test_continuity_map_recovers_the_layout_of_a_smooth_field_and_not_of_white_n
     assert fit <= 0.02 and fit < start and smooth.improved
     noise = vf.continuity_map(_one_hot_stay_counts(_smooth_field_states(rng, 20_000, 0.0), 6), [6] * 49)
     assert vf.procrustes_disparity(GRID7, noise.positions) > 0.3  # nothing to learn: no layout
+
+
+def test_the_gram_inverse_gives_the_pseudo_inverse_fit(rng):
+    """Residuals and leverages from _gram_pinv (Cholesky with one position held) equal those of
+    the Moore-Penrose pseudo-inverse (numpy.linalg.pinv of the design), connected or not."""
+    for n_rf, n_q, connected in ((12, 5, True), (12, 5, False)):
+        rows = []
+        for _ in range(60):
+            a, b = rng.choice(n_rf // (1 if connected else 2), 2, replace=False)
+            if not connected and rng.random() < 0.5:
+                a, b = a + n_rf // 2, b + n_rf // 2  # two components
+            rows.append((rng.integers(n_q), a, b))
+        design = np.zeros((len(rows), n_rf + n_q))
+        for k, (q, a, b) in enumerate(rows):
+            design[k, b] += 1
+            design[k, a] -= 1
+            design[k, n_rf + q] = -1
+        w = rng.random(len(rows)) + 0.5
+        a_w = design * np.sqrt(w)[:, None]
+        rhs = rng.standard_normal((len(rows), 2)) * np.sqrt(w)[:, None]
+        ref = np.linalg.pinv(a_w)
+        mine = vf._gram_pinv(a_w.T @ a_w, n_rf)
+        np.testing.assert_allclose(a_w @ (mine @ (a_w.T @ rhs)), a_w @ (ref @ rhs), atol=1e-8)
+        np.testing.assert_allclose(np.einsum("ij,jk,ik->i", a_w, mine, a_w), np.diag(a_w @ ref), atol=1e-8)
+
+
+def test_structure_map_within_a_refit_budget_keeps_its_placement(monkeypatch):
+    """When no exact subset is found within the refit budget (thousands of refits at 15 x 15
+    with every saccade), the map is the consensus placement: close, not exact, and no error."""
+    layout = RetinaLayout(grid=7, rf_size=1, decimation=(1,) * 4, n_states=(2,) * 4)
+    cp, sac = true_couplings(layout, "all")
+    bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
+    monkeypatch.setattr(vf, "_MAX_REFITS", 1)
+    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    assert m.placed.all() and m.inliers.sum() < (~wrong).sum()  # the fit gave up: fewer inliers
+    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 0.05

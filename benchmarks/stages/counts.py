@@ -1,4 +1,4 @@
-"""Stage ``counts``: :func:`transition_counts` and the pipeline's ``counts_update`` path vs the
+"""Stage ``counts``: :func:`transition_counts` and the pipeline's ``Counter.update`` path vs the
 blocked NumPy bincount, on realistic states (from the exploration) and on random ones; the
 numba kernel alone; and the other backends at a smaller size."""
 
@@ -12,7 +12,7 @@ import numpy as np
 from benchmarks import lean_numpy_pipeline as lean
 from benchmarks.context import TARGETS, Context
 from benchmarks.timing import StageTimer
-from sensorimotor_jax.counts import counts_init, counts_total, counts_update, transition_counts, validate_transitions
+from sensorimotor_jax.counts import counter, transition_counts, validate_transitions
 
 
 def bench(ctx: Context, timer: StageTimer) -> None:
@@ -62,14 +62,15 @@ def _variants(ctx: Context, timer: StageTimer, pre, post, motor, *, realistic: b
               target=TARGETS["counts"])
 
     def pipeline_path():
-        state = counts_init(n_states, q)
+        c = counter(n_states, q)
+        state = c.init()
         for st in range(0, t, s.chunk_size):
             sl = slice(st, st + s.chunk_size)
-            state = counts_update(state, pre[sl], post[sl], motor[sl], validate=False)
-        return counts_total(state)
+            state = c.update(state, pre[sl], post[sl], motor[sl], validate=False)
+        return c.total(state)
 
     ours_p = timer.one(pipeline_path, repeats=s.heavy_repeats)
-    timer.row(f"  {tag} counts_update per {s.chunk_size} chunk (pipeline path), per 1e6", ours_p, base, per=per,
+    timer.row(f"  {tag} Counter.update per {s.chunk_size} chunk (pipeline path), per 1e6", ours_p, base, per=per,
               baseline=bname, checks={"exact": bool(np.array_equal(ours_p["out"], ref))}, target=TARGETS["counts"])
     if realistic:
         v = timer.one(lambda: validate_transitions(pre, post, motor, n_states=n_states, n_motors=q),

@@ -14,8 +14,8 @@ import numpy as np
 from benchmarks import lean_numpy_pipeline as lean
 from benchmarks.context import Context
 from benchmarks.timing import StageTimer, from_loop, scaled, timed
-from sensorimotor_jax.counts import counts_init, counts_total
-from sensorimotor_jax.exploration import explore, quantise, state_map
+from sensorimotor_jax.counts import counter
+from sensorimotor_jax.exploration import explore, quantise, run_to_end, state_map
 from sensorimotor_jax.sensor import sense
 
 
@@ -87,10 +87,11 @@ def bench(ctx: Context, timer: StageTimer) -> None:
     passes, counted = [], None
     for _ in range(2):
         t0 = time.perf_counter()
-        progress = explore(ctx.k_explore, ctx.envs(), ctx.readout, ctx.centroids(), ctx.shifts, ctx.layout,
-                           counts_init(ctx.layout.rf_n_states, len(ctx.saccades)), n_saccades=n_per_env,
-                           chunk_size=s.chunk_size, margin=ctx.margin, states=True, progress_bar=False)
-        counted = counts_total(progress.counts)
+        sink = counter(ctx.layout.rf_n_states, len(ctx.saccades))
+        progress = run_to_end(explore(ctx.k_explore, ctx.envs(), ctx.readout, ctx.centroids(), ctx.shifts,
+                                      ctx.layout, sink, n_saccades=n_per_env, chunk_size=s.chunk_size,
+                                      margin=ctx.margin, states=True))
+        counted = sink.total(progress.counts)
         passes.append(time.perf_counter() - t0)
     pipeline_path = scaled({"first_s": passes[0], "steady_s": passes[1], "compile_s": max(passes[0] - passes[1], 0.0),
                             "times": [passes[1]]}, 1e6 / n_total)

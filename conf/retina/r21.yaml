@@ -1,0 +1,7 @@
+# 21x21 RFs of 12px (11 layers, 441 RFs, S = 4260 states). Outer rings keep 2x2 pixels
+# (d = 4), so a binary world shows at most 16 distinct patterns there: 8 states per RF.
+_target_: sensorimotor_jax.retina.layout_from_lists
+grid: 21
+rf_size: 12
+decimation: [1, 2, 3, 4, 6, 6, 6, 6, 6, 6, 6]
+n_states: [60, 30, 20, 15, 10, 10, 8, 8, 8, 8, 8]

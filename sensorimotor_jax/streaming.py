@@ -1,0 +1,286 @@
+"""Counting past one dense table: transitions spooled by slab of saccades, then each slab
+counted, reduced and stored.
+
+A run never needs the whole (Q, S, S) table at once: the MI, the statistics and the
+blocks that the search and the figures read are per saccade. So the exploration writes
+its transitions to a :class:`Spool` on disk, one bucket per slab of ``slab_size``
+saccades, and :func:`count_slabs` then counts one slab at a time into a
+(slab_size, S, S) table, for the caller to reduce and store
+(:mod:`sensorimotor_jax.counts_store`) before the next.
+
+Peak memory of the counting, in bytes (:func:`slab_memory`)::
+
+    slab_size * S^2 * BYTES_PER_CELL   (the slab's table, its int64 totals, its reductions)
+  + the bucket's rows                  (rows_per_slab * (2 A + 8) bytes at most)
+
+on top of the environments and one exploration chunk; nothing in it grows with Q.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from sensorimotor_jax.counts import _as_n_motors, _as_sizes, _check_structure, counter, validate_transitions
+
+__all__ = [
+    "BYTES_PER_CELL",
+    "SpoolState",
+    "Spool",
+    "StreamedCounts",
+    "choose_slab_size",
+    "count_slabs",
+    "slab_memory",
+]
+
+# Per cell of a slab: the counter's int32 low and high words (8), their int64 totals (8),
+# the int32 table the reductions read (4), and the float32 temporaries of the MI and
+# statistics programs (12, from XLA's memory analysis; benchmarks/NOTES.md v11).
+BYTES_PER_CELL = 32
+
+
+def slab_memory(slab_size: int, total_states: int) -> int:
+    """Bytes the counting of one slab of ``slab_size`` saccades takes (see the module docstring)."""
+    return int(slab_size) * int(total_states) ** 2 * BYTES_PER_CELL
+
+
+def choose_slab_size(n_motors: int, total_states: int, memory_bytes: int) -> int:
+    """The most saccades per slab whose counting fits ``memory_bytes`` (at least 1, at most Q)."""
+    per_saccade = slab_memory(1, total_states)
+    return int(max(1, min(int(n_motors), int(memory_bytes) // per_saccade)))
+
+
+class SpoolState(NamedTuple):
+    """What a :class:`Spool` holds: arrays only.
+
+    rows: (n_slabs,) int64 rows written to each bucket.
+    weight: (n_slabs,) int64 their total weight (the saccades they stand for).
+    """
+
+    rows: np.ndarray
+    weight: np.ndarray
+
+
+def _state_dtype(n_states: Sequence[int]) -> np.dtype:
+    top = max(n_states)
+    return np.dtype(np.uint8 if top <= 256 else np.uint16 if top <= 65536 else np.int32)
+
+
+class Spool:
+    """A sink with the interface of :class:`~sensorimotor_jax.counts.Counter` that writes
+    each batch's transitions to disk, bucketed by slab of saccades, instead of counting them.
+
+    One file per slab, ``slab_<k>.rows``, of fixed-size records (saccade, weight, the A
+    pre- and A post-saccadic states). Rows that count nothing (padding: motor = Q, or
+    weight 0) are not written.
+
+    Args:
+      directory: where the bucket files go (created; existing buckets are truncated by
+        :meth:`init`).
+      n_states: A positive ints; n_motors: Q.
+      slab_size: saccades per slab (see :func:`choose_slab_size`).
+    """
+
+    name = "spool"
+    mesh = None
+
+    def __init__(self, directory: str | os.PathLike, n_states: Sequence[int], n_motors: int, slab_size: int):
+        self.n_states = _as_sizes(n_states)
+        self.n_motors = _as_n_motors(n_motors)
+        if not 1 <= int(slab_size) <= self.n_motors:
+            raise ValueError(f"slab_size must be in [1, Q = {self.n_motors}]; got {slab_size}.")
+        self.slab_size = int(slab_size)
+        self.n_slabs = -(-self.n_motors // self.slab_size)
+        self.directory = Path(directory)
+        a = len(self.n_states)
+        dt = _state_dtype(self.n_states)
+        self.record = np.dtype([("motor", "<i4"), ("weight", "<i4"), ("pre", dt, (a,)), ("post", dt, (a,))])
+
+    def path(self, k: int) -> Path:
+        return self.directory / f"slab_{k}.rows"
+
+    def slab(self, k: int) -> tuple[int, int]:
+        """Saccades [q0, q1) of slab ``k``."""
+        return k * self.slab_size, min(self.n_motors, (k + 1) * self.slab_size)
+
+    def init(self) -> SpoolState:
+        """Empty buckets (files created or truncated)."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        for k in range(self.n_slabs):
+            with open(self.path(k), "wb"):
+                pass
+        zeros = np.zeros(self.n_slabs, np.int64)
+        return SpoolState(zeros, zeros.copy())
+
+    def update(self, state: SpoolState, pre, post, motor, *, weight=None, n_valid: int | None = None,
+               validate: bool = True) -> SpoolState:
+        """Append a batch's transitions to their buckets; same arguments and checks as
+        :meth:`Counter.update <sensorimotor_jax.counts.Counter.update>` (host arrays or
+        concrete JAX arrays; not under ``jit``)."""
+        if validate:
+            validate_transitions(pre, post, motor, n_states=self.n_states, n_motors=self.n_motors, allow_empty=True,
+                                 weight=weight)
+        else:
+            _check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
+        if any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight)):
+            raise ValueError("a Spool writes host files and cannot run under jit; use a Counter there.")
+        t = int(pre.shape[0]) if n_valid is None else min(int(pre.shape[0]), int(n_valid))
+        motor = np.asarray(motor)[:t].astype(np.int64)
+        w = np.ones(t, np.int64) if weight is None else np.asarray(weight)[:t].astype(np.int64)
+        keep = (motor >= 0) & (motor < self.n_motors) & (w > 0)
+        idx = np.flatnonzero(keep)
+        if not len(idx):
+            return state
+        bucket = motor[idx] // self.slab_size
+        order = idx[np.argsort(bucket, kind="stable")]
+        n_per = np.bincount(bucket, minlength=self.n_slabs)
+        rec = np.empty(len(order), self.record)
+        rec["motor"], rec["weight"] = motor[order], w[order]
+        rec["pre"], rec["post"] = np.asarray(pre)[order], np.asarray(post)[order]
+        rows, total = state.rows.copy(), state.weight.copy()
+        start = 0
+        for k in np.flatnonzero(n_per):
+            part = rec[start : start + n_per[k]]
+            with open(self.path(k), "ab") as f:
+                part.tofile(f)
+            rows[k] += n_per[k]
+            total[k] += int(part["weight"].sum(dtype=np.int64))
+            start += n_per[k]
+        return SpoolState(rows, total)
+
+    def total(self, state: SpoolState) -> SpoolState:
+        """What a checkpoint records (the counterpart of ``Counter.total``): the state itself,
+        as host arrays; the transitions are in the files."""
+        return SpoolState(np.array(state.rows, np.int64), np.array(state.weight, np.int64))
+
+    def restore(self, saved: SpoolState) -> SpoolState:
+        """Resume from a checkpoint's state: each bucket is cut back to the rows it records
+        (a killed run may have written more), and their weights are checked.
+
+        Raises:
+          ValueError: for a state of another slab plan, or buckets shorter than it records
+            or whose weights differ (the files are not the ones the checkpoint saw).
+        """
+        rows, weight = (np.asarray(x, np.int64) for x in saved)
+        if rows.shape != (self.n_slabs,) or weight.shape != (self.n_slabs,):
+            raise ValueError(f"the checkpoint's spool has {rows.shape[0]} slabs; this run's has {self.n_slabs} "
+                             f"(slab_size = {self.slab_size}): resume with the same run.counts_memory_gb.")
+        size = self.record.itemsize
+        for k in range(self.n_slabs):
+            path = self.path(k)
+            have = path.stat().st_size // size if path.exists() else 0
+            if have < rows[k]:
+                raise ValueError(f"{path} holds {have} transitions, fewer than the {rows[k]} the checkpoint "
+                                 f"records: delete the checkpoint to start over.")
+            with open(path, "r+b") as f:
+                f.truncate(int(rows[k]) * size)
+            got = int(np.fromfile(path, self.record, count=int(rows[k]))["weight"].sum(dtype=np.int64))
+            if got != weight[k]:
+                raise ValueError(f"{path} holds transitions of weight {got}, not the {weight[k]} the checkpoint "
+                                 f"records: delete the checkpoint to start over.")
+        return SpoolState(rows.copy(), weight.copy())
+
+    def n_seen(self, state: SpoolState) -> int:
+        """Saccades spooled (their total weight)."""
+        return int(state.weight.sum())
+
+    def read(self, state: SpoolState, k: int) -> np.ndarray:
+        """The records of bucket ``k`` (the first ``state.rows[k]``)."""
+        return np.fromfile(self.path(k), self.record, count=int(state.rows[k]))
+
+    def remove(self) -> None:
+        """Delete the bucket files (and the directory, when that leaves it empty)."""
+        for k in range(self.n_slabs):
+            self.path(k).unlink(missing_ok=True)
+        try:
+            self.directory.rmdir()
+        except OSError:
+            pass
+
+
+def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block: int = 1 << 16
+                ) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Count the spooled transitions one slab at a time.
+
+    Args:
+      spool, state: the :class:`Spool` and what it holds.
+      backend: the counting kernel (see :func:`~sensorimotor_jax.counts.counter`).
+      block: rows counted per update.
+
+    Yields:
+      ``(q0, q1, table)`` per slab: its saccades [q0, q1) and their exact counts, a
+      (slab_size, S, S) int64 array whose saccades from ``q1 - q0`` on are zero padding
+      (every slab has the same shape, so nothing downstream recompiles).
+    """
+    counts = counter(spool.n_states, spool.slab_size, backend=backend)
+    for k in range(spool.n_slabs):
+        q0, q1 = spool.slab(k)
+        rec = spool.read(state, k)
+        c = counts.init()
+        for b in range(0, len(rec), block):
+            part = rec[b : b + block]
+            c = counts.update(c, part["pre"], part["post"], (part["motor"] - q0).astype(np.int32),
+                              weight=part["weight"], validate=False)
+        del rec
+        table = counts.total(c)
+        del c
+        yield q0, q1, table
+
+
+class StreamedCounts:
+    """The (Q, S, S) counts of a streamed run, read like the array for RF-aligned blocks.
+
+    ``counts[q, off[a]:off[a+1], off[b]:off[b+1]]`` (and the same with ``q`` a slice) is
+    served from the blocks kept in memory during the run when it has them, and read from
+    the store otherwise (one saccade's chunk per ``q``). ``np.asarray(counts)`` reads it all.
+
+    Args:
+      array: the store's array (``zarr.Array``, or any (Q, S, S) array-like).
+      n_states: A ints.
+      blocks: ``{(q, a, b): (N_a, N_b) array}`` kept in memory.
+    """
+
+    ndim = 3
+
+    def __init__(self, array, n_states: Sequence[int], blocks: dict | None = None):
+        self.array = array
+        self.n_states = tuple(int(n) for n in n_states)
+        self.shape = tuple(int(n) for n in array.shape)
+        self.dtype = np.dtype(array.dtype)
+        self.blocks = {} if blocks is None else blocks
+        self._rf_of_start = {int(o): a for a, o in enumerate(np.concatenate([[0], np.cumsum(self.n_states)[:-1]]))}
+
+    def __repr__(self) -> str:
+        return f"StreamedCounts(shape={self.shape}, dtype={self.dtype}, kept_blocks={len(self.blocks)})"
+
+    def _rf(self, sl) -> int | None:
+        """The RF whose states ``sl`` spans exactly, or None."""
+        if not isinstance(sl, slice) or sl.step not in (None, 1):
+            return None
+        start = 0 if sl.start is None else int(sl.start)
+        a = self._rf_of_start.get(start)
+        if a is None or sl.stop is None or int(sl.stop) != start + self.n_states[a]:
+            return None
+        return a
+
+    def __getitem__(self, key):
+        if isinstance(key, tuple) and len(key) == 3:
+            q, rows, cols = key
+            a, b = self._rf(rows), self._rf(cols)
+            if a is not None and b is not None:
+                if isinstance(q, int | np.integer) and (int(q), a, b) in self.blocks:
+                    return self.blocks[int(q), a, b]
+                if isinstance(q, slice):
+                    qs = range(*q.indices(self.shape[0]))
+                    if all((i, a, b) in self.blocks for i in qs):
+                        return np.stack([self.blocks[i, a, b] for i in qs])
+        return np.asarray(self.array[key])
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.asarray(self.array[:])
+        return out if dtype is None else out.astype(dtype)
