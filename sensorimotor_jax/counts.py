@@ -41,6 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Int
 
+from sensorimotor_jax.distributed import host_array
+
 __all__ = [
     "BACKENDS",
     "Counter",
@@ -691,8 +693,8 @@ class Counter:
 
     def total(self, state: CountsState) -> np.ndarray:
         """The exact totals as a (Q, S, S) int64 NumPy array."""
-        total = _to_host(state.low).astype(np.int64)
-        high = _to_host(state.high)
+        total = host_array(state.low).astype(np.int64)
+        high = host_array(state.high)
         if high.any():  # zero until the first carry: no int64 temporaries then
             total += high.astype(np.int64) << _CARRY_BITS
         return total
@@ -700,8 +702,8 @@ class Counter:
     def n_seen(self, state: CountsState) -> int:
         """The saccades counted (their total weight): every one adds a count to each A x A block."""
         n0 = self.n_states[0]
-        low = int(np.sum(_to_host(state.low[:, :n0, :n0]), dtype=np.int64))
-        return low + (int(np.sum(_to_host(state.high[:, :n0, :n0]), dtype=np.int64)) << _CARRY_BITS)
+        low = int(np.sum(host_array(state.low[:, :n0, :n0]), dtype=np.int64))
+        return low + (int(np.sum(host_array(state.high[:, :n0, :n0]), dtype=np.int64)) << _CARRY_BITS)
 
     def restore(self, total: np.ndarray) -> CountsState:
         """A state holding given (Q, S, S) integer totals, in [0, 2^61) (to resume a run)."""
@@ -789,15 +791,3 @@ def counter(
     if mesh is not None and mesh.size == 1:
         mesh = None
     return _COUNTERS[name](n_states, n_motors, mesh)
-
-
-def _to_host(x) -> np.ndarray:
-    """A NumPy copy of an array, also of a global one that spans other processes' devices
-    (replicated, as the counting's psum leaves it, or gathered)."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        if x.is_fully_replicated:
-            return np.asarray(x.addressable_data(0))
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)

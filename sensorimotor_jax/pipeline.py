@@ -209,7 +209,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     return {
         "exploration.n_environments": 2 * int(config.n_environments) * h * w,
         "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
-            slab_memory(table_rows(config, options), s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
+            slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
         "exploration.chunk_size": 2 * chunk * view,
         "exploration.state_map": 8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
         "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
