@@ -168,6 +168,32 @@ def paint_squares(sides: np.ndarray, corners: np.ndarray, size: int) -> np.ndarr
 
 
 # ----------------------------------------------------------------------------- sensor
+def field_pixels(seed, rows, cols) -> np.ndarray:
+    """White noise of a noise field at integer (rows, cols): Wellons' ``triple32`` hash of
+    ``row << 16 | col``, the key's first word xored in before it and the second added after
+    its first round, top byte (uint8). Written from the hash's published constants."""
+    with np.errstate(over="ignore"):
+        x = ((np.asarray(rows, np.uint32) << np.uint32(16)) | np.asarray(cols, np.uint32)) ^ np.uint32(seed[0])
+        x = (x ^ (x >> np.uint32(17))) * np.uint32(0xED5AD4BB) + np.uint32(seed[1])
+        x = (x ^ (x >> np.uint32(11))) * np.uint32(0xAC4C1B51)
+        x = (x ^ (x >> np.uint32(15))) * np.uint32(0x31848BAB)
+        return ((x ^ (x >> np.uint32(14))) >> np.uint32(24)).astype(np.uint8)
+
+
+def sense_field(tables, seed, pos: np.ndarray) -> list[np.ndarray]:
+    """Per layer, (A_l, T, d_l) float32 sensory vectors of views at ``pos`` (T, 2) in a field.
+
+    Args:
+      tables: per layer, (rows, cols, alpha, beta), each (A_l, d_l), in vector order.
+      seed: the field's two uint32 key words.
+    """
+    out = []
+    for rows, cols, alpha, beta in tables:
+        x = field_pixels(seed, pos[None, :, 0, None] + rows[:, None], pos[None, :, 1, None] + cols[:, None])
+        out.append(x.astype(np.float32) * alpha[:, None] + beta[:, None])
+    return out
+
+
 class LeanReadout(NamedTuple):
     """Per layer: (A_l, d_l) flat pixel offsets inside a view, affine alpha and beta (float32)."""
 

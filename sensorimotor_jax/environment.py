@@ -2,17 +2,33 @@
 
 An environment is a ``uint8`` array of shape ``(H, W)`` with values in [0, 255].
 Several environments of one size are stacked as ``(E, H, W)``.
+
+A :class:`NoiseField` is white noise over a 65536 x 65536 image that is never stored:
+every pixel is computed from its coordinates by :func:`field_pixels`, so an exploration
+can range over 4.3e9 retina positions (fresh views) at no memory cost. Called with a key
+it returns its image's top-left corner, which the stages that need an array use.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, PRNGKeyArray, UInt8
+from jaxtyping import Array, Int, PRNGKeyArray, UInt8, UInt32
 
 from sensorimotor_jax._checks import is_integer
 
-__all__ = ["squares_environment", "noise_environment", "make_environments", "TEXTURES"]
+__all__ = [
+    "squares_environment",
+    "noise_environment",
+    "make_environments",
+    "TEXTURES",
+    "FIELD_SIDE",
+    "NoiseField",
+    "field_pixels",
+    "field_seeds",
+]
 
 TEXTURES = ("none", "stripes", "checker")
 
@@ -112,3 +128,68 @@ def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h 
     if n < 1:
         raise ValueError(f"need at least one environment; got n={n}.")
     return jax.vmap(make_one)(jax.random.split(key, n))
+
+
+FIELD_SIDE = 1 << 16  # a field's side: (row, col) pack into one 32-bit word
+
+
+def field_pixels(seed: UInt32[Array, "2 ..."], rows: Int[Array, "..."], cols: Int[Array, "..."]) -> UInt8[Array, "..."]:
+    """White noise of the field ``seed`` at integer pixel coordinates, computed, not stored.
+
+    The value is the top byte of a keyed bijection of the 32-bit word ``row << 16 | col``
+    (Wellons' ``triple32`` integer hash, the second key word added after its first
+    round). Over the whole 65536 x 65536 image every value in {0, ..., 255} occurs
+    exactly 2^24 times, and distinct pixels are as independent as the hash's outputs
+    (``tests/test_environment_field.py`` tests pixel pairs at every offset a retina spans).
+
+    Args:
+      seed: (2,) uint32 key of the field, from :func:`field_seeds` (or (2, ...) keys whose
+        trailing axes broadcast with ``rows``: one field per element).
+      rows, cols: int arrays of one shape (or broadcastable), in [0, FIELD_SIDE).
+
+    Returns:
+      uint8 array of the broadcast shape.
+    """
+    x = (rows.astype(jnp.uint32) << 16 | cols.astype(jnp.uint32)) ^ seed[0]
+    x = (x ^ (x >> 17)) * jnp.uint32(0xED5AD4BB) + seed[1]
+    x = (x ^ (x >> 11)) * jnp.uint32(0xAC4C1B51)
+    x = (x ^ (x >> 15)) * jnp.uint32(0x31848BAB)
+    return ((x ^ (x >> 14)) >> 24).astype(jnp.uint8)
+
+
+def field_seeds(key: PRNGKeyArray, n: int) -> UInt32[Array, "n 2"]:
+    """(n, 2) uint32 keys of ``n`` fields, one per key of ``jax.random.split(key, n)``, as
+    :func:`make_environments` splits it: field ``i``'s corner is environment ``i``."""
+    return jax.vmap(_field_seed)(jax.random.split(key, n))
+
+
+def _field_seed(key: PRNGKeyArray) -> UInt32[Array, "2"]:
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseField:
+    """White noise over a 65536 x 65536 image (a field), computed per pixel (:func:`field_pixels`).
+
+    As an environment generator, ``NoiseField(size)(key)`` is the field's top-left
+    ``size x size`` corner, a (size, size) uint8 image of white noise like
+    :func:`noise_environment`'s: K-means samples, fixations, the search and the figures
+    use it. The exploration instead draws its retina positions over the whole field
+    (:func:`~sensorimotor_jax.exploration.explore` with ``field_seeds``), so that views
+    rarely repeat: with n saccades per field, about n / 8.6e9 of them start where an
+    earlier one did (:func:`~sensorimotor_jax.exploration.expected_repeat_fraction`).
+
+    size: side in pixels of the corner that the array stages use.
+    """
+
+    size: int = 256
+    side = FIELD_SIDE
+
+    def __post_init__(self):
+        _check_int("size", self.size, 1)
+        if self.size > FIELD_SIDE:
+            raise ValueError(f"env.generator.size must be at most the field's side {FIELD_SIDE}; got {self.size}.")
+
+    def __call__(self, key: PRNGKeyArray) -> UInt8[Array, "h w"]:
+        px = jnp.arange(self.size, dtype=jnp.int32)
+        return field_pixels(_field_seed(key), px[:, None], px[None, :])

@@ -29,10 +29,11 @@ import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax.distributed import place
+from sensorimotor_jax.environment import FIELD_SIDE
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import RetinaLayout
-from sensorimotor_jax.sensor import Readout, sense
+from sensorimotor_jax.sensor import Readout, sense, sense_field
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,8 @@ __all__ = [
     "state_map",
     "use_state_map",
     "explore_chunk",
+    "explore_field_chunk",
+    "expected_repeat_fraction",
     "saccade_histogram",
     "histogram_transitions",
     "Progress",
@@ -284,13 +287,78 @@ def explore_chunk(
         pos = jax.lax.with_sharding_constraint(pos, jax.sharding.NamedSharding(mesh, spec))
         motor = jax.lax.with_sharding_constraint(motor, jax.sharding.NamedSharding(mesh, spec))
     post_pos = pos + shifts_px[motor]
-    e = jnp.full((chunk_size,), env_index, jnp.int32)
-    pre = quantise(sense(readout, envs, e, pos), centroids, layout)
-    post = quantise(sense(readout, envs, e, post_pos), centroids, layout)
-    valid = jnp.arange(chunk_size) < n_valid
-    motor = jnp.where(valid, motor, n_motors)
+
+    def states(p):
+        return quantise(sense(readout, envs, jnp.full(p.shape[:1], env_index, jnp.int32), p), centroids, layout)
+
+    pre, post = (_tiled(states, p, mesh is None) for p in (pos, post_pos))
     uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
-    return Transitions(pre, post, motor, jnp.sum(jnp.where(valid, uniform, 0)))
+    return _transitions(pre, post, motor, uniform, n_valid, n_motors)
+
+
+@functools.partial(stage, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
+def explore_field_chunk(
+    key: PRNGKeyArray,
+    seeds: Array,
+    env_index: Int[Array, ""],
+    readout: Readout,
+    centroids: tuple[Float[Array, "rf k d"], ...],
+    shifts_px: Int[Array, "q 2"],
+    start: Int[Array, ""],
+    n_valid: Int[Array, ""],
+    *,
+    layout: RetinaLayout,
+    chunk_size: int,
+    lo: int,
+    hi: int,
+    mesh: jax.sharding.Mesh | None = None,
+) -> Transitions:
+    """:func:`explore_chunk` in the :class:`~sensorimotor_jax.environment.NoiseField` field
+    ``env_index``: the same saccades for the same arguments, the pixels computed from their
+    coordinates (:func:`~sensorimotor_jax.sensor.field_view_pixels`) instead of read.
+
+    Args:
+      seeds: (E, 2) uint32 field keys; the others as :func:`explore_chunk`, less the
+        uniform map.
+
+    Returns:
+      :class:`Transitions` with T = chunk_size and ``n_uniform`` 0: uniform views are not
+      counted in a field (a uniform view of white noise has probability 256^(1 - R^2), and
+      checking every view would cost a quarter of the chunk; NOTES.md v12).
+    """
+    pos, motor = _draws(key, start, chunk_size, lo, hi, shifts_px.shape[0])
+    if mesh is not None:
+        spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))
+        pos, motor = (jax.lax.with_sharding_constraint(x, spec) for x in (pos, motor))
+
+    def states(p):
+        return quantise(sense_field(readout, seeds, jnp.full(p.shape[:1], env_index, jnp.int32), p), centroids, layout)
+
+    pre, post = (_tiled(states, p, mesh is None) for p in (pos, pos + shifts_px[motor]))
+    return _transitions(pre, post, motor, jnp.zeros_like(motor), n_valid, shifts_px.shape[0])
+
+
+_TILE = 2048  # views sensed and quantised at a time in a chunk: their vectors stay in cache (NOTES.md v12)
+
+
+def _tiled(fn: Callable, position: Int[Array, "t 2"], tiled: bool = True):
+    """``fn(position)`` (outputs with a leading T axis), computed ``_TILE`` views at a time
+    (in equal tiles, the last padded with copies of the last position); at once when not
+    ``tiled`` (a mesh splits T across devices instead)."""
+    t = position.shape[0]
+    n_tiles = -(-t // _TILE)
+    if not tiled or n_tiles == 1:
+        return fn(position)
+    tile = -(-t // n_tiles)
+    padded = jnp.pad(position, ((0, n_tiles * tile - t), (0, 0)), mode="edge").reshape(n_tiles, tile, 2)
+    out = jax.lax.map(fn, padded)
+    return jax.tree.map(lambda x: x.reshape(n_tiles * tile, *x.shape[2:])[:t], out)
+
+
+def _transitions(pre, post, motor, uniform, n_valid, n_motors: int) -> Transitions:
+    """The chunk's :class:`Transitions`: saccades past ``n_valid`` get motor = Q and no uniform views."""
+    valid = jnp.arange(motor.shape[0]) < n_valid
+    return Transitions(pre, post, jnp.where(valid, motor, n_motors), jnp.sum(jnp.where(valid, uniform, 0)))
 
 
 def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int):
@@ -424,20 +492,23 @@ def schedule(n_environments: int, n_saccades: int, chunk_size: int, env_size: in
 
 
 class _EnvironmentData:
-    """Per environment, its exploration key, uniform-view map and (optionally) state map,
-    dispatched (not waited for) the first time it is asked for; two are kept at a time."""
+    """Per environment, its exploration key, uniform-view map (None for a field) and
+    (optionally) state map, dispatched (not waited for) the first time it is asked for;
+    two are kept at a time."""
 
-    def __init__(self, key, envs, readout, centroids, layout, block: int, with_state_map: bool, place):
-        self._args = key, envs, readout, centroids, layout, block, with_state_map, place
+    def __init__(self, key, envs, readout, centroids, layout, block: int, with_state_map: bool, place,
+                 field: bool = False):
+        self._args = key, envs, readout, centroids, layout, block, with_state_map, place, field
         self._cache: dict[int, tuple] = {}
 
     def __call__(self, e: int) -> tuple:
-        key, envs, readout, centroids, layout, block, with_map, place = self._args
+        key, envs, readout, centroids, layout, block, with_map, place, field = self._args
         if e not in self._cache:
             if len(self._cache) > 1:
                 self._cache.pop(min(self._cache))
             smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=block) if with_map else None
-            self._cache[e] = place((jax.random.fold_in(key, e), uniform_view_map(envs[e], size=layout.size_px), smap))
+            uniform = None if field else uniform_view_map(envs[e], size=layout.size_px)
+            self._cache[e] = place((jax.random.fold_in(key, e), uniform, smap))
         return self._cache[e]
 
 
@@ -461,13 +532,15 @@ def _report_points(plan: Schedule, every: int | None):
 
 def explore_sensed(
     key: PRNGKeyArray, envs, readout: Readout, centroids, shifts_px: np.ndarray, layout: RetinaLayout, sink,
-    progress: Progress, plan: Schedule, *, progress_every: int | None = None,
+    progress: Progress, plan: Schedule, *, progress_every: int | None = None, field_seeds=None,
 ) -> Iterator[Progress]:
-    """The driver that senses every view: each chunk is one :func:`explore_chunk`, counted
-    into ``sink`` while the next one computes.
+    """The driver that senses every view: each chunk is one :func:`explore_chunk` (or
+    :func:`explore_field_chunk` with ``field_seeds``), counted into ``sink`` while the next
+    one computes.
 
     Args:
-      key: PRNG key of the exploration; envs, readout, centroids, layout: as :func:`explore`.
+      key: PRNG key of the exploration; envs, readout, centroids, layout, field_seeds: as
+        :func:`explore`.
       shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
       sink: a :class:`~sensorimotor_jax.counts.Counter` (or anything with its ``update``);
         on a mesh, ``sink.mesh`` splits each chunk's saccades over its devices.
@@ -482,14 +555,18 @@ def explore_sensed(
     mesh = getattr(sink, "mesh", None)
     place = _replicate_on(mesh)
     envs, readout, centroids, shifts = place((envs, readout, centroids, jnp.asarray(shifts_px, jnp.int32)))
-    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, False, place)
+    field = field_seeds is not None
+    if field:
+        field_seeds = place(jnp.asarray(field_seeds, jnp.uint32))
+    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, False, place, field)
     report = _report_points(plan, progress_every)
 
     def launch(e, c):
         env_key, uniform, _ = data(e)
-        return explore_chunk(env_key, envs, jnp.int32(e), uniform, readout, centroids, shifts,
-                             jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)), layout=layout,
-                             chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi, mesh=mesh)
+        where = (field_seeds, jnp.int32(e)) if field else (envs, jnp.int32(e), uniform)
+        return (explore_field_chunk if field else explore_chunk)(
+            env_key, *where, readout, centroids, shifts, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)),
+            layout=layout, chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi, mesh=mesh)
 
     tasks = plan.chunks((progress.env, progress.chunk))
     task = next(tasks, None)
@@ -565,6 +642,7 @@ def explore(
     margin: int,
     progress_every: int | None = None,
     states: bool | None = None,
+    field_seeds: Array | None = None,
 ) -> Iterator[Progress]:
     """Explore every environment for ``n_saccades`` saccades and count the transitions.
 
@@ -587,6 +665,10 @@ def explore(
         at the end of each environment).
       states: look the states up in a :func:`state_map` of each environment instead of
         sensing every view; None: when that is cheaper (:func:`use_state_map`).
+      field_seeds: (E, 2) uint32 keys of :class:`~sensorimotor_jax.environment.NoiseField`
+        fields (:func:`~sensorimotor_jax.environment.field_seeds`): explore those instead,
+        positions over their whole ``FIELD_SIDE`` side (``envs`` is then only their
+        corners, for the caller's other stages); never with a state map.
 
     Returns:
       The driver, an iterator that yields a :class:`Progress` whenever every chunk up to
@@ -597,14 +679,38 @@ def explore(
       ValueError: for sizes below 1 or an environment too small for the retina (at once,
         not on the first ``next``).
     """
-    plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin)
+    if field_seeds is None:
+        plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin)
+    else:
+        if getattr(field_seeds, "shape", None) != (envs.shape[0], 2):
+            raise ValueError(f"field_seeds must have shape (E, 2) = ({envs.shape[0]}, 2), one key per environment; "
+                             f"got {getattr(field_seeds, 'shape', type(field_seeds).__name__)}.")
+        if states:
+            raise ValueError(f"a field has {(FIELD_SIDE - layout.size_px + 1) ** 2:.3g} retina positions: it cannot "
+                             f"have a state map; use run.state_map=auto or false.")
+        plan, states = schedule(envs.shape[0], n_saccades, chunk_size, FIELD_SIDE, layout, margin), False
     if progress is None:
         progress = Progress(0, 0, sink.init(), 0, 0)
     if states is None:
         states = use_state_map(n_saccades, envs.shape[1], layout)
-    driver = explore_mapped if states else explore_sensed
-    return driver(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
-                  progress_every=progress_every)
+    if states:
+        return explore_mapped(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
+                              progress_every=progress_every)
+    return explore_sensed(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
+                          progress_every=progress_every, field_seeds=field_seeds)
+
+
+def expected_repeat_fraction(n_saccades: int, n_positions: int) -> float:
+    """The expected fraction of saccades whose pre-saccadic position an earlier saccade of the
+    same environment already had, for ``n_saccades`` uniform draws from ``n_positions``:
+    ``1 - P (1 - (1 - 1/P)^n) / n`` (about n / 2P while n << P).
+
+    Args:
+      n_saccades: saccades per environment (>= 1).
+      n_positions: retina positions they are drawn from, ``(hi - lo + 1)^2`` (>= 1).
+    """
+    n, p = float(n_saccades), float(n_positions)
+    return float(1.0 - p * -np.expm1(n * np.log1p(-1.0 / p)) / n) if p > 1 else float(1.0 - 1.0 / n)
 
 
 def run_to_end(drive: Iterator[Progress], progress: Progress | None = None) -> Progress:

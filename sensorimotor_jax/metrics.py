@@ -21,7 +21,9 @@ def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, sacc
 
     Returns:
       dict with ``structure_recovery`` (fraction of coupled (q, a) whose row argmax is
-      b*), ``coupled_mi_mean`` (mean of mi[q, a, b*]), ``uncoupled_mi_mean`` (mean over
+      b*; ``..._same_resolution`` and ``..._cross_resolution``: over the (q, a) whose b*
+      is of the same or of another layer's resolution, 0.0 when there are none),
+      ``coupled_mi_mean`` (mean of mi[q, a, b*]), ``uncoupled_mi_mean`` (mean over
       every other (q, a, b)), and ``n_coupled``.
     """
     mi = np.asarray(mutual_information, np.float64)
@@ -31,7 +33,7 @@ def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, sacc
     coupled = np.zeros(mi.shape, bool)
     coupled[q, a, b] = True
     return {
-        "structure_recovery": float(np.mean(np.argmax(mi[q, a], axis=1) == b)),
+        **_recoveries("structure_recovery", mi, layout, q, a, b),
         "coupled_mi_mean": float(mi[coupled].mean()),
         "uncoupled_mi_mean": float(mi[~coupled].mean()),
         "n_coupled": int(len(q)),
@@ -87,7 +89,8 @@ def coupling_metrics(
     Returns:
       dict with ``structure_recovery_miller_madow`` and ``structure_recovery_significance``
       (fraction of coupled (q, a) whose row argmax of ``nmi_miller_madow`` / of ``z`` is b*;
-      0.0 when no (q, a) is coupled), ``coupling_precision`` (true couplings among the
+      0.0 when no (q, a) is coupled; each also ``..._same_resolution`` and
+      ``..._cross_resolution``, as in :func:`structure_metrics`), ``coupling_precision`` (true couplings among the
       detected; 1.0 when none is detected), ``coupling_recall`` (detected among the true
       couplings; 0.0 when there are none), ``n_couplings_detected``, ``n_couplings_tested``,
       ``coupling_alpha`` and ``coupling_graph`` (the detected (q, a, b) as a sorted list of
@@ -109,12 +112,9 @@ def coupling_metrics(
     n_detected = int(detected.sum())
     hits = int((detected & coupled).sum())
 
-    def recovery(score):
-        return float(np.mean(np.argmax(score[q, a], axis=1) == b)) if len(q) else 0.0
-
     return {
-        "structure_recovery_miller_madow": recovery(fields["nmi_miller_madow"]),
-        "structure_recovery_significance": recovery(fields["z"]),
+        **_recoveries("structure_recovery_miller_madow", fields["nmi_miller_madow"], layout, q, a, b),
+        **_recoveries("structure_recovery_significance", fields["z"], layout, q, a, b),
         "coupling_precision": hits / n_detected if n_detected else 1.0,
         "coupling_recall": hits / len(q) if len(q) else 0.0,
         "n_couplings_detected": n_detected,
@@ -122,3 +122,15 @@ def coupling_metrics(
         "coupling_alpha": float(alpha),
         "coupling_graph": np.argwhere(detected).tolist(),
     }
+
+
+def _recoveries(name: str, score: np.ndarray, layout: RetinaLayout, q, a, b) -> dict:
+    """``{name: fraction of the coupled (q, a) whose row argmax of score is b, name_same_resolution:
+    the same over the b of a's decimation, name_cross_resolution: over the others}`` (0.0 for none)."""
+    hit = np.argmax(score[q, a], axis=1) == b
+    dec = np.asarray(layout.decimation)[np.asarray(layout.layer_of_rf)]
+    same = dec[a] == dec[b]
+    out = {}
+    for suffix, mask in (("", slice(None)), ("_same_resolution", same), ("_cross_resolution", ~same)):
+        out[name + suffix] = float(hit[mask].mean()) if hit[mask].size else 0.0
+    return out

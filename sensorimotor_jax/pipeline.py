@@ -26,9 +26,10 @@ import numpy as np
 from sensorimotor_jax import visual_field
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.counts import BACKENDS, Counter, counter, device_mesh
-from sensorimotor_jax.environment import make_environments, squares_environment
+from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_seeds, make_environments, squares_environment
 from sensorimotor_jax.exploration import (
     Progress,
+    expected_repeat_fraction,
     explore,
     fixation_states,
     position_range,
@@ -211,7 +212,8 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
         "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
             slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
         "exploration.chunk_size": 2 * chunk * view,
-        "exploration.state_map": 8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
+        "exploration.state_map": 0 if isinstance(config.environment, NoiseField) else
+            8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
         "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
         "exploration.n_fixations": 2 * int(config.n_fixations) * view,
         "search.n_trials": 4 * int(config.search_trials) * view,
@@ -252,6 +254,9 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
         raise ValueError(f"the environment must be a square (H, W) image; the generator gives shape {shape}.")
     saccades = saccade_set(config.layout, config.saccades)
     position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
+    if isinstance(config.environment, NoiseField) and options is not None and options.state_map:
+        raise ValueError("a noise field (env=noise_field) has 4.3e9 retina positions per environment, too many for a "
+                         "state map: use run.state_map=auto or false.")
     need = estimate_memory(config, tuple(shape), options)
     budget = memory_budget()
     if sum(need.values()) > budget:
@@ -300,6 +305,7 @@ def _one_environment(key, *, make_one):
 _init_sensor = stage(init_sensor, static_argnames=("layout",))
 _readout_tables = stage(readout_tables, static_argnames=("layout",))
 _make_environments = stage(make_environments, static_argnames=("make_one", "n"))
+_field_seeds = stage(field_seeds, static_argnames=("n",))
 _sample = stage(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
 _fit = stage(fit_prototypes, static_argnames=("layout", "max_iter"))
 _mutual_information = stage(normalized_mutual_information, static_argnames=("n_states",))
@@ -437,12 +443,14 @@ def _stage_keys(key: jax.Array) -> _Keys:
 class _Setup(NamedTuple):
     sensor: Sensor
     readout: Any
-    envs: jax.Array
+    envs: jax.Array  # (E, H, W); a field's top-left corner
     saccades: np.ndarray
     shifts: np.ndarray
     margin: int
-    lo: int
+    lo: int  # the positions in envs
     hi: int
+    field_seeds: jax.Array | None  # (E, 2) uint32 for NoiseField environments
+    n_positions: int  # pre-saccadic positions the exploration draws from, per environment
 
 
 def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
@@ -459,9 +467,13 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
     if (hi - lo + 1) ** 2 < 2_000:
         log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
                     "consider a larger env.generator.size", (hi - lo + 1) ** 2)
-    log.info("retina %s; %d saccades; %d environments of %s", layout.describe(), len(saccades),
-             config.n_environments, tuple(envs.shape[1:]))
-    return _Setup(sensor, readout, envs, saccades, shifts, margin, lo, hi)
+    seeds, side = None, envs.shape[1]
+    if isinstance(config.environment, NoiseField):
+        seeds, side = _field_seeds(keys.envs, n=config.n_environments), FIELD_SIDE
+    explore_lo, explore_hi = position_range(side, layout, margin)
+    log.info("retina %s; %d saccades; %d %s of %s", layout.describe(), len(saccades), config.n_environments,
+             "environments" if seeds is None else "noise fields", (side, side))
+    return _Setup(sensor, readout, envs, saccades, shifts, margin, lo, hi, seeds, (explore_hi - explore_lo + 1) ** 2)
 
 
 def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tuple[jax.Array, ...]:
@@ -487,7 +499,7 @@ def _explore(config, options, keys, setup, centroids, host_centroids, counts: Co
         resume = resume._replace(counts=counts.restore(resume.counts))
     drive = explore(keys.explore, setup.envs, setup.readout, centroids, setup.shifts, config.layout, counts, resume,
                     n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=setup.margin,
-                    progress_every=progress_every, states=options.state_map)
+                    progress_every=progress_every, states=options.state_map, field_seeds=setup.field_seeds)
     n_chunks = -(-config.n_saccades // config.chunk_size)
     done = resume.env * n_chunks + resume.chunk
     progress = resume
@@ -758,7 +770,8 @@ def run(
         **{k: v for k, v in matches.summary.items() if k != "per_layer_pair"},
         **groups.summary,
         **map_metrics,
-        "uniform_view_fraction": n_uniform / max(n_views, 1),
+        "uniform_view_fraction": n_uniform / max(n_views, 1) if setup.field_seeds is None else None,  # not counted
+        "view_repeat_fraction_expected": expected_repeat_fraction(config.n_saccades, setup.n_positions),
         "n_transitions": n_transitions,
         "n_saccades_total": int(config.n_saccades * config.n_environments),
     }

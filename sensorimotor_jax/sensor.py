@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from sensorimotor_jax.environment import FIELD_SIDE, field_pixels
 from sensorimotor_jax.retina import RetinaLayout
 
 __all__ = [
@@ -24,6 +25,9 @@ __all__ = [
     "init_sensor",
     "readout_tables",
     "sense",
+    "sense_field",
+    "field_view_pixels",
+    "encode",
     "sense_views",
     "decode_vector",
 ]
@@ -128,12 +132,69 @@ def sense(
     _, h, w = envs.shape
     flat = envs.reshape(-1)
     base = env_index * (h * w) + position[:, 0] * w + position[:, 1]  # (T,)
-    out = []
-    for rows, cols, alpha, beta in zip(*readout):
-        idx = base[None, :, None] + (rows * w + cols)[:, None, :]
-        x = flat[idx].astype(jnp.float32)
-        out.append(alpha[:, None, :] * x + beta[:, None, :])
-    return tuple(out)
+    return encode(readout, tuple(flat[base[None, :, None] + (rows * w + cols)[:, None, :]] for rows, cols in
+                                 zip(readout.rows, readout.cols)))
+
+
+def field_view_pixels(
+    readout: Readout,
+    seeds: Array,
+    env_index: Int[Array, " t"],
+    position: Int[Array, "t 2"],
+) -> tuple[Array, ...]:
+    """The sampled pixels of views of :class:`~sensorimotor_jax.environment.NoiseField`
+    fields, computed from their coordinates (no image is read), in vector order.
+
+    Args:
+      readout: from :func:`readout_tables`.
+      seeds: (E, 2) uint32 field keys (:func:`~sensorimotor_jax.environment.field_seeds`).
+      env_index: (T,) int, which field each view is in.
+      position: (T, 2) int, the retina's top-left pixel (row, col) in that field.
+
+    Returns:
+      Per layer, (A_l, T, d_l) uint8 pixel values.
+
+    Raises:
+      ValueError: as :func:`sense`, for fields of side ``FIELD_SIDE``.
+    """
+    if getattr(seeds, "ndim", None) != 2 or seeds.shape[1] != 2 or seeds.dtype != jnp.uint32:
+        raise ValueError(f"seeds must be a uint32 array of shape (E, 2); got {getattr(seeds, 'dtype', '')} "
+                         f"{getattr(seeds, 'shape', type(seeds).__name__)}.")
+    _check_views(readout, jax.ShapeDtypeStruct((seeds.shape[0], FIELD_SIDE, FIELD_SIDE), jnp.uint8), env_index,
+                 position)
+    seed = seeds[env_index].T[:, None, :, None]  # (2, 1, T, 1)
+    return tuple(field_pixels(seed, position[None, :, None, 0] + rows[:, None, :],
+                              position[None, :, None, 1] + cols[:, None, :])
+                 for rows, cols in zip(readout.rows, readout.cols))
+
+
+def encode(readout: Readout, pixels: tuple[Array, ...]) -> tuple[Float[Array, "rf t d"], ...]:
+    """Sensory vectors from sampled pixels: each pixel's affine map.
+
+    Args:
+      readout: from :func:`readout_tables`.
+      pixels: per layer, (A_l, T, d_l) pixel values in vector order (any real dtype).
+
+    Returns:
+      Per layer, (A_l, T, d_l) float32.
+    """
+    return tuple(a[:, None, :] * x.astype(jnp.float32) + b[:, None, :]
+                 for x, a, b in zip(pixels, readout.alpha, readout.beta))
+
+
+def sense_field(
+    readout: Readout,
+    seeds: Array,
+    env_index: Int[Array, " t"],
+    position: Int[Array, "t 2"],
+) -> tuple[Float[Array, "rf t d"], ...]:
+    """:func:`sense` in :class:`~sensorimotor_jax.environment.NoiseField` fields:
+    ``encode(readout, field_view_pixels(...))``, same arguments.
+
+    Returns:
+      Per layer, (A_l, T, d_l) float32 sensory vectors.
+    """
+    return encode(readout, field_view_pixels(readout, seeds, env_index, position))
 
 
 def _check_views(readout: Readout, envs, env_index, position) -> None:
@@ -179,11 +240,8 @@ def sense_views(readout: Readout, views: Float[Array, "t r r"]) -> tuple[Float[A
       Per layer, (A_l, T, d_l) float32 sensory vectors.
     """
     views = jnp.asarray(views, jnp.float32)
-    out = []
-    for rows, cols, alpha, beta in zip(*readout):
-        x = jnp.moveaxis(views[:, rows, cols], 0, 1)  # (A_l, T, d_l)
-        out.append(alpha[:, None, :] * x + beta[:, None, :])
-    return tuple(out)
+    return encode(readout, tuple(jnp.moveaxis(views[:, rows, cols], 0, 1) for rows, cols in
+                                 zip(readout.rows, readout.cols)))  # (A_l, T, d_l) each
 
 
 def decode_vector(

@@ -1,7 +1,9 @@
 """Stage ``exploration``: :func:`explore_chunk` (rendering, encoding, quantising) vs the lean
 NumPy chunk that gathers only the sampled pixels, both with our prototypes; the gather+encode
-and the nearest-prototype steps alone; one environment's :func:`state_map`; and
-:func:`explore` itself as the pipeline calls it (state maps, tallied saccades, weighted counts)."""
+and the nearest-prototype steps alone; one environment's :func:`state_map`; :func:`explore`
+itself as the pipeline calls it (state maps, tallied saccades, weighted counts); and in
+noise fields, :func:`explore_field_chunk` vs the lean NumPy field chunk and :func:`explore`
+with its counting."""
 
 from __future__ import annotations
 
@@ -15,7 +17,16 @@ from benchmarks import lean_numpy_pipeline as lean
 from benchmarks.context import Context
 from benchmarks.timing import StageTimer, from_loop, scaled, timed
 from sensorimotor_jax.counts import counter
-from sensorimotor_jax.exploration import explore, quantise, run_to_end, state_map
+from sensorimotor_jax.environment import FIELD_SIDE, field_seeds
+from sensorimotor_jax.exploration import (
+    _draws,
+    explore,
+    explore_field_chunk,
+    position_range,
+    quantise,
+    run_to_end,
+    state_map,
+)
 from sensorimotor_jax.sensor import sense
 
 
@@ -113,3 +124,64 @@ def bench(ctx: Context, timer: StageTimer) -> None:
               baseline="NumPy gather of the 784 sampled pixels", checks={"max_abs_diff_vs_numpy": sense_diff})
     timer.row("  nearest prototype only (quantise), per 1e6 saccades", ours_quant, base_quant, per=per_chunk,
               baseline="NumPy batched matmul per layer", checks={"state_agreement_vs_numpy": agree})
+
+    _bench_field(ctx, timer)
+
+
+def _bench_field(ctx: Context, timer: StageTimer) -> None:
+    """Noise fields (env=noise_field): chunks alternated with the lean NumPy field chunk, then
+    :func:`explore` on two fields as the pipeline runs it, its counting included."""
+    s = ctx.sizes
+    seeds = field_seeds(jax.random.fold_in(ctx.k_explore, 20_000), 2)
+    seeds_np = np.asarray(seeds)
+    lo, hi = position_range(FIELD_SIDE, ctx.layout, ctx.margin)
+    tables = [tuple(np.asarray(x) for x in layer) for layer in zip(*ctx.readout, strict=True)]
+    centroids_np = [np.asarray(c) for c in ctx.centroids()]
+    shifts = jnp.asarray(ctx.shifts, jnp.int32)
+
+    def ours(i):
+        return explore_field_chunk(ctx.k_explore, seeds, jnp.int32(i % 2), ctx.readout, ctx.centroids(), shifts,
+                                   jnp.int32(i * s.chunk_size), jnp.int32(s.chunk_size), layout=ctx.layout,
+                                   chunk_size=s.chunk_size, lo=lo, hi=hi)
+
+    def lean_states(seed, pos):
+        return np.concatenate([lean.quantise(lean.sense_field(tables, seed, pos[b: b + lean.SENSE_BLOCK]),
+                                             centroids_np, ctx.lean_layout)
+                               for b in range(0, len(pos), lean.SENSE_BLOCK)])
+
+    def base(i):
+        pos, motor = (np.asarray(x) for x in _draws(ctx.k_explore, jnp.int32(i * s.chunk_size), s.chunk_size, lo, hi,
+                                                    len(ctx.shifts)))
+        return lean_states(seeds_np[i % 2], pos), lean_states(seeds_np[i % 2], pos + ctx.shifts[motor])
+
+    times, btimes, agree = [], [], []
+    for i in range(ctx.n_chunks):
+        t, dt = timed(lambda i=i: ours(i))
+        times.append(dt)
+        (pre, post), bdt = timed(lambda i=i: base(i))
+        btimes.append(bdt)
+        agree.append(np.mean(np.asarray(t.pre) == pre) / 2 + np.mean(np.asarray(t.post) == post) / 2)
+    per = 1e6 / s.chunk_size
+    timer.row(f"explore_field_chunk (a noise field: pixels hashed, encode, quantise), per 1e6 saccades "
+              f"({ctx.n_chunks} chunks of {s.chunk_size})", scaled(from_loop(times[0], times[1:]), per),
+              scaled(from_loop(btimes[0], btimes[1:]), per),
+              baseline="lean NumPy: the same hash of the sampled pixels, blocks of 4096 views",
+              checks={"state_agreement_vs_numpy": float(np.mean(agree))},
+              note="positions over the 65536^2 field: views rarely repeat; compile = first chunk minus the median")
+
+    n_per_env = ctx.n_chunks * s.chunk_size // 2
+    passes = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        sink = counter(ctx.layout.rf_n_states, len(ctx.saccades))
+        corners = jnp.zeros((2, 1, 1), jnp.uint8)  # a field's exploration reads only their number
+        progress = run_to_end(explore(ctx.k_explore, corners, ctx.readout, ctx.centroids(), ctx.shifts, ctx.layout,
+                                      sink, n_saccades=n_per_env, chunk_size=s.chunk_size, margin=ctx.margin,
+                                      field_seeds=seeds))
+        sink.total(progress.counts)
+        passes.append(time.perf_counter() - t0)
+    timer.row(f"explore() on 2 noise fields x {n_per_env} saccades, counting included, per 1e6 saccades",
+              scaled({"first_s": passes[0], "steady_s": passes[1], "compile_s": max(passes[0] - passes[1], 0.0),
+                      "times": [passes[1]]}, 1e6 / (2 * n_per_env)),
+              scaled(from_loop(btimes[0], btimes[1:]), per),
+              baseline="lean NumPy field chunks above (their counting excluded)")

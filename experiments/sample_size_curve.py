@@ -1,0 +1,118 @@
+"""The sample-size curve: which detector recovers the structure from how many saccades.
+
+    python experiments/sample_size_curve.py [--out DIR] [--extra RUN_DIR ...] [HYDRA_OVERRIDES ...]
+    python experiments/sample_size_curve.py --aggregate SWEEP_DIR [OUT] [--extra RUN_DIR ...]
+
+Runs ``python -m sensorimotor_jax -m +experiment=sample_size`` (squares and noise fields x
+10 environments x 1e3 ... 1e7 saccades each) and writes to ``DIR`` (default
+``docs/sample_size``):
+
+- ``summary.csv``: one row per run (its overrides, metrics and timings);
+- ``summary.md``: structure recovery by the plug-in NMI, Miller-Madow and significance (z)
+  rules, over all coupled pairs and over the cross-resolution ones, with the coupling
+  graph's precision and recall, one row per environment and total;
+- ``sample_size.png``: the three detectors against the total saccades, one panel per
+  environment and set of pairs (all, same resolution, cross-resolution).
+
+``--extra RUN_DIR`` adds finished runs (e.g. ``+experiment=noise_full``, the 1e8 noise
+point) instead of running them again; pass
+``exploration.n_saccades=1000,10000,100000,1000000`` to leave them out of the sweep.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+SWEEP_DIR = "multirun/sample_size"
+OUT_DIR = "docs/sample_size"
+DETECTORS = {"plug-in NMI": "structure_recovery", "Miller-Madow": "structure_recovery_miller_madow",
+             "significance (z)": "structure_recovery_significance"}
+SUBSETS = {"all pairs": "", "same resolution": "_same_resolution", "cross-resolution": "_cross_resolution"}
+
+
+def _env(row: dict) -> str:
+    return str(row.get("env") or row.get("env_name"))
+
+
+def plot_rows(rows: list[dict]) -> list[dict]:
+    """One row per run and set of pairs: ``total``, ``panel`` and one key per detector."""
+    out = []
+    for r in rows:
+        for subset, suffix in SUBSETS.items():
+            out.append({"total": r["n_saccades_total"], "panel": f"{_env(r)}, {subset}",
+                        **{name: r[key + suffix] for name, key in DETECTORS.items()}})
+    return out
+
+
+def table_rows(rows: list[dict]) -> list[dict]:
+    """One row per run, sorted by environment and total (README columns)."""
+    out = [{"env": _env(r), "saccades": r["n_saccades_total"],
+            **{f"{name}": r[key] for name, key in DETECTORS.items()},
+            **{f"{name}, cross-res.": r[key + "_cross_resolution"] for name, key in DETECTORS.items()},
+            "precision": r["coupling_precision"], "recall": r["coupling_recall"],
+            "repeat": r["view_repeat_fraction_expected"], "minutes": r.get("time_total", float("nan")) / 60}
+           for r in rows]
+    return sorted(out, key=lambda t: (t["env"], t["saccades"]))
+
+
+def markdown(table: list[dict]) -> str:
+    """The table as Markdown (rates to 3 decimals, totals as powers of ten)."""
+    cols = list(table[0])
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for t in table:
+        cells = []
+        for c in cols:
+            v = t[c]
+            cells.append(f"{v:.0e}".replace("e+0", "e") if c == "saccades" else f"{v:.2g}" if c == "repeat" else
+                         f"{v:.1f}" if c == "minutes" else format(v, ".3f") if isinstance(v, float) else str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def aggregate(sweep_dir: str | None, out: str, extra: list[str] = ()) -> int:
+    """Write summary.{csv,md} and sample_size.png of the finished runs into ``out``."""
+    from sensorimotor_jax.aggregate import collect_runs, write_table
+    from sensorimotor_jax.plots import plot_sweep
+
+    rows = [r for d in ([sweep_dir] if sweep_dir else []) + list(extra) for r in collect_runs(d)]
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_table(rows, Path(out) / "summary.csv")
+    (Path(out) / "summary.md").write_text(markdown(table_rows(rows)))
+    plot_sweep(plot_rows(rows), Path(out) / "sample_size.png", x="total", series=list(DETECTORS), group="panel",
+               title="Structure recovery against total saccades (10 environments)", ylabel="structure recovery",
+               logx=True)
+    print(f"{len(rows)} runs -> {out}/summary.{{csv,md}}, sample_size.png")
+    return 0
+
+
+def _pop(args: list[str], flag: str, n: int | None = 1) -> list[str]:
+    """Remove ``flag`` and its values from ``args`` (n values, or all up to the next override)."""
+    if flag not in args:
+        return []
+    i = args.index(flag)
+    j = i + 1
+    while j < len(args) and (n is None or j - i <= n) and "=" not in args[j] and not args[j].startswith("--"):
+        j += 1
+    values = args[i + 1:j]
+    del args[i:j]
+    return values
+
+
+def main(argv=None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    extra = _pop(args, "--extra", None)
+    if args[:1] == ["--aggregate"]:
+        sweep = args[1]
+        return aggregate(sweep, args[2] if len(args) > 2 else sweep, extra)
+    out = (_pop(args, "--out") or [OUT_DIR])[0]
+    cmd = [sys.executable, "-m", "sensorimotor_jax", "-m", "+experiment=sample_size", *args]
+    if subprocess.run(cmd).returncode:
+        return 1
+    sweep_dir = next((o.split("=", 1)[1] for o in args if o.startswith("hydra.sweep.dir=")), SWEEP_DIR)
+    return aggregate(sweep_dir, out, extra)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
