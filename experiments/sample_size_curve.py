@@ -37,11 +37,11 @@ def _env(row: dict) -> str:
 
 
 def plot_rows(rows: list[dict]) -> list[dict]:
-    """One row per run and set of pairs: ``total``, ``panel`` and one key per detector."""
+    """One row per run and set of pairs: ``total saccades``, ``env, pairs`` and one key per detector."""
     out = []
     for r in rows:
         for subset, suffix in SUBSETS.items():
-            out.append({"total": r["n_saccades_total"], "panel": f"{_env(r)}, {subset}",
+            out.append({"total saccades": r["n_saccades_total"], "env, pairs": f"{_env(r)}, {subset}",
                         **{name: r[key + suffix] for name, key in DETECTORS.items()}})
     return out
 
@@ -57,6 +57,12 @@ def table_rows(rows: list[dict]) -> list[dict]:
     return sorted(out, key=lambda t: (t["env"], t["saccades"]))
 
 
+def _power(n: int) -> str:
+    """1e4, 1.6e3, 2e7: two significant digits and a power of ten."""
+    mantissa, _, exp = f"{n:.2g}".partition("e+")
+    return f"{mantissa}e{int(exp)}" if exp else mantissa
+
+
 def markdown(table: list[dict]) -> str:
     """The table as Markdown (rates to 3 decimals, totals as powers of ten)."""
     cols = list(table[0])
@@ -65,7 +71,7 @@ def markdown(table: list[dict]) -> str:
         cells = []
         for c in cols:
             v = t[c]
-            cells.append(f"{v:.0e}".replace("e+0", "e") if c == "saccades" else f"{v:.2g}" if c == "repeat" else
+            cells.append(_power(v) if c == "saccades" else f"{v:.2g}" if c == "repeat" else
                          f"{v:.1f}" if c == "minutes" else format(v, ".3f") if isinstance(v, float) else str(v))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -80,9 +86,9 @@ def aggregate(sweep_dir: str | None, out: str, extra: list[str] = ()) -> int:
     Path(out).mkdir(parents=True, exist_ok=True)
     write_table(rows, Path(out) / "summary.csv")
     (Path(out) / "summary.md").write_text(markdown(table_rows(rows)))
-    plot_sweep(plot_rows(rows), Path(out) / "sample_size.png", x="total", series=list(DETECTORS), group="panel",
-               title="Structure recovery against total saccades (10 environments)", ylabel="structure recovery",
-               logx=True)
+    plot_sweep(plot_rows(rows), Path(out) / "sample_size.png", x="total saccades", series=list(DETECTORS),
+               group="env, pairs", title="Structure recovery against total saccades (10 environments each; paper retina)",
+               ylabel="structure recovery", logx=True, n_cols=len(SUBSETS))
     print(f"{len(rows)} runs -> {out}/summary.{{csv,md}}, sample_size.png")
     return 0
 

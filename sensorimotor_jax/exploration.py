@@ -281,11 +281,7 @@ def explore_chunk(
       :class:`Transitions` with T = chunk_size.
     """
     n_motors = shifts_px.shape[0]
-    pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors)
-    if mesh is not None:
-        spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
-        pos = jax.lax.with_sharding_constraint(pos, jax.sharding.NamedSharding(mesh, spec))
-        motor = jax.lax.with_sharding_constraint(motor, jax.sharding.NamedSharding(mesh, spec))
+    pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors, mesh)
     post_pos = pos + shifts_px[motor]
 
     def states(p):
@@ -326,10 +322,7 @@ def explore_field_chunk(
       counted in a field (a uniform view of white noise has probability 256^(1 - R^2), and
       checking every view would cost a quarter of the chunk; NOTES.md v12).
     """
-    pos, motor = _draws(key, start, chunk_size, lo, hi, shifts_px.shape[0])
-    if mesh is not None:
-        spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))
-        pos, motor = (jax.lax.with_sharding_constraint(x, spec) for x in (pos, motor))
+    pos, motor = _draws(key, start, chunk_size, lo, hi, shifts_px.shape[0], mesh)
 
     def states(p):
         return quantise(sense_field(readout, seeds, jnp.full(p.shape[:1], env_index, jnp.int32), p), centroids, layout)
@@ -361,12 +354,17 @@ def _transitions(pre, post, motor, uniform, n_valid, n_motors: int) -> Transitio
     return Transitions(pre, post, jnp.where(valid, motor, n_motors), jnp.sum(jnp.where(valid, uniform, 0)))
 
 
-def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int):
-    """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions and (T,) int32 motors."""
+def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int, mesh=None):
+    """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions and (T,) int32 motors,
+    split over ``mesh``'s devices when one is given."""
     keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
     low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, n_motors])
     draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
-    return draws[:, :2], draws[:, 2]
+    pos, motor = draws[:, :2], draws[:, 2]
+    if mesh is not None:
+        split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))
+        pos, motor = (jax.lax.with_sharding_constraint(x, split) for x in (pos, motor))
+    return pos, motor
 
 
 @functools.partial(stage, static_argnames=("chunk_size", "lo", "hi"), donate_argnames="hist")

@@ -551,6 +551,7 @@ def plot_sweep(
     title: str | None = None,
     ylabel: str | None = None,
     logx: bool | None = None,
+    n_cols: int | None = None,
 ) -> Path:
     """Metrics of a sweep against one swept key: one line per metric, one subplot per group.
 
@@ -569,6 +570,7 @@ def plot_sweep(
       title: figure title.
       ylabel: vertical-axis label (default: the series name when there is one).
       logx: log-scale x (default: numeric positive ``x`` spanning at least a factor 50).
+      n_cols: subplots per row (default: one row up to 3 groups, else a near-square grid).
 
     Returns:
       ``path`` as a :class:`~pathlib.Path`.
@@ -614,7 +616,11 @@ def plot_sweep(
         logx = bool(numeric_x and min(pos) > 0 and max(pos) / min(pos) >= 50)
 
     n = len(groups)
-    n_rows, n_cols = (1, n) if n <= 3 else _grid_shape(n)
+    if n_cols is not None:
+        n_cols = max(1, min(int(n_cols), n))
+        n_rows = -(-n // n_cols)
+    else:
+        n_rows, n_cols = (1, n) if n <= 3 else _grid_shape(n)
     fig = Figure(figsize=(4.2 * n_cols, 3.2 * n_rows + (0.3 if title else 0)), dpi=DPI, layout="constrained")
     axes = fig.subplots(n_rows, n_cols, squeeze=False, sharey=True)
     colors = [f"C{k % 10}" for k in range(len(names))]

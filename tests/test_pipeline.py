@@ -146,9 +146,13 @@ from sensorimotor_jax import program_cache, run
 from sensorimotor_jax.pipeline import RunOptions
 assert len(jax.devices()) == 2, jax.devices()
 program_cache.enable({cache!r})  # as the app runs: stage outputs come from exported programs
-for state_map in (True, False):  # tallied pairs, and every view sensed on its device
-    one = run(tiny_config(), jax.random.key(0), options=RunOptions("scatter", 1, state_map), progress_bar=False)
-    two = run(tiny_config(), jax.random.key(0), options=RunOptions("auto", 2, state_map), progress_bar=False)
+import dataclasses
+from sensorimotor_jax.environment import NoiseField
+field = dataclasses.replace(tiny_config(), environment=NoiseField(64))
+# tallied pairs, every view sensed on its device, and a noise field's views computed on it
+for config, state_map in ((tiny_config(), True), (tiny_config(), False), (field, None)):
+    one = run(config, jax.random.key(0), options=RunOptions("scatter", 1, state_map), progress_bar=False)
+    two = run(config, jax.random.key(0), options=RunOptions("auto", 2, state_map), progress_bar=False)
     np.testing.assert_array_equal(one.counts, two.counts)
     np.testing.assert_array_equal(one.mutual_information, two.mutual_information)
     assert one.metrics == two.metrics
@@ -166,7 +170,7 @@ def test_two_devices_give_identical_counts(tmp_path):
     script = SHARDED_SCRIPT.format(tests=str(Path(__file__).parent), cache=str(tmp_path / "programs"))
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.count("IDENTICAL") == 2
+    assert proc.stdout.count("IDENTICAL") == 3
 
 
 def test_all_black_environment_gives_finite_values(key):

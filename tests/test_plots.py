@@ -338,3 +338,10 @@ def test_visual_field_maps_figure(tmp_path):
     path = plot_visual_field_maps(result, tmp_path / "maps.png")
     img = mpimg.imread(path)
     assert img.shape[0] > 300 and img.shape[1] > 600 and img.std() > 0.05
+
+
+def test_plot_sweep_n_cols_lays_the_panels_out_in_rows(tmp_path):
+    rows = [{"n": n, "g": g, "a": n * (g + 1)} for n in (1, 10, 100) for g in range(6)]
+    grid = _read_png(plots.plot_sweep(rows, tmp_path / "grid.png", x="n", series="a", group="g", n_cols=3), 200, 300)
+    line = _read_png(plots.plot_sweep(rows, tmp_path / "line.png", x="n", series="a", group="g", n_cols=6), 200, 300)
+    assert grid.shape[1] / grid.shape[0] < 2.5 < line.shape[1] / line.shape[0]  # 2 x 3 against 1 x 6

@@ -48,3 +48,22 @@ def test_aggregate_refuses_an_empty_dir(tmp_path):
     proc = _run([str(ROOT / "experiments" / "aggregate.py"), str(tmp_path), "--x", "seed"], cwd=ROOT)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("error: no results.json")
+
+
+def test_sample_size_curve_aggregates_a_sweep_and_extra_runs(tmp_path):
+    """experiments/sample_size_curve.py: a 2-point tiny sweep plus one extra run, into the table and the figure."""
+    sweep, extra = tmp_path / "sweep", tmp_path / "extra"
+    proc = _run(["-m", "sensorimotor_jax", "-m", *TINY, "env=squares_small", "exploration.n_saccades=500,1000",
+                 f"hydra.sweep.dir={sweep}"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = _run(["-m", "sensorimotor_jax", *TINY, "env=noise_field", "env.generator.size=64",
+                 "exploration.n_saccades=800", f"hydra.run.dir={extra}"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "out"
+    proc = _run([str(ROOT / "experiments" / "sample_size_curve.py"), "--aggregate", str(sweep), str(out),
+                 "--extra", str(extra)], cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = (out / "summary.md").read_text().splitlines()
+    assert len(table) == 2 + 3 and table[2].startswith("| noise_field | 1.6e3 |"), table  # sorted: env, then total
+    assert [line.split(" | ")[1] for line in table[3:]] == ["1e3", "2e3"]
+    assert (out / "sample_size.png").stat().st_size > 10_000
