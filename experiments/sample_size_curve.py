@@ -87,7 +87,7 @@ def aggregate(sweep_dir: str | None, out: str, extra: list[str] = ()) -> int:
     write_table(rows, Path(out) / "summary.csv")
     (Path(out) / "summary.md").write_text(markdown(table_rows(rows)))
     plot_sweep(plot_rows(rows), Path(out) / "sample_size.png", x="total saccades", series=list(DETECTORS),
-               group="env, pairs", title="Structure recovery against total saccades (10 environments each; paper retina)",
+               group="env, pairs", title="Structure recovery against total saccades (paper retina, seed 0)",
                ylabel="structure recovery", logx=True, n_cols=len(SUBSETS))
     print(f"{len(rows)} runs -> {out}/summary.{{csv,md}}, sample_size.png")
     return 0

@@ -43,7 +43,7 @@ def test_every_env_instantiates(compose_cfg, name, key):
     cfg = compose_cfg([f"env={name}"])
     env = np.asarray(instantiate(cfg.env.generator)(key))
     assert env.dtype == np.uint8 and env.ndim == 2 and env.shape[0] == env.shape[1]
-    assert cfg.env.name in ("squares", "noise")
+    assert cfg.env.name in ("squares", "noise", "noise_field")
 
 
 def test_every_experiment_composes(compose_cfg):
