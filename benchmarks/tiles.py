@@ -17,7 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import sensorimotor_jax.exploration as ex
-from sensorimotor_jax.environment import FIELD_SIDE, field_seeds, make_environments, noise_environment, squares_environment
+from sensorimotor_jax.environment import (
+    FIELD_SIDE,
+    field_seeds,
+    make_environments,
+    noise_environment,
+    squares_environment,
+)
 from sensorimotor_jax.pipeline import saccade_shifts_px
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
