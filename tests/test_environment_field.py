@@ -237,3 +237,21 @@ def test_a_field_run_end_to_end():
 def test_check_config_refuses_a_state_map_for_a_field():
     with pytest.raises(ValueError, match="state map"):
         check_config(_tiny_field_config(), RunOptions(state_map=True))
+
+
+def test_a_field_exploration_resumes_from_any_report_to_the_same_counts():
+    readout, cents = _setup()
+    shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
+    key, seeds = jax.random.key(9), field_seeds(jax.random.key(10), 2)
+    envs = jnp.zeros((2, 64, 64), jnp.uint8)
+    sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
+    kw = dict(n_saccades=3000, chunk_size=1000, margin=int(np.abs(shifts).max()), field_seeds=seeds)
+    # the totals at each report, as the pipeline reads them (a report's state is consumed by the next update)
+    reports = [p._replace(counts=sink.total(p.counts)) for p in
+               explore(key, envs, readout, cents, shifts, LAYOUT, sink, progress_every=1, **kw)]
+    want = reports[-1].counts
+    for mid in (reports[0], reports[3]):  # within the first field, and within the second
+        mid = mid._replace(counts=sink.restore(mid.counts))
+        end = run_to_end(explore(key, envs, readout, cents, shifts, LAYOUT, sink, mid, **kw))
+        np.testing.assert_array_equal(sink.total(end.counts), want)
+        assert (end.env, end.chunk, end.n_views) == (2, 0, 2 * 2 * 3000)
