@@ -109,7 +109,7 @@ class RunResult(NamedTuple):
     metrics: scalar metrics (see README).
     timings: seconds per stage (they do not overlap), and ``warmup_<job>`` for the
       programs a :func:`warmup` prepared meanwhile.
-    envs: (E, H, W) uint8 explored environments.
+    envs: (E, H, W) uint8 explored environments (for noise fields, their top-left corners).
     options: the :class:`RunOptions` it ran under.
     statistics: :func:`~sensorimotor_jax.block_statistics` of the counts ((Q, A, A) fields).
     coupling_graph: the (q, a, b) found coupled (Benjamini-Yekutieli at 0.01), as [q, a, b] lists.
