@@ -183,7 +183,6 @@ class NoiseField:
     """
 
     size: int = 256
-    side = FIELD_SIDE
 
     def __post_init__(self):
         _check_int("size", self.size, 1)

@@ -311,7 +311,7 @@ def explore_field_chunk(
 ) -> Transitions:
     """:func:`explore_chunk` in the :class:`~sensorimotor_jax.environment.NoiseField` field
     ``env_index``: the same saccades for the same arguments, the pixels computed from their
-    coordinates (:func:`~sensorimotor_jax.sensor.field_view_pixels`) instead of read.
+    coordinates (:func:`~sensorimotor_jax.sensor.sense_field`) instead of read.
 
     Args:
       seeds: (E, 2) uint32 field keys; the others as :func:`explore_chunk`, less the

@@ -26,7 +26,6 @@ __all__ = [
     "readout_tables",
     "sense",
     "sense_field",
-    "field_view_pixels",
     "encode",
     "sense_views",
     "decode_vector",
@@ -136,38 +135,6 @@ def sense(
                                  zip(readout.rows, readout.cols)))
 
 
-def field_view_pixels(
-    readout: Readout,
-    seeds: Array,
-    env_index: Int[Array, " t"],
-    position: Int[Array, "t 2"],
-) -> tuple[Array, ...]:
-    """The sampled pixels of views of :class:`~sensorimotor_jax.environment.NoiseField`
-    fields, computed from their coordinates (no image is read), in vector order.
-
-    Args:
-      readout: from :func:`readout_tables`.
-      seeds: (E, 2) uint32 field keys (:func:`~sensorimotor_jax.environment.field_seeds`).
-      env_index: (T,) int, which field each view is in.
-      position: (T, 2) int, the retina's top-left pixel (row, col) in that field.
-
-    Returns:
-      Per layer, (A_l, T, d_l) uint8 pixel values.
-
-    Raises:
-      ValueError: as :func:`sense`, for fields of side ``FIELD_SIDE``.
-    """
-    if getattr(seeds, "ndim", None) != 2 or seeds.shape[1] != 2 or seeds.dtype != jnp.uint32:
-        raise ValueError(f"seeds must be a uint32 array of shape (E, 2); got {getattr(seeds, 'dtype', '')} "
-                         f"{getattr(seeds, 'shape', type(seeds).__name__)}.")
-    _check_views(readout, jax.ShapeDtypeStruct((seeds.shape[0], FIELD_SIDE, FIELD_SIDE), jnp.uint8), env_index,
-                 position)
-    seed = seeds[env_index].T[:, None, :, None]  # (2, 1, T, 1)
-    return tuple(field_pixels(seed, position[None, :, None, 0] + rows[:, None, :],
-                              position[None, :, None, 1] + cols[:, None, :])
-                 for rows, cols in zip(readout.rows, readout.cols))
-
-
 def encode(readout: Readout, pixels: tuple[Array, ...]) -> tuple[Float[Array, "rf t d"], ...]:
     """Sensory vectors from sampled pixels: each pixel's affine map.
 
@@ -188,13 +155,30 @@ def sense_field(
     env_index: Int[Array, " t"],
     position: Int[Array, "t 2"],
 ) -> tuple[Float[Array, "rf t d"], ...]:
-    """:func:`sense` in :class:`~sensorimotor_jax.environment.NoiseField` fields:
-    ``encode(readout, field_view_pixels(...))``, same arguments.
+    """:func:`sense` in :class:`~sensorimotor_jax.environment.NoiseField` fields: the
+    sampled pixels are computed from their coordinates (no image is read).
+
+    Args:
+      readout: from :func:`readout_tables`.
+      seeds: (E, 2) uint32 field keys (:func:`~sensorimotor_jax.environment.field_seeds`).
+      env_index: (T,) int, which field each view is in.
+      position: (T, 2) int, the retina's top-left pixel (row, col) in that field.
 
     Returns:
       Per layer, (A_l, T, d_l) float32 sensory vectors.
+
+    Raises:
+      ValueError: as :func:`sense`, for fields of side ``FIELD_SIDE``.
     """
-    return encode(readout, field_view_pixels(readout, seeds, env_index, position))
+    if getattr(seeds, "ndim", None) != 2 or seeds.shape[1] != 2 or seeds.dtype != jnp.uint32:
+        raise ValueError(f"seeds must be a uint32 array of shape (E, 2); got {getattr(seeds, 'dtype', '')} "
+                         f"{getattr(seeds, 'shape', type(seeds).__name__)}.")
+    _check_views(readout, jax.ShapeDtypeStruct((seeds.shape[0], FIELD_SIDE, FIELD_SIDE), jnp.uint8), env_index,
+                 position)
+    seed = seeds[env_index].T[:, None, :, None]  # (2, 1, T, 1)
+    return encode(readout, tuple(field_pixels(seed, position[None, :, None, 0] + rows[:, None, :],
+                                              position[None, :, None, 1] + cols[:, None, :])
+                                 for rows, cols in zip(readout.rows, readout.cols)))
 
 
 def _check_views(readout: Readout, envs, env_index, position) -> None:

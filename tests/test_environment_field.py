@@ -169,12 +169,17 @@ def test_tiled_equals_untiled(t):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
-def test_field_exploration_counts_do_not_depend_on_the_chunk_size():
+def _explore_setup():
+    """(readout, prototypes, shifts, scatter counter, two field corners' stand-ins) for explore() on fields."""
     readout, cents = _setup()
     shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
-    key, seeds = jax.random.key(7), field_seeds(jax.random.key(8), 2)
-    envs = jnp.zeros((2, 64, 64), jnp.uint8)
     sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
+    return readout, cents, shifts, sink, jnp.zeros((2, 64, 64), jnp.uint8)
+
+
+def test_field_exploration_counts_do_not_depend_on_the_chunk_size():
+    readout, cents, shifts, sink, envs = _explore_setup()
+    key, seeds = jax.random.key(7), field_seeds(jax.random.key(8), 2)
     totals = []
     for chunk in (3000, 1234):
         p = run_to_end(explore(key, envs, readout, cents, shifts, LAYOUT, sink, n_saccades=6000, chunk_size=chunk,
@@ -185,10 +190,7 @@ def test_field_exploration_counts_do_not_depend_on_the_chunk_size():
 
 
 def test_explore_refuses_a_state_map_or_wrong_seeds_for_a_field():
-    readout, cents = _setup()
-    shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
-    sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
-    envs = jnp.zeros((2, 64, 64), jnp.uint8)
+    readout, cents, shifts, sink, envs = _explore_setup()
     kw = dict(n_saccades=10, chunk_size=10, margin=int(np.abs(shifts).max()))
     with pytest.raises(ValueError, match="state map"):
         explore(jax.random.key(0), envs, readout, cents, shifts, LAYOUT, sink, states=True,
@@ -240,11 +242,8 @@ def test_check_config_refuses_a_state_map_for_a_field():
 
 
 def test_a_field_exploration_resumes_from_any_report_to_the_same_counts():
-    readout, cents = _setup()
-    shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
+    readout, cents, shifts, sink, envs = _explore_setup()
     key, seeds = jax.random.key(9), field_seeds(jax.random.key(10), 2)
-    envs = jnp.zeros((2, 64, 64), jnp.uint8)
-    sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
     kw = dict(n_saccades=3000, chunk_size=1000, margin=int(np.abs(shifts).max()), field_seeds=seeds)
     # the totals at each report, as the pipeline reads them (a report's state is consumed by the next update)
     reports = [p._replace(counts=sink.total(p.counts)) for p in
