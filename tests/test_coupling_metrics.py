@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from sensorimotor_jax.metrics import coupling_metrics
+from sensorimotor_jax.metrics import coupling_metrics, structure_metrics
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
 
@@ -163,3 +163,62 @@ def test_coupling_metrics_under_the_null_controls_false_discoveries():
     m = coupling_metrics(stats_, LAYOUT, SACCADES)
     assert m["n_couplings_detected"] <= 1 and m["coupling_recall"] <= 1 / 40
     assert float(jnp.min(stats_.p_value)) > 1e-7  # the null holds: nothing stands out
+
+
+def test_by_counts_only_the_tested_entries_in_c_m():
+    """m = 1 tested hypothesis: c(1) = 1 and the threshold is alpha itself, so 0.04 <= 0.05 is
+    rejected (c(2) = 1.5, from counting the untested entry, would give 0.033 and reject nothing)."""
+    got = benjamini_yekutieli(np.array([0.04, 0.5]), alpha=0.05, tested=np.array([True, False]))
+    np.testing.assert_array_equal(got, [True, False])
+    np.testing.assert_array_equal(got, scipy_by(np.array([0.04, 0.5]), np.array([True, False]), 0.05))
+    # m = 3 of 6: c(3) = 11/6, thresholds k * 0.05 / (3 * 11/6) = 0.00909 k: all three are below theirs.
+    # c(4) = 25/12 would give 0.008 k, above none of them.
+    p = np.array([0.0085, 0.9, 0.0175, 0.3, 0.026, 0.5])
+    tested = np.array([True, False, True, False, True, False])
+    got = benjamini_yekutieli(p, alpha=0.05, tested=tested)
+    np.testing.assert_array_equal(got, tested)
+    np.testing.assert_array_equal(got, scipy_by(p, tested, 0.05))
+
+
+def test_precision_and_recall_differ_by_hand():
+    """One miss and two false detections: precision 39/41 and recall 39/40 (the hand case above
+    has precision = recall, so it cannot tell them apart)."""
+    q, a = np.nonzero(TARGET >= 0)
+    b = TARGET[q, a]
+    shape = (len(SACCADES), A, A)
+    p = np.ones(shape)
+    p[q, a, b] = 1e-12
+    p[q[5], a[5], b[5]] = 0.5  # the miss
+    p[0, 0, 5] = p[0, 0, 6] = 1e-12  # two false detections: RF 0 leaves the retina under saccade 0
+    zeros = np.zeros(shape)
+    m = coupling_metrics(hand_stats(p, zeros, zeros, np.ones(shape, int)), LAYOUT, SACCADES)
+    assert len(q) == 40 and m["n_couplings_detected"] == 41
+    assert m["coupling_precision"] == pytest.approx(39 / 41)
+    assert m["coupling_recall"] == pytest.approx(39 / 40)
+
+
+MIXED = RetinaLayout(grid=3, rf_size=2, decimation=(1, 2), n_states=(3, 3))  # fovea (RF 4) fine, the ring coarse
+
+
+@pytest.mark.parametrize("right_on", ["same", "cross"])
+def test_resolution_classes_of_structure_recovery(right_on):
+    """Scores whose row argmax is b* on every same-resolution coupling (ring to ring) and wrong on
+    every cross-resolution one (to or from the fovea), or the mirror: 1.0 and 0.0 (or 0.0 and 1.0)."""
+    saccades = saccade_set(MIXED)
+    target = coupled_targets(MIXED, saccades)
+    q, a = np.nonzero(target >= 0)
+    b = target[q, a]
+    same = (a == 4) == (b == 4)  # both in the ring (the fovea never lands on itself)
+    assert same.sum() and (~same).sum() and ((a == 4) & ~same).sum() and ((b == 4) & ~same).sum()
+    right = same if right_on == "same" else ~same
+    score = np.zeros((len(saccades), MIXED.n_rf, MIXED.n_rf))
+    score[q, a, np.where(right, b, (b + 1) % MIXED.n_rf)] = 1.0
+    want = {"": right.mean(), "_same_resolution": float(right_on == "same"),
+            "_cross_resolution": float(right_on == "cross")}
+    got = structure_metrics(score, MIXED, saccades)
+    ones = np.ones(score.shape)
+    got_c = coupling_metrics(hand_stats(ones, score, score, ones.astype(int)), MIXED, saccades)
+    for suffix, value in want.items():
+        assert got["structure_recovery" + suffix] == pytest.approx(value), suffix
+        assert got_c["structure_recovery_significance" + suffix] == pytest.approx(value), suffix
+        assert got_c["structure_recovery_miller_madow" + suffix] == pytest.approx(value), suffix

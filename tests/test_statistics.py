@@ -335,3 +335,18 @@ def test_random_tables_float64_loop_and_invariants(seed, scale, density):
     shuffled = as_np(block_statistics(counts[:, perm][:, :, perm], N_STATES))
     for k in FIELDS:
         np.testing.assert_allclose(shuffled[k], res[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
+def test_log_p_at_the_dofs_of_the_stirling_series_against_scipy():
+    """dof 20 to 40 (a = dof / 2 just past 10, where the Stirling series replaces the direct
+    form and its 1/a^3 term still counts): log_p to the documented 3e-6 relative."""
+    dofs, gs = [], []
+    for dof in (20, 24, 30, 38):
+        lower = stats.chi2.ppf(np.logspace(-18, np.log10(0.5), 12), dof)
+        upper = stats.chi2.isf(np.exp(-np.logspace(-6, 2.8, 25)), dof)
+        g = np.float32(np.concatenate([lower, upper]))
+        dofs.append(np.full(g.shape, dof))
+        gs.append(g)
+    dof, g = np.concatenate(dofs), np.concatenate(gs).astype(np.float64)
+    _, log_p, _ = chi2_test(g, dof)
+    np.testing.assert_allclose(log_p, stats.chi2.logsf(g, dof), rtol=3e-6, atol=1e-12)
