@@ -499,3 +499,38 @@ def test_padding_marked_by_n_valid_counts_in_no_total(backend):
     for kw in (dict(validate=True), dict(validate=False, weight=np.ones(t, np.int32))):
         with pytest.raises(ValueError, match="n_valid"):
             c.update(c.init(), pre, post, motor, n_valid=valid, **kw)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", [np.int8, np.int32, np.int64])
+def test_a_weight_of_minus_one_is_refused(backend, dtype):
+    """-1, the negative weight closest to valid, is refused like any other (the host check was
+    only tested with -2)."""
+    p, m = np.zeros((3, 1), np.int32), np.zeros(3, np.int32)
+    weight = np.array([1, -1, 1], dtype)
+    with pytest.raises(ValueError, match=r"weight\[1\] = -1 is negative"):
+        transition_counts(p, p, m, **ONE_CELL, backend=backend, weight=weight)
+    for validate in (True, False):
+        c = counter([1], 1, backend=backend)
+        with pytest.raises(ValueError, match=r"weight\[1\] = -1 is negative"):
+            c.update(c.init(), p, p, m, weight=weight, validate=validate)
+
+
+@pytest.mark.parametrize("backend", JITTABLE)
+def test_unsigned_values_past_int32_are_dropped_without_validation(backend, rng):
+    """uint64 states and motors past int32 (2^32 + 1 would wrap to 1, 2^32 to 0) saturate and count
+    nowhere, as their int64 twins do (test_out_of_range_entries_are_dropped_without_validation; numba
+    makes no such promise without validation)."""
+    n_states, q, t = (3, 2, 4), 3, 40
+    pre = np.stack([rng.integers(0, n, t) for n in n_states], 1).astype(np.uint64)
+    post = np.stack([rng.integers(0, n, t) for n in n_states], 1).astype(np.uint64)
+    motor = rng.integers(0, q, t).astype(np.uint64)
+    pre[0, 0] = 2**32 + 1
+    post[1, 1] = 2**32 + 1
+    motor[2] = 2**32
+    pre[3, 2] = 2**63 + 2
+    motor[4] = 2**64 - 1
+    expected = ref_counts_dropping(pre, post, motor, n_states, q)
+    c = counter(n_states, q, backend=backend)
+    state = c.update(c.init(), pre, post, motor, validate=False)
+    np.testing.assert_array_equal(c.total(state), expected)
