@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.features import (
     DIRECTIONS,
+    coarse_distances,
     connected_components,
     decoded_patches,
     feature_groups,
@@ -430,3 +431,30 @@ def test_probabilities_are_the_predictive_models(rng):
         i = m.state[row]
         assert m.predicted[row] == np.argmax(p[i])
         assert m.probability[row] == pytest.approx(p[i].max(), rel=1e-6)
+
+
+def test_coarse_distances_are_rms_by_hand():
+    """RMS over the pixels, not the root of their sum: a 2x2 patch of zeros against one of threes
+    is 3.0 apart (sqrt(4 * 9) = 6 would be the root of the sum); against a float64 loop at k = 2."""
+    np.testing.assert_array_equal(coarse_distances(np.zeros((1, 2, 2)), np.full((1, 2, 2), 3.0), 1), [[3.0]])
+    rng = np.random.default_rng(4)
+    pa, pb = rng.uniform(0, 255, (3, 4, 4)), rng.uniform(0, 255, (2, 4, 4))
+    for how, reduce in (("sample", lambda p: p[::2, ::2]), ("mean", lambda p: p.reshape(2, 2, 2, 2).mean(axis=(1, 3)))):
+        want = [[np.sqrt(np.mean((reduce(x) - reduce(y)) ** 2)) for y in pb] for x in pa]
+        np.testing.assert_allclose(coarse_distances(pa, pb, 2, how), want, rtol=1e-12)
+
+
+def test_a_null_saccade_makes_no_self_block(rng):
+    """Custom saccades with a (0, 0) among them: every RF lands on itself, which is no coupling
+    (a == b*); every block has a != b*, and the others are the geometric couplings."""
+    layout = RetinaLayout(grid=3, rf_size=6, decimation=(2, 3), n_states=(5, 4))
+    saccades = np.array([[0, 1], [0, 0], [-1, 0], [1, 1]], np.int32)
+    s = layout.total_states
+    counts = rng.integers(0, 5, (len(saccades), s, s))
+    prototypes = tuple(rng.uniform(0, 255, (len(layout.rfs_of_layer[l]), layout.n_states[l], layout.layer_dim(l)))
+                       for l in range(layout.n_layers))
+    m = feature_matches(counts, prototypes, _sensor(layout, rng), layout, saccades)
+    assert len(m.blocks) and (m.blocks[:, 1] != m.blocks[:, 2]).all()
+    want = sorted((q, a, b) for q, a, b in _coupled(layout, saccades) if a != b)
+    assert sorted(map(tuple, m.blocks.tolist())) == want
+    assert 1 not in m.blocks[:, 0]
