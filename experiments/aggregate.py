@@ -2,7 +2,9 @@
 
     python experiments/aggregate.py SWEEP_DIR --x KEY [--series M1,M2] [--group KEY]
 
-Writes SWEEP_DIR/summary.csv and SWEEP_DIR/summary.png.
+Writes SWEEP_DIR/summary.csv and SWEEP_DIR/summary.png. Jobs that failed, whose
+results.json cannot be read, or whose results.json is left from an earlier sweep into
+the same dir are left out, each named on stderr with the reason.
 """
 
 from __future__ import annotations
@@ -10,10 +12,21 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sensorimotor_jax.aggregate import collect_runs, write_table
+from sensorimotor_jax.aggregate import collect_runs, table_columns, write_table
 from sensorimotor_jax.plots import plot_sweep
 
 DEFAULT_SERIES = "structure_recovery,search_success_rate,search_success_rate_nontrivial,uncoupled_mi_mean"
+
+
+def check_keys(columns: list[str], x: str, series: list[str], group: str | None) -> None:
+    """Refuse an ``--x``, ``--series`` or ``--group`` that is no column of the table (a ValueError naming them)."""
+    known = set(columns)
+    for flag, keys in (("--x", [x]), ("--series", series), ("--group", [] if group is None else [group])):
+        unknown = [k for k in keys if k not in known]
+        if unknown or (flag == "--series" and not keys):
+            what = ", ".join(repr(k) for k in unknown) if unknown else "no metric"
+            raise ValueError(f"{flag} names {what}, which is not a column of the table; its columns are: "
+                             f"{', '.join(columns)}.")
 
 
 def main(argv=None) -> int:
@@ -23,15 +36,20 @@ def main(argv=None) -> int:
     p.add_argument("--series", default=DEFAULT_SERIES, help="comma-separated metrics to plot")
     p.add_argument("--group", default=None, help="key with one subplot per value, e.g. env.generator.max_side")
     args = p.parse_args(argv)
+    series = [s for s in args.series.split(",") if s]
+    skipped: list = []
     try:
-        rows = collect_runs(args.sweep_dir)
+        rows = collect_runs(args.sweep_dir, skipped)
+        for job, reason in skipped:
+            print(f"warning: job {job} left out: {reason}", file=sys.stderr)
+        check_keys(table_columns(rows), args.x, series, args.group)  # before anything is written
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     table = write_table(rows, f"{args.sweep_dir}/summary.csv")
-    plot = plot_sweep(rows, f"{args.sweep_dir}/summary.png", x=args.x, series=args.series.split(","),
-                      group=args.group)
-    print(f"{len(rows)} runs -> {table}, {plot}")
+    plot = plot_sweep(rows, f"{args.sweep_dir}/summary.png", x=args.x, series=series, group=args.group)
+    left_out = f" ({len(skipped)} job(s) left out, listed above)" if skipped else ""
+    print(f"{len(rows)} runs -> {table}, {plot}{left_out}")
     return 0
 
 
