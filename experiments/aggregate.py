@@ -23,26 +23,31 @@ def check_keys(columns: list[str], x: str, series: list[str], group: str | None)
     known = set(columns)
     for flag, keys in (("--x", [x]), ("--series", series), ("--group", [] if group is None else [group])):
         unknown = [k for k in keys if k not in known]
-        if unknown or (flag == "--series" and not keys):
-            what = ", ".join(repr(k) for k in unknown) if unknown else "no metric"
-            raise ValueError(f"{flag} names {what}, which is not a column of the table; its columns are: "
-                             f"{', '.join(columns)}.")
+        if unknown:
+            raise ValueError(f"{flag} {', '.join(repr(k) for k in unknown)}: not a column of the table; its columns "
+                             f"are: {', '.join(columns)}.")
+        if flag == "--series" and not keys:
+            raise ValueError(f"--series names no column of the table; its columns are: {', '.join(columns)}.")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep_dir")
     p.add_argument("--x", required=True, help="swept key for the horizontal axis, e.g. env.generator.n_squares")
-    p.add_argument("--series", default=DEFAULT_SERIES, help="comma-separated metrics to plot")
+    p.add_argument("--series", default=None,
+                   help=f"comma-separated metrics to plot (default: those of {DEFAULT_SERIES} that the table has)")
     p.add_argument("--group", default=None, help="key with one subplot per value, e.g. env.generator.max_side")
     args = p.parse_args(argv)
-    series = [s for s in args.series.split(",") if s]
     skipped: list = []
     try:
         rows = collect_runs(args.sweep_dir, skipped)
         for job, reason in skipped:
             print(f"warning: job {job} left out: {reason}", file=sys.stderr)
-        check_keys(table_columns(rows), args.x, series, args.group)  # before anything is written
+        columns = table_columns(rows)
+        series = [s for s in (args.series or DEFAULT_SERIES).split(",") if s]
+        if args.series is None:  # an older sweep may lack some of them
+            series = [s for s in series if s in columns]
+        check_keys(columns, args.x, series, args.group)  # before anything is written
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -47,6 +47,7 @@ def _parse_overrides(job_dir: Path) -> list[tuple[str, object]]:
         raise ValueError(f"{path} cannot be read: {e}") from None
     if not isinstance(items, ListConfig):
         raise ValueError(f"{path} is not a list of overrides.")
+    items = OmegaConf.to_container(items, resolve=False)  # an override's ${...} is its text
     parser = OverridesParser.create()
     out = []
     for item in items:

@@ -18,6 +18,7 @@ import concurrent.futures
 import dataclasses
 import hashlib
 import importlib
+import inspect
 import json
 import logging
 import logging.handlers
@@ -81,6 +82,37 @@ def _instantiate(node):
         raise
 
 
+def _check_generator(cfg: DictConfig) -> None:
+    """Refuse an ``env.generator`` key that its ``_target_`` takes no argument for (a ValueError naming both).
+
+    The pipeline calls a ``_partial_`` generator as ``generator(key)``, so ``key`` is no key either.
+    """
+    try:
+        node = OmegaConf.select(cfg, "science.environment")
+    except Exception:  # instantiate names the interpolation that fails
+        return
+    if not isinstance(node, DictConfig) or not isinstance(node.get("_target_"), str) or "_args_" in node:
+        return
+    try:
+        target = hydra.utils.get_object(node._target_)
+        parameters = list(inspect.signature(target).parameters.values())
+    except Exception:  # instantiate says what is wrong with the target
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return
+    keyword = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    named = [p for p in parameters if p.kind in keyword]
+    if node.get("_partial_") is True and parameters and parameters[0].kind is not inspect.Parameter.KEYWORD_ONLY:
+        named = [p for p in named if p is not parameters[0]]  # the PRNG key the pipeline passes
+    names = [p.name for p in named]
+    unknown = [str(k) for k in node if not (str(k).startswith("_") and str(k).endswith("_")) and k not in names]
+    if unknown:
+        env = OmegaConf.select(cfg, "env.name", default=None)
+        which = f"the generator of the {env} environment" if env is not None else "the generator"
+        raise ValueError(f"env.generator.{unknown[0]}: {which} ({node._target_}) takes no {unknown[0]!r}; its "
+                         f"keys are {', '.join(names) or 'none'}.")
+
+
 def _auto_bool(value, name: str) -> bool | None:
     """``auto`` -> None, booleans as they are; anything else is a ValueError naming ``name``."""
     if value == "auto" or value is None:
@@ -129,6 +161,7 @@ def experiment_config(cfg: DictConfig) -> ExperimentConfig:
     Raises:
       ValueError: naming the key, for a value of the wrong type (2.5 saccades, "abc").
     """
+    _check_generator(cfg)
     config = _instantiate(cfg.science)
     check_config(config)
     return config

@@ -1,4 +1,4 @@
-# 15x15 RFs of 12px (8 layers, 225 RFs). Outer rings keep 2x2 pixels (d = 4), so a
+# 15x15 RFs of 12px (8 layers, 225 RFs). Outer rings keep 2x2 pixels (d = 6), so a
 # binary world shows at most 16 distinct patterns there: 8 states per RF.
 _target_: sensorimotor_jax.retina.layout_from_lists
 grid: 15

@@ -1,5 +1,5 @@
 # 21x21 RFs of 12px (11 layers, 441 RFs, S = 4260 states). Outer rings keep 2x2 pixels
-# (d = 4), so a binary world shows at most 16 distinct patterns there: 8 states per RF.
+# (d = 6), so a binary world shows at most 16 distinct patterns there: 8 states per RF.
 _target_: sensorimotor_jax.retina.layout_from_lists
 grid: 21
 rf_size: 12
