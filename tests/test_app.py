@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -115,3 +116,15 @@ def test_multirun_smoke(tmp_path):
     assert len(results) == 2
     seeds = {json.loads(p.read_text())["seed"] for p in results}
     assert seeds == {0, 1}
+
+
+@pytest.mark.parametrize("name", GROUPS["retina"])
+def test_the_retina_comments_say_what_the_lists_hold(compose_cfg, name):
+    """A retina file's 'keep NxN pixels (d = D)' is its outer layer's decimation D, with rf_size / D = N."""
+    text = (Path(CONFIG_DIR) / "retina" / f"{name}.yaml").read_text()
+    comment = " ".join(line.lstrip("# ") for line in text.splitlines() if line.startswith("#"))
+    layout = instantiate(compose_cfg([f"retina={name}"]).retina)
+    claims = re.findall(r"keep (\d+)x(\d+) pixels \(d = (\d+)\)", comment)
+    assert claims or "(d =" not in comment, comment
+    for n, n2, d in claims:
+        assert (int(d), layout.rf_size // int(d), int(n2)) == (layout.decimation[-1], int(n), int(n)), comment

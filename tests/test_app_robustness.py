@@ -398,3 +398,40 @@ def test_a_bound_of_one_side_is_named_as_such(compose_cfg):
 
     with pytest.raises(ValueError, match=r"run\.checkpoint_every must be >= -1; got -2"):
         run_from_config(compose_cfg(["+experiment=tiny", "env=squares_small", "run.checkpoint_every=-2"]), Path("/"))
+
+
+# ------------------------------------------------------------------ generator keys its target does not take
+@pytest.mark.parametrize("overrides, key, target", [
+    (["env=noise", "+env.generator.texture=stripes"], "texture", "noise_environment"),
+    (["env=noise", "+env.generator.foo=1"], "foo", "noise_environment"),
+    (["env=noise_field", "+env.generator.texture=stripes"], "texture", "NoiseField"),
+    (["env=squares_small", "+env.generator.key=1"], "key", "squares_environment"),  # the pipeline passes the key
+])
+def test_an_unknown_generator_key_is_named_with_the_generator(compose_cfg, overrides, key, target):
+    with pytest.raises(ValueError, match=rf"^env\.generator\.{key}: the generator of the .* environment "
+                                         rf"\(sensorimotor_jax\.environment\.{target}\) takes no '{key}'; its keys "
+                                         rf"are size"):
+        experiment_config(compose_cfg(["+experiment=tiny", *overrides]))
+
+
+def test_the_generator_keys_of_every_env_are_accepted(compose_cfg):
+    for path in sorted((ROOT / "conf" / "env").glob("*.yaml")):
+        check_config(experiment_config(compose_cfg(["+experiment=tiny", f"env={path.stem}"])))
+
+
+def test_an_unknown_generator_key_is_one_error_line_from_the_cli(tmp_path):
+    """The issue's two repros: a TypeError traceback and exit 1 before."""
+    cases = [("texture", "stripes"), ("foo", "1")]
+
+    def one(i_case):
+        i, (key, value) = i_case
+        return _cli("+experiment=tiny", "env=noise", f"+env.generator.{key}={value}", "run.figures=false",
+                    f"hydra.run.dir={tmp_path / str(i)}", cwd=tmp_path, timeout=300)
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        procs = list(pool.map(one, enumerate(cases)))
+    for (key, _), proc in zip(cases, procs):
+        lines = _error_lines(proc.stderr)
+        assert proc.returncode == 2, (key, proc.returncode, proc.stderr[-2000:])
+        assert len(lines) == 1 and f"env.generator.{key}:" in lines[0] and "noise_environment" in lines[0], lines
+        assert "Traceback" not in proc.stderr, proc.stderr[-2000:]

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -157,6 +158,27 @@ def test_aggregate_script_checks_its_keys_before_it_writes(tmp_path, capsys, arg
     assert not (sweep / "summary.csv").exists() and not (sweep / "summary.png").exists()
 
 
+def test_jobs_an_app_sweep_failed_or_left_behind_are_not_tabulated(tmp_path):
+    """The app reruns a dir of three finished jobs (built here, older than the rerun) with seed=0,1 and
+    kmeans.n_samples=5: jobs 0 and 1 fail and keep their old results.json, job 2 is left from before."""
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    old = time.time() - 3600
+    for seed in range(3):
+        _job(sweep, str(seed), ["+experiment=tiny", "env=squares_small", f"seed={seed}"], 1000, 0.9, mtime=old)
+    proc = _run(["-m", "sensorimotor_jax", "-m", *TINY, "env=squares_small", "seed=0,1", "kmeans.n_samples=5",
+                 f"hydra.sweep.dir={sweep}"], cwd=tmp_path)
+    assert proc.returncode == 2 and (sweep / "0" / "error.json").exists(), proc.stderr[-3000:]
+    assert (sweep / "0" / "results.json").stat().st_mtime == old  # the app leaves it: aggregation must see it
+    proc = _run([str(ROOT / "experiments" / "aggregate.py"), str(sweep), "--x", "seed"], cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and lines[0].startswith(f"error: no finished job under {sweep}: job 0 failed: "), lines
+    assert "job 1 failed: kmeans.n_samples = 5" in lines[0] and "job 2 stale: its results.json is older" in lines[0]
+    assert not (sweep / "summary.csv").exists()
+
+
+@pytest.mark.slow
 def test_a_sweep_rerun_into_its_dir_where_every_job_fails_tabulates_nothing_stale(tmp_path):
     """The issue's repro through the app: seed=0,1, then the same dir with kmeans.n_samples=5 (both jobs fail)."""
     sweep = tmp_path / "sweep"
