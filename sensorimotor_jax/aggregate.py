@@ -29,15 +29,16 @@ SWEEP_START_NAME = "multirun.yaml"  # Hydra writes it into the sweep dir when th
 _MISSING = object()
 
 
-def _parse_overrides(job_dir: Path) -> list[tuple[str, object]]:
-    """(key, value) of each override in the job's ``.hydra/overrides.yaml``, ``hydra.*`` and deletions left out.
+def _parse_overrides(job_dir: Path) -> dict:
+    """Key -> value of the overrides in the job's ``.hydra/overrides.yaml`` (the last of a key repeated, as Hydra
+    applies them), ``hydra.*`` and deletions left out.
 
     Raises:
       ValueError: if the file is not a YAML list.
     """
     path = job_dir / ".hydra" / "overrides.yaml"
     if not path.exists():
-        return []
+        return {}
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import ListConfig, OmegaConf
 
@@ -49,7 +50,7 @@ def _parse_overrides(job_dir: Path) -> list[tuple[str, object]]:
         raise ValueError(f"{path} is not a list of overrides.")
     items = OmegaConf.to_container(items, resolve=False)  # an override's ${...} is its text
     parser = OverridesParser.create()
-    out = []
+    out = {}
     for item in items:
         key, _, text = str(item).partition("=")
         if key.startswith("~"):
@@ -64,7 +65,7 @@ def _parse_overrides(job_dir: Path) -> list[tuple[str, object]]:
                 value = json.loads(text)
             except json.JSONDecodeError:
                 value = text
-        out.append((key, value))
+        out[key] = value
     return out
 
 
@@ -127,7 +128,7 @@ def _job_row(job: Path, sweep_dir: Path) -> dict:
                          f"earlier sweep into the same dir")
     config = res.get("config")
     row = {"job": str(job.relative_to(sweep_dir)), "env_name": res.get("env"), "seed": res.get("seed")}
-    for key, value in _parse_overrides(job):
+    for key, value in _parse_overrides(job).items():
         recorded = _recorded(config, key) if isinstance(config, dict) else _MISSING
         if recorded is _MISSING:  # a config group's choice (env=noise), or a results.json without its config
             row[key] = value

@@ -102,7 +102,8 @@ def _mixed_sweep(sweep):
     sweep.mkdir()
     (sweep / "multirun.yaml").write_text("hydra: {}\n")
     start = (sweep / "multirun.yaml").stat().st_mtime
-    _job(sweep, "0", ["env=squares_small", "seed=0", "kmeans.n_samples=${search.n_trials}"], 50, 0.75)
+    _job(sweep, "0", ["env=squares_small", "seed=0", "kmeans.n_samples=7", "kmeans.n_samples=${search.n_trials}"], 50,
+         0.75)  # the last of a repeated key is the one Hydra applied
     (_job(sweep, "1", ["env=squares_small", "seed=1"], 1000, 0.5) / "results.json").write_text('{"metrics": {"stru')
     _job(sweep, "2", ["env=squares_small", "seed=2"], 1000, 0.25, mtime=start - 60)
     bad = _job(sweep, "3", ["env=squares_small", "seed=3", "kmeans.n_samples=5"], 1000, 0.125)
