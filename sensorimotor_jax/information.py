@@ -42,7 +42,14 @@ _MAX_COUNT = 2.0**63  # the int64 totals of counts_total; also keeps every float
 
 
 def _check_counts(counts, n_states) -> tuple[int, ...]:
-    """Checked ``n_states``; raise ValueError for a bad shape, and as :func:`_check_values`."""
+    """Checked ``n_states``; raise ValueError for a bad shape, and as :func:`_check_values`
+    (and for lazy :class:`~sensorimotor_jax.streaming.StreamedCounts`, which are read per saccade)."""
+    from sensorimotor_jax.streaming import StreamedCounts
+
+    if isinstance(counts, StreamedCounts):
+        raise ValueError(f"counts is a StreamedCounts {counts.shape} (a streamed run's counts store, read lazily), "
+                         f"which this function does not read whole: pass the saccades you need as an array, "
+                         f"np.asarray(counts[q0:q1]), slab by slab (np.asarray(counts) reads the whole table).")
     n_states = _check_shape(counts, n_states)
     _check_values(counts)
     return n_states

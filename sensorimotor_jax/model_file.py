@@ -5,10 +5,17 @@ layer), ``rf_n_states`` (per RF), ``saccades`` (Q, 2), ``counts`` (Q, S, S) int6
 ``mutual_information`` (Q, A, A) float32, ``prototypes_<l>`` (A_l, N_l, d_l) per layer,
 ``alpha``, ``beta`` (R, R) and ``perm_<l>`` (A_l, d_l) for the sensor.
 
-Format version 2 (this library writes it; version 1 is still read): a streamed run's
-counts are too large for one array, so instead of ``counts`` the file holds
-``counts_store``, the path (relative to the file's directory) of a zarr counts store
-(:mod:`sensorimotor_jax.counts_store`), and :func:`load_model` opens it lazily.
+Format version 2: a streamed run's counts are too large for one array, so instead of
+``counts`` the file holds ``counts_store``, the path (relative to the file's directory) of
+a zarr counts store (:mod:`sensorimotor_jax.counts_store`), and :func:`load_model` opens
+it lazily.
+
+Format version 3 (this library writes it; versions 1 and 2 are still read): beside
+``counts_store``, what ties the file to that store: ``counts_run_id`` (the store's random
+run id), ``counts_digest`` (Q, 32) uint8 (each saccade's chunk digest) and
+``counts_totals`` (Q,) int64 (each saccade's transitions). :func:`load_model` refuses a
+store of another run, or one whose chunks are missing, changed or swapped. A version 2
+file has none of them: its store is checked for valid counts only.
 """
 
 from __future__ import annotations
@@ -30,9 +37,10 @@ __all__ = [
     "FORMAT_VERSION", "Model", "save_model", "load_model", "ModelFileError", "FileWriteError", "leftover_temporaries",
 ]
 
-FORMAT_VERSION = 2
-_READS = (1, 2)
+FORMAT_VERSION = 3
+_READS = (1, 2, 3)
 _MAX_LAYERS = 256  # bounds the layout built from a file before its arrays are checked
+_MAX_NAME = 4096  # characters of a counts_store path or run id (PATH_MAX)
 
 
 class ModelFileError(ValueError):
@@ -94,7 +102,9 @@ def save_model(path: str | os.PathLike, model: Model) -> Path:
 
 
 def _counts_member(path: Path, counts) -> dict:
-    """``{"counts": int64 array}``, or ``{"counts_store": relative path}`` for counts in a store."""
+    """``{"counts": int64 array}``, or for counts in a store its relative path and what ties the
+    file to it (its :class:`~sensorimotor_jax.counts_store.StoreRecord`)."""
+    from sensorimotor_jax.counts_store import store_record
     from sensorimotor_jax.streaming import StreamedCounts
 
     if not isinstance(counts, StreamedCounts):
@@ -104,7 +114,9 @@ def _counts_member(path: Path, counts) -> dict:
         rel = os.path.relpath(store, path.resolve().parent)
     except ValueError:  # another drive
         rel = str(store)
-    return {"counts_store": np.asarray(rel)}
+    record = counts.record if counts.record is not None else store_record(counts.array)
+    return {"counts_store": np.asarray(rel), "counts_run_id": np.asarray(record.run_id),
+            "counts_digest": np.asarray(record.digests, np.uint8), "counts_totals": np.asarray(record.totals, np.int64)}
 
 
 _TMP_SUFFIX = ".tmp"  # atomic_savez writes <name>.<pid>-<thread>-<hex>.tmp beside <name>
@@ -202,17 +214,23 @@ def load_model(path: str | os.PathLike) -> Model:
         raise ModelFileError(f"{path}: out of memory while reading the model file.") from None
 
 
-def _open_store(m: _Members, where: str, layout: RetinaLayout, q: int):
-    """The model's counts store, opened read-only and checked (metadata, and every value)."""
+def _open_store(m: _Members, where: str, layout: RetinaLayout, q: int, record):
+    """The model's counts store, opened read-only and checked (metadata, every value, and
+    with a record, its run id and every chunk's digest and total)."""
     from sensorimotor_jax.counts_store import CountsStoreError, open_counts_store
     from sensorimotor_jax.streaming import StreamedCounts
 
-    path = m.path.resolve().parent / where
+    if not where or len(where) > _MAX_NAME or "\0" in where:
+        raise m.error(f"counts_store must name a store in at most {_MAX_NAME} characters; got {len(where)}.")
     try:
-        array, n_states = open_counts_store(path, n_states=layout.rf_n_states, n_motors=q, check_values=True)
+        path = m.path.resolve().parent / where
+        array, n_states = open_counts_store(path, n_states=layout.rf_n_states, n_motors=q, check_values=True,
+                                            record=record)
     except CountsStoreError as e:
         raise m.error(f"its counts_store: {e}") from None
-    return StreamedCounts(array, n_states)
+    except OSError as e:
+        raise m.error(f"its counts_store {where!r} cannot be read: {e.strerror or e}.") from None
+    return StreamedCounts(array, n_states, record=record)
 
 
 class _Members:
@@ -306,6 +324,8 @@ def _load_model(npz: NpzReader, m: _Members) -> Model:
     q = head.shape[0]
     in_store = version >= 2 and "counts_store" in npz
     expect = {"counts_store": ((), "U")} if in_store else {"counts": ((q, s, s), "i")}
+    if in_store and version >= 3:
+        expect |= {"counts_run_id": ((), "U"), "counts_digest": ((q, 32), "i"), "counts_totals": ((q,), "i")}
     expect |= {"mutual_information": ((q, a, a), "f"), "alpha": ((r, r), "f"), "beta": ((r, r), "f")}
     for layer in range(layout.n_layers):
         n_rf, d = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
@@ -313,7 +333,9 @@ def _load_model(npz: NpzReader, m: _Members) -> Model:
         expect[f"perm_{layer}"] = ((n_rf, d), "i")
     m.only({"format_version", "grid", "rf_size", "decimation", "n_states", "rf_n_states", "saccades", *expect})
     for name, (shape, kinds) in expect.items():  # every header, before any large array is read
-        m.check(name, shape, kinds)
+        head = m.check(name, shape, kinds)
+        if kinds == "U" and head.dtype.itemsize > 4 * _MAX_NAME:
+            raise m.error(f"{name} is a string of {head.dtype.itemsize // 4} characters; at most {_MAX_NAME}.")
 
     reach = layout.grid // 2
     saccades = m.ints("saccades", (q, 2), np.int32, -reach, reach)
@@ -331,7 +353,13 @@ def _load_model(npz: NpzReader, m: _Members) -> Model:
     sensor = Sensor(jnp.asarray(m.floats("alpha", None)), jnp.asarray(m.floats("beta", None)), tuple(perms))
     prototypes = tuple(m.floats(f"prototypes_{l}", None) for l in range(layout.n_layers))
     if in_store:
-        counts = _open_store(m, str(npz.read("counts_store")[()]), layout, q)
+        record = None
+        if version >= 3:
+            from sensorimotor_jax.counts_store import StoreRecord
+
+            record = StoreRecord(str(npz.read("counts_run_id")[()]), m.ints("counts_digest", None, np.uint8, 0),
+                                 m.ints("counts_totals", None, np.int64, 0))
+        counts = _open_store(m, str(npz.read("counts_store")[()]), layout, q, record)
     else:
         counts = m.ints("counts", None, np.int64, 0)
     mi = m.floats("mutual_information", None, 0.0, 1.0)

@@ -547,20 +547,21 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     target), (a, its argmax-MI RF); per a: (a, fovea) of its best saccade), and it is
     written to the zarr store at ``store_path`` on a background thread.
     """
-    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store
+    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, temporary_store_path
 
     n_states, fovea = layout.rf_n_states, layout.fovea
     off = np.concatenate([[0], np.cumsum(n_states)])
     target = coupled_targets(layout, saccades)
     dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
-    store = create_counts_store(store_path, n_states, len(saccades), dtype)
+    # Written beside store_path, and moved there once complete: a failure leaves the old store.
+    store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
     mis, stats, blocks, n_transitions = [], [], {}, 0
     best_mi, into_fovea = np.full(layout.n_rf, -np.inf), {}
     from tqdm.auto import tqdm
 
     bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting", disable=None if progress_bar is None
                else not progress_bar)
-    with StoreWriter(store) as writer, bar:
+    with StoreWriter(store, replace=store_path) as writer, bar:
         for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
             n = q1 - q0
             narrow = _narrow(table)
@@ -590,7 +591,8 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     for a, (q, block) in into_fovea.items():
         blocks.setdefault((q, a, fovea), block)
     stats = jax.tree.map(lambda *parts: np.concatenate(parts), *stats)
-    return np.concatenate(mis), stats, StreamedCounts(store, n_states, blocks), n_transitions
+    counts = StreamedCounts(writer.array, n_states, blocks, record=writer.record)
+    return np.concatenate(mis), stats, counts, n_transitions
 
 
 def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centroids) -> np.ndarray:
@@ -735,6 +737,9 @@ def run(
         if slab < n_motors:
             work_dir = Path(options.work_dir) if options.work_dir is not None else Path(
                 tempfile.mkdtemp(prefix="sensorimotor_jax-"))
+            from sensorimotor_jax.counts_store import check_store_destination
+
+            check_store_destination(work_dir / "counts.zarr")  # before the exploration, not after it
             sink = Spool(work_dir / "spool", n_states, n_motors, slab)
             log.info("streaming the counts: %d slabs of %d saccades (%.3g GiB each) under %s", sink.n_slabs, slab,
                      slab_memory(slab, config.layout.total_states) / 2**30, work_dir)

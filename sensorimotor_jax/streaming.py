@@ -243,12 +243,16 @@ class StreamedCounts:
       array: the store's array (``zarr.Array``, or any (Q, S, S) array-like).
       n_states: A ints.
       blocks: ``{(q, a, b): (N_a, N_b) array}`` kept in memory.
+      record: the store's :class:`~sensorimotor_jax.counts_store.StoreRecord` (run id,
+        per-saccade digests and totals), which a model file saves to tie itself to the
+        store; None: read from the store when saved.
     """
 
     ndim = 3
 
-    def __init__(self, array, n_states: Sequence[int], blocks: dict | None = None):
+    def __init__(self, array, n_states: Sequence[int], blocks: dict | None = None, record=None):
         self.array = array
+        self.record = record
         self.n_states = tuple(int(n) for n in n_states)
         self.shape = tuple(int(n) for n in array.shape)
         self.dtype = np.dtype(array.dtype)
