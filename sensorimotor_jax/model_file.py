@@ -77,8 +77,14 @@ def save_model(path: str | os.PathLike, model: Model) -> Path:
     Returns:
       The path written.
 
+    Counts in a store (a :class:`~sensorimotor_jax.streaming.StreamedCounts`) are saved as
+    the store's path and its record (run id, per-saccade digests and totals): the
+    counts' own, or else read from the store, chunk by chunk.
+
     Raises:
       FileWriteError: the file could not be written (see :func:`atomic_savez`).
+      CountsStoreError: counts in a store without a run id (not written by
+        :func:`~sensorimotor_jax.counts_store.create_counts_store`).
     """
     path = Path(path)
     lay = model.layout
@@ -197,7 +203,9 @@ def load_model(path: str | os.PathLike) -> Model:
     values are checked: counts non-negative integers, MI finite in [0, 1], sensor maps and
     prototypes finite, each ``perm`` row a permutation of its RF's pixels, and saccades
     distinct displacements that stay inside the retina. Counts in a store (format
-    version 2) are checked one saccade at a time, and returned as a lazy
+    version 2 and 3) are checked one saccade at a time (each chunk a regular file, never
+    decompressed past its size), in version 3 also against the file's record (the store's
+    run id, every chunk present with its digest and total), and returned as a lazy
     :class:`~sensorimotor_jax.streaming.StreamedCounts`.
 
     Raises:
