@@ -184,6 +184,21 @@ def test_the_run_dir_loads_the_exact_model_tied_to_its_store(streamed, tmp_path)
     assert not list(streamed.dir.glob("counts.zarr.*")), "a temporary store was left beside counts.zarr"
 
 
+def test_a_version_2_model_file_still_loads(streamed, tmp_path):
+    """Written before model files recorded their store: loaded as then, its store's values checked."""
+    path = _copy(streamed, tmp_path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("counts_") or k == "counts_store"}
+    arrays["format_version"] = np.int64(2)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    kind, loaded = _load_within_deadline(path)
+    assert kind == "ok", loaded
+    _assert_exact(loaded, streamed)
+    _chunk(path, 2).write_bytes(b"garbage!" * 40)
+    _refused(path, "corrupt")
+
+
 def test_a_model_refuses_the_store_of_another_run(streamed, tmp_path):
     """Same counts, same shape, another store (its own run id): refused, naming both files."""
     path = _copy(streamed, tmp_path / "a")
