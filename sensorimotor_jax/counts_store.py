@@ -109,8 +109,8 @@ def check_store_destination(path: str | os.PathLike) -> Path:
     if link or (there and not is_dir):
         what = "a symbolic link" if link else "not a directory"
         raise CountsStoreError(f"{path} is {what}: a streamed run writes its counts store there as a directory of "
-                               f"its own. Remove it, or use a work dir without it (to keep the store on another "
-                               f"disk, put the work dir there).")
+                               f"its own. Remove it, or give the run a work_dir without it (to keep the store on "
+                               f"another disk, put work_dir there).")
     return path
 
 
