@@ -68,6 +68,7 @@ run:
     coordinator_address: null  # host:port of process 0, e.g. 127.0.0.1:12345
     num_processes: null
     process_id: null           # 0 .. num_processes - 1
+    initialization_timeout: 300  # seconds to wait for every process to join (1 .. 86400)
   # Compiled XLA programs are kept here, so that every run after the first skips
   # compilation. null: no cache.
   compilation_cache: ~/.cache/sensorimotor_jax/xla

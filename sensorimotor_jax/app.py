@@ -23,6 +23,7 @@ import logging
 import logging.handlers
 import os
 import platform
+import secrets
 import shutil
 import sys
 import tempfile
@@ -44,7 +45,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointWriter, load_checkpoint
-from sensorimotor_jax.model_file import Model, leftover_temporaries, save_model
+from sensorimotor_jax.model_file import FileWriteError, Model, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
@@ -156,15 +157,16 @@ def run_options(cfg: DictConfig) -> RunOptions:
     return options
 
 
-DISTRIBUTED_KEYS = ("enabled", "coordinator_address", "num_processes", "process_id")
+DISTRIBUTED_KEYS = ("enabled", "coordinator_address", "num_processes", "process_id", "initialization_timeout")
 
 
-def distributed_settings(cfg: DictConfig) -> tuple[bool, str | None, int | None, int | None]:
-    """``(enabled, coordinator_address, num_processes, process_id)`` from ``run.distributed``, checked.
+def distributed_settings(cfg: DictConfig) -> tuple[bool, str | None, int | None, int | None, int]:
+    """``(enabled, coordinator_address, num_processes, process_id, initialization_timeout)``
+    from ``run.distributed``, checked (also when not enabled: a bad value is a mistake either way).
 
     Raises:
       ValueError: naming the key: the old boolean form, an unknown key, a non-boolean
-        ``enabled``, or settings that cannot form a cluster
+        ``enabled``, a timeout out of range, or settings that cannot form a cluster
         (:func:`sensorimotor_jax.distributed.check_settings`).
     """
     node = _value(cfg, "run.distributed")
@@ -179,9 +181,9 @@ def distributed_settings(cfg: DictConfig) -> tuple[bool, str | None, int | None,
     address = _value(cfg, "run.distributed.coordinator_address")
     n, pid = (None if _value(cfg, f"run.distributed.{k}") is None else _int(cfg, f"run.distributed.{k}")
               for k in ("num_processes", "process_id"))
-    if enabled:
-        distributed.check_settings(address, n, pid)
-    return enabled, address, n, pid
+    timeout = _int(cfg, "run.distributed.initialization_timeout", 1, distributed.MAX_INITIALIZATION_TIMEOUT)
+    distributed.check_settings(address, n, pid)
+    return enabled, address, n, pid, timeout
 
 
 def science_fingerprint(cfg: DictConfig) -> dict:
@@ -239,8 +241,30 @@ def save_results(
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
     if write:
-        (out_dir / "results.json").write_text(json.dumps(payload, indent=2))
+        write_text_atomically(out_dir / "results.json", json.dumps(payload, indent=2))
     return payload
+
+
+def write_text_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to a uniquely named temporary file beside ``path``, fsync it, rename it
+    over ``path`` (as :func:`~sensorimotor_jax.model_file.atomic_savez`): on any failure the
+    temporary file is removed and ``path`` is left as it was.
+
+    Raises:
+      FileWriteError: an ``OSError`` (same ``errno``) naming ``path``, e.g. for a full disk.
+    """
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}-{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "x", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise FileWriteError(e.errno, e.strerror or str(e), str(path)) from e
+        raise
 
 
 def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
@@ -255,9 +279,20 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     """
     t_start = time.perf_counter()
     config, options, seed = experiment_config(cfg), run_options(cfg), run_seed(cfg)
-    # A streamed run's spool and counts store: the run dir's, or a private one off process 0.
-    private = None if distributed.is_writer() else Path(tempfile.mkdtemp(prefix="sensorimotor_jax-"))
-    options = dataclasses.replace(options, work_dir=str(out_dir if private is None else private))
+    # A streamed run's spool and counts store: the run dir's, or a private one off process 0
+    # (deleted however the run ends: nothing resumes from it).
+    if distributed.is_writer():
+        return _run_in(cfg, out_dir, t_start, config, dataclasses.replace(options, work_dir=str(out_dir)), seed)
+    private = Path(tempfile.mkdtemp(prefix="sensorimotor_jax-"))
+    try:
+        return _run_in(cfg, out_dir, t_start, config, dataclasses.replace(options, work_dir=str(private)), seed)
+    finally:
+        shutil.rmtree(private, ignore_errors=True)
+
+
+def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentConfig, options: RunOptions,
+            seed: int) -> dict:
+    """:func:`run_from_config` with its work dir chosen."""
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
@@ -286,8 +321,7 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
                      progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
                      warm=warm)
     payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write)
-    if private is not None:
-        shutil.rmtree(private, ignore_errors=True)
+    del result  # its counts' lock on the work dir goes with it
     if write:
         (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
         log.info("wrote %s", out_dir)
@@ -351,18 +385,36 @@ def _lock(out_dir: str | os.PathLike) -> RunDirLock:
     return _LOCKS[path].acquire()
 
 
-def error_message(e: BaseException) -> str | None:
-    """The one-line ``error:`` message for a failure a user can fix, or None for a bug."""
+def error_message(e: BaseException, run_dir: str | os.PathLike | None = None) -> str | None:
+    """The one-line ``error:`` message for a failure a user can fix, or None for a bug.
+
+    An ``OSError`` names its file; one outside ``run_dir`` (a temporary directory) says
+    where the space is missing instead of suggesting another run dir.
+    """
     if isinstance(e, ValueError):
         return str(e)
     if isinstance(e, OSError):
         where = f" ({e.filename})" if e.filename else ""
+        outside = e.filename and run_dir is not None and not _inside(e.filename, run_dir)
+        if outside and _inside(e.filename, tempfile.gettempdir()):
+            return f"could not write or read {e.filename}, in the temporary directory {tempfile.gettempdir()}: " \
+                   f"{e.strerror or e}. Free some space there, or set TMPDIR to a directory with room."
+        if outside:
+            return f"could not write or read {e.filename}: {e.strerror or e}. Free some space in " \
+                   f"{Path(e.filename).parent} or fix its permissions."
         return f"could not write or read the run's files{where}: {e.strerror or e}. Free some space or fix the " \
                f"permissions, or use another hydra.run.dir; a checkpoint already written is resumed."
     if isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e):
         return f"out of memory ({str(e).splitlines()[0][:200] if str(e) else 'MemoryError'}): lower " \
                f"exploration.chunk_size, kmeans.n_samples or search.n_trials."
     return None
+
+
+def _inside(path, directory) -> bool:
+    try:
+        return Path(os.path.abspath(path)).is_relative_to(os.path.abspath(directory))
+    except (TypeError, ValueError):
+        return False
 
 
 def _fail(message: str) -> NoReturn:
@@ -375,6 +427,18 @@ def _fail(message: str) -> NoReturn:
     log.error("%s", message)
     print(f"error: {message}", file=sys.stderr, flush=True)
     sys.exit(2)
+
+
+def _log_traceback_to_files_only(msg: str, *args) -> None:
+    """``log.error(msg, *args)``, with the exception being handled on the root logger's file
+    handlers (the job's log) and without it on the others (the console)."""
+    if not log.isEnabledFor(logging.ERROR):
+        return
+    full = log.makeRecord(log.name, logging.ERROR, __file__, 0, msg, args, sys.exc_info())
+    short = log.makeRecord(log.name, logging.ERROR, __file__, 0, msg, args, None)
+    for handler in logging.getLogger().handlers:
+        if full.levelno >= handler.level:
+            handler.handle(full if isinstance(handler, logging.FileHandler) else short)
 
 
 def _record_failure(out_dir: Path, message: str, detail: str) -> None:
@@ -504,13 +568,16 @@ def main(cfg: DictConfig) -> float:
             if lock is not None:
                 lock.release()
     except Exception as e:
-        message = error_message(e)
+        message = error_message(e, out_dir)
         if single:
             if message is None:
                 raise  # a bug: Hydra prints it with its traceback
             _fail(message)
         # A multirun goes on with its other jobs; RunGuard reports the failures at the end.
-        log.exception("job failed")
+        if message is None:
+            log.exception("job failed")
+        else:  # one line, as a single run's error; the traceback goes to the job's log file (and error.json)
+            _log_traceback_to_files_only("job failed: %s", message)
         if distributed.is_writer():
             _record_failure(out_dir, message or f"{type(e).__name__}: {e}", traceback.format_exc())
         return float("nan")

@@ -14,12 +14,19 @@ including one whose shards live partly on other processes' devices (where
 from __future__ import annotations
 
 import ipaddress
+import socket
+import time
 
 import jax
 import numpy as np
 
-__all__ = ["check_settings", "initialize", "is_writer", "process_count", "agree_with_writer", "host_array",
-           "place", "same_on_every_process", "describe"]
+from sensorimotor_jax._checks import is_integer
+
+__all__ = ["MAX_INITIALIZATION_TIMEOUT", "check_settings", "initialize", "is_writer", "process_count",
+           "agree_with_writer", "host_array", "place", "same_on_every_process", "describe"]
+
+
+MAX_INITIALIZATION_TIMEOUT = 86400  # seconds (a day)
 
 
 def check_settings(coordinator_address, num_processes, process_id) -> None:
@@ -71,9 +78,41 @@ def _check_address(address) -> None:
         raise bad
 
 
+def _split_address(address: str) -> tuple[str, int]:
+    host, _, port = address.rpartition(":")
+    return (host[1:-1] if host.startswith("[") else host), int(port)
+
+
+def _wait_for_coordinator(address: str, timeout: float) -> None:
+    """Return once ``address`` accepts a TCP connection; raise ValueError after ``timeout`` seconds.
+
+    JAX itself aborts the process (no exception) when it cannot reach the coordinator in time.
+    """
+    host, port = _split_address(address)
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            with socket.create_connection((host, port), timeout=max(0.1, min(1.0, left))):
+                return
+        except OSError as e:
+            if time.monotonic() + 0.2 >= deadline:
+                raise ValueError(
+                    f"run.distributed.enabled=true, but no coordinator answered at {address} within "
+                    f"run.distributed.initialization_timeout = {timeout:g} s ({e.strerror or e}): start process 0 "
+                    f"(run.distributed.process_id=0) with the same coordinator_address, or raise the timeout."
+                ) from None
+        time.sleep(0.2)
+
+
 def initialize(enabled: bool, coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None) -> None:
+               process_id: int | None = None, initialization_timeout: int = 300) -> None:
     """Join the run's processes with ``jax.distributed.initialize`` (nothing when not ``enabled``).
+
+    ``initialization_timeout``: seconds to wait for the coordinator and the other processes
+    (JAX's ``initialization_timeout``). A process other than 0 with a known coordinator
+    address first waits for that address to accept connections, and raises a ValueError
+    naming it when it does not in time (JAX would abort the process).
 
     Must run before anything initialises a JAX backend (``jax.devices()``, a computation).
     With the three settings None, JAX detects the cluster (SLURM, Open MPI, TPU). The CPU
@@ -88,10 +127,17 @@ def initialize(enabled: bool, coordinator_address: str | None = None, num_proces
     if not enabled:
         return
     check_settings(coordinator_address, num_processes, process_id)
+    if not is_integer(initialization_timeout) or not 1 <= initialization_timeout <= MAX_INITIALIZATION_TIMEOUT:
+        raise ValueError(f"run.distributed.initialization_timeout must be an integer between 1 and "
+                         f"{MAX_INITIALIZATION_TIMEOUT} (seconds); got {initialization_timeout!r}.")
     if jax.config.jax_cpu_collectives_implementation is None:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    start = time.monotonic()
+    if coordinator_address is not None and process_id is not None and process_id != 0:
+        _wait_for_coordinator(coordinator_address, initialization_timeout)
+    left = max(1, round(initialization_timeout - (time.monotonic() - start)))
     try:
-        jax.distributed.initialize(coordinator_address, num_processes, process_id)
+        jax.distributed.initialize(coordinator_address, num_processes, process_id, initialization_timeout=left)
     except Exception as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         how = ("check that process 0 runs and listens on run.distributed.coordinator_address, and that every "

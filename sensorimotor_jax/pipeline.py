@@ -12,9 +12,11 @@ import dataclasses
 import functools
 import logging
 import os
+import shutil
 import tempfile
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -41,6 +43,7 @@ from sensorimotor_jax.kmeans import fit_prototypes
 from sensorimotor_jax.metrics import coupling_metrics, search_metrics, structure_metrics
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, saccade_set
+from sensorimotor_jax.run_dir import RunDirLock
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
@@ -331,7 +334,12 @@ class RunOptions:
       zarr store.
     work_dir: where a streamed run puts its spool (deleted once counted) and its counts
       store ``counts.zarr`` (kept: ``RunResult.counts`` reads it). None: a new
-      temporary directory.
+      temporary directory (deleted if the run fails). A streamed run locks its work dir
+      (``work.lock``, :class:`~sensorimotor_jax.run_dir.RunDirLock`) for its life, and its
+      result keeps a shared lock on it for as long as ``RunResult.counts`` is alive: another
+      run in that dir, in this process or another, is refused with a ``RunDirBusy``
+      (a ValueError) instead of overwriting a store that a live result reads. Give each
+      run its own work dir, or drop the earlier result first.
     """
 
     counts_backend: str = "auto"
@@ -718,6 +726,35 @@ def run(
     mesh = device_mesh(options.devices) if n_dev > 1 else None
     if config.chunk_size % n_dev:
         raise ValueError(f"exploration.chunk_size = {config.chunk_size} must be a multiple of the {n_dev} devices.")
+    if slab >= len(saccade_set(config.layout, config.saccades)):
+        return _run(config, key, keys, mesh, slab, None, options, resume, prototypes, on_progress, progress_every,
+                    progress_bar, warm)
+    own = options.work_dir is None
+    work_dir = Path(tempfile.mkdtemp(prefix="sensorimotor_jax-") if own else options.work_dir)
+    lock = None
+    try:
+        lock = RunDirLock(work_dir, name=WORK_LOCK, what="RunOptions.work_dir", hint=WORK_DIR_HINT).acquire()
+        result = _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress,
+                      progress_every, progress_bar, warm)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        if own:
+            shutil.rmtree(work_dir, ignore_errors=True)
+        raise
+    lock.share()  # until the result's counts, which read the store, are gone
+    weakref.finalize(result.counts, lock.release)
+    return result
+
+
+WORK_LOCK = "work.lock"
+WORK_DIR_HINT = ("Wait for it to finish, or give each run its own RunOptions.work_dir: a finished streamed run's "
+                 "RunResult reads its counts from the store there for as long as it is alive (del it first).")
+
+
+def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
+         progress_bar, warm) -> RunResult:
+    """:func:`run` after its checks; a streamed run's ``work_dir`` is locked by the caller (None: one table)."""
     timed = _Timer()
 
     with timed("environments"):
@@ -731,10 +768,8 @@ def run(
     with timed("exploration"):
         n_motors, n_states = len(setup.saccades), config.layout.rf_n_states
         counts_backend = counter(n_states, n_motors, backend=options.counts_backend, mesh=mesh)
-        sink, work_dir = counts_backend, None
-        if slab < n_motors:
-            work_dir = Path(options.work_dir) if options.work_dir is not None else Path(
-                tempfile.mkdtemp(prefix="sensorimotor_jax-"))
+        sink = counts_backend
+        if work_dir is not None:
             sink = Spool(work_dir / "spool", n_states, n_motors, slab)
             log.info("streaming the counts: %d slabs of %d saccades (%.3g GiB each) under %s", sink.n_slabs, slab,
                      slab_memory(slab, config.layout.total_states) / 2**30, work_dir)

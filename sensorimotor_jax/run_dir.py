@@ -30,15 +30,22 @@ class RunDirLock:
 
     Args:
       run_dir: the directory (created if needed).
+      name: the lock file's name in it.
+      what, hint: how the message of :class:`RunDirBusy` names the directory, and what it
+        suggests.
 
     Raises (from :meth:`acquire`):
-      RunDirBusy: another process holds it; the message names that process.
+      RunDirBusy: another process holds it (or another lock of this process); the message
+        names that process.
       OSError: the directory cannot be created or written.
     """
 
-    def __init__(self, run_dir: str | os.PathLike):
-        self.path = Path(run_dir) / LOCK_NAME
+    def __init__(self, run_dir: str | os.PathLike, *, name: str = LOCK_NAME, what: str = "run dir",
+                 hint: str = "Wait for it to finish, or use another hydra.run.dir."):
+        self.path = Path(run_dir) / name
+        self.what, self.hint = what, hint
         self._fd: int | None = None
+        self._shared = False
         self.stale: dict | None = None  # the owner of a lock left by a killed run, if one was found
 
     def describe_stale(self) -> str | None:
@@ -65,10 +72,8 @@ class RunDirLock:
                 owner = _read_owner(fd)
                 os.close(fd)
                 who = f"pid {owner.get('pid', '?')} on {owner.get('host', '?')}, started {owner.get('started', '?')}"
-                raise RunDirBusy(
-                    f"run dir {self.path.parent} is in use by another run ({who}). Wait for it to finish, or "
-                    f"use another hydra.run.dir."
-                ) from None
+                raise RunDirBusy(f"{self.what} {self.path.parent} is in use by another run ({who}). {self.hint}"
+                                 ) from None
             # The file may have been deleted (its run finished) between our open and flock: retry then.
             try:
                 same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
@@ -85,16 +90,26 @@ class RunDirLock:
         self._fd = fd
         return self
 
+    def share(self) -> None:
+        """Keep a shared lock only: no new exclusive lock can be taken until :meth:`release`
+        (e.g. while a finished run's result still reads the directory)."""
+        if self._fd is not None and not self._shared:
+            fcntl.flock(self._fd, fcntl.LOCK_SH)
+            self._shared = True
+
     def release(self) -> None:
         """Delete the lock file and unlock (the run finished)."""
         if self._fd is None:
             return
         try:
+            if self._shared:  # delete the file only if no one else waits on it (exclusive again)
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             self.path.unlink(missing_ok=True)
         except OSError:
             pass
         os.close(self._fd)
         self._fd = None
+        self._shared = False
 
     def __enter__(self) -> RunDirLock:
         return self.acquire()

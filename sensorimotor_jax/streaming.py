@@ -18,6 +18,7 @@ on top of the environments and one exploration chunk; nothing in it grows with Q
 
 from __future__ import annotations
 
+import errno
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -110,10 +111,13 @@ class Spool:
 
     def init(self) -> SpoolState:
         """Empty buckets (files created or truncated)."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        for k in range(self.n_slabs):
-            with open(self.path(k), "wb"):
-                pass
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            for k in range(self.n_slabs):
+                with open(self.path(k), "wb"):
+                    pass
+        except OSError as e:
+            raise _naming(e, self.directory) from None
         zeros = np.zeros(self.n_slabs, np.int64)
         return SpoolState(zeros, zeros.copy())
 
@@ -146,8 +150,11 @@ class Spool:
         start = 0
         for k in np.flatnonzero(n_per):
             part = rec[start : start + n_per[k]]
-            with open(self.path(k), "ab") as f:
-                part.tofile(f)
+            try:
+                with open(self.path(k), "ab") as f:
+                    f.write(part.tobytes())  # not tofile(): its error has no errno ("118 requested and 0 written")
+            except OSError as e:
+                raise _naming(e, self.path(k)) from None
             rows[k] += n_per[k]
             total[k] += int(part["weight"].sum(dtype=np.int64))
             start += n_per[k]
@@ -201,6 +208,14 @@ class Spool:
             self.directory.rmdir()
         except OSError:
             pass
+
+
+def _naming(e: OSError, path: Path) -> OSError:
+    """``e`` as an OSError of the same errno that names ``path`` (and the full disk, for ENOSPC)."""
+    why = e.strerror or str(e) or type(e).__name__
+    if e.errno == errno.ENOSPC:
+        why = f"{os.strerror(errno.ENOSPC)} (spooling the transitions into {path.parent})"
+    return OSError(errno.EIO if e.errno is None else e.errno, why, str(path))  # e.g. FileNotFoundError again
 
 
 def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block: int = 1 << 16
