@@ -236,12 +236,13 @@ GOOD = ["run.distributed.enabled=true", "run.distributed.coordinator_address=127
 
 
 def test_the_settings_reach_initialize(compose_cfg):
-    assert distributed_settings(compose_cfg(GOOD)) == (True, "127.0.0.1:1234", 2, 1)
-    assert distributed_settings(compose_cfg()) == (False, None, None, None)
+    assert distributed_settings(compose_cfg(GOOD)) == (True, "127.0.0.1:1234", 2, 1, 300)
+    assert distributed_settings(compose_cfg()) == (False, None, None, None, 300)
     detect = distributed_settings(compose_cfg(["run.distributed.enabled=true"]))
-    assert detect == (True, None, None, None)  # jax.distributed.initialize() detects the cluster
-    port_only = ["run.distributed.enabled=true", "run.distributed.coordinator_address=node1:4321"]
-    assert distributed_settings(compose_cfg(port_only)) == (True, "node1:4321", None, None)  # the rest detected
+    assert detect == (True, None, None, None, 300)  # jax.distributed.initialize() detects the cluster
+    port_only = ["run.distributed.enabled=true", "run.distributed.coordinator_address=node1:4321",
+                 "run.distributed.initialization_timeout=20"]
+    assert distributed_settings(compose_cfg(port_only)) == (True, "node1:4321", None, None, 20)  # the rest detected
 
 
 @pytest.mark.parametrize("overrides, match", [
@@ -260,6 +261,14 @@ def test_the_settings_reach_initialize(compose_cfg):
     ([*GOOD, "run.distributed.coordinator_address=:1234"], r"coordinator_address must be host:port"),
     ([*GOOD, "run.distributed.coordinator_address='a b:1234'"], r"coordinator_address must be host:port"),
     ([*GOOD, "run.distributed.coordinator_address=1234"], r"coordinator_address must be host:port"),
+    ([*GOOD, "run.distributed.initialization_timeout=0"], r"initialization_timeout must be between 1 and 86400"),
+    ([*GOOD, "run.distributed.initialization_timeout=86401"], r"initialization_timeout must be between 1 and"),
+    ([*GOOD, "run.distributed.initialization_timeout=2.5"], r"initialization_timeout must be an integer"),
+    # Checked also when not enabled: a bad value is a mistake either way.
+    (["run.distributed.num_processes=-5"], r"run\.distributed\.num_processes must be >= 1"),
+    (["run.distributed.num_processes=2", "run.distributed.process_id=2"], r"process_id must be in \[0, 2\)"),
+    (["run.distributed.coordinator_address=nonsense"], r"coordinator_address must be host:port"),
+    (["run.distributed.initialization_timeout=-1"], r"initialization_timeout must be between 1 and"),
 ])
 def test_bad_settings_name_the_key(compose_cfg, overrides, match):
     with pytest.raises(ValueError, match=match):
@@ -271,6 +280,26 @@ def test_addresses_that_pass():
         distributed.check_settings(address, 2, 0)
     with pytest.raises(ValueError, match="host:port"):
         distributed.check_settings("[not-v6]:1234", 2, 0)
+
+
+def test_a_process_without_a_coordinator_stops_at_the_timeout_naming_the_address(tmp_path):
+    """Process 1 of 2 with no process 0: one error line naming the address it waited for,
+    after run.distributed.initialization_timeout (JAX's own timeout aborts the process)."""
+    import time
+
+    address = f"127.0.0.1:{_free_port()}"  # nothing listens there
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "sensorimotor_jax", *TINY, f"hydra.run.dir={tmp_path / 'run'}",
+         "run.distributed.enabled=true", f"run.distributed.coordinator_address={address}",
+         "run.distributed.num_processes=2", "run.distributed.process_id=1", "run.distributed.initialization_timeout=2"],
+        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=60)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and address in lines[0] and "initialization_timeout = 2 s" in lines[0], proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr and "Check failure" not in proc.stderr
+    assert elapsed < 40, elapsed  # the 2 s, not JAX's default 300 s
 
 
 def test_disabled_initialize_touches_nothing():

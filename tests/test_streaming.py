@@ -291,3 +291,95 @@ def test_the_memory_estimate_streams_a_table_past_the_allowance():
     assert slab_memory(5, 2532) <= one < 2 * 2**30
     whole = estimate_memory(config, (640, 640), RunOptions(counts_memory_gb=100.0))[key]
     assert whole == slab_memory(224, 2532)  # one table: no blocks kept apart
+
+
+# ------------------------------------------------------------------ the work dir
+def _streamed(tmp_path=None):
+    from sensorimotor_jax.pipeline import RunOptions
+    from tests.test_pipeline import tiny_config
+
+    config = tiny_config(n_saccades=3000, chunk_size=1000, search_trials=100, n_fixations=500)  # as above
+    gb = slab_memory(3, config.layout.total_states) / 2**30
+    return config, RunOptions(state_map=False, counts_memory_gb=gb, work_dir=None if tmp_path is None else
+                              str(tmp_path))
+
+
+def test_runs_that_share_a_work_dir_never_read_each_others_counts(tmp_path):
+    """A second run in a work dir is refused while the first runs (another thread here), and
+    while the first's result, which reads its counts from the store there, is alive; the
+    first keeps its own counts (against the same run holding one table)."""
+    import gc
+    import threading
+
+    import jax
+
+    from sensorimotor_jax import run
+    from sensorimotor_jax.pipeline import RunOptions
+    from sensorimotor_jax.run_dir import RunDirBusy
+
+    config, options = _streamed(tmp_path)
+    whole = run(config, jax.random.key(0), options=RunOptions(state_map=False), progress_bar=False)
+    started, go, out = threading.Event(), threading.Event(), {}
+
+    def wait_once(*_):
+        if not started.is_set():
+            started.set()
+            assert go.wait(120)
+
+    def first():
+        try:
+            out["r0"] = run(config, jax.random.key(0), options=options, prototypes=whole.prototypes,
+                            on_progress=wait_once, progress_every=1, progress_bar=False)
+        except BaseException as e:  # noqa: BLE001 (reported below)
+            out["error"] = e
+            started.set()
+
+    thread = threading.Thread(target=first)
+    thread.start()
+    try:
+        assert started.wait(120)
+        with pytest.raises(RunDirBusy, match=r"RunOptions\.work_dir .* is in use by another run"):
+            run(config, jax.random.key(1), options=options, prototypes=whole.prototypes, progress_bar=False)
+    finally:
+        go.set()
+        thread.join()
+    assert "error" not in out, out.get("error")
+    r0 = out.pop("r0")
+    np.testing.assert_array_equal(np.asarray(r0.counts), whole.counts)
+    # One after the other: refused while r0 may read its store.
+    with pytest.raises(RunDirBusy, match="RunResult reads its counts from the store there"):
+        run(config, jax.random.key(1), options=options, prototypes=whole.prototypes, progress_bar=False)
+    np.testing.assert_array_equal(np.asarray(r0.counts), whole.counts)
+    del r0
+    gc.collect()
+    assert not (tmp_path / "work.lock").exists()
+    r1 = run(config, jax.random.key(1), options=options, prototypes=whole.prototypes, progress_bar=False)
+    assert int(np.asarray(r1.counts).sum()) == r1.metrics["n_transitions"] > 0
+
+
+def _spool_to_a_full_disk(monkeypatch):
+    """Every bucket append of a Spool goes to /dev/full (ENOSPC, as a full disk)."""
+    import builtins
+
+    from sensorimotor_jax import streaming
+
+    def full_open(path, mode="r", *args, **kwargs):
+        return builtins.open("/dev/full" if "a" in mode else path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(streaming, "open", full_open, raising=False)
+
+
+def test_a_full_disk_while_spooling_names_the_path_and_leaves_no_temporary_dir(tmp_path, monkeypatch):
+    import tempfile
+
+    import jax
+
+    from sensorimotor_jax import run
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where run()'s own work dir goes
+    _spool_to_a_full_disk(monkeypatch)
+    config, options = _streamed()
+    with pytest.raises(OSError, match=r"No space left on device.*slab_\d+\.rows") as e:
+        run(config, jax.random.key(0), options=options, progress_bar=False)
+    assert e.value.filename.startswith(str(tmp_path / "sensorimotor_jax-"))
+    assert not list(tmp_path.iterdir()), "the run's temporary work dir outlived its failure"
