@@ -319,6 +319,12 @@ def test_one_bad_job_does_not_stop_the_sweep(tmp_path):
     lines = _error_lines(proc.stderr)
     assert len(lines) == 1 and "1 job(s)" in lines[0], proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
+    # The failed job's known error is one line on the console, as in a single run; its
+    # traceback goes to the job's log and error.json only.
+    assert "Traceback" not in proc.stdout, proc.stdout[-3000:]
+    failed = [line for line in proc.stdout.splitlines() if "job failed" in line]
+    assert len(failed) == 1 and "kmeans.n_samples" in failed[0], proc.stdout[-3000:]
+    assert "Traceback" in (sweep / "0" / "run.log").read_text() and "Traceback" in record["detail"]
 
 
 # ------------------------------------------------------------------ a full disk
@@ -363,6 +369,82 @@ def test_a_full_disk_gives_one_error_line_and_no_leftovers(tmp_path, target):
                      f"hydra.run.dir={run_dir}", cwd=tmp_path)
         assert rerun.returncode == 0, rerun.stderr[-3000:]
         assert "resuming from" in (run_dir / "run.log").read_text()
+
+
+def test_results_json_is_never_left_half_written(compose_cfg, tmp_path, monkeypatch):
+    """A disk that fills while results.json is written leaves no results.json (nor a
+    temporary file), and the error names it."""
+    import builtins
+    import errno
+    import io
+
+    from sensorimotor_jax import app
+    from sensorimotor_jax.app import error_message
+
+    class HalfWritten:  # writes half of what it is given, then the disk is full
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, text):
+            self.f.write(text[: len(text) // 2])
+            self.f.flush()
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    def filling(real):
+        def open_(file, *args, **kwargs):
+            f = real(file, *args, **kwargs)
+            return HalfWritten(f) if "results.json" in str(file) else f
+        return open_
+
+    monkeypatch.setattr(io, "open", filling(io.open))  # Path.write_text's
+    monkeypatch.setattr(app, "open", filling(builtins.open), raising=False)
+    cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=1000", "run.figures=false",
+                       "search.n_trials=10"])
+    with pytest.raises(OSError) as e:
+        run_from_config(cfg, tmp_path)
+    assert not (tmp_path / "results.json").exists()
+    assert not list(tmp_path.glob("*.tmp"))
+    message = error_message(e.value, tmp_path)
+    assert "results.json" in message and "No space left on device" in message
+
+
+@pytest.mark.parametrize("writer", [True, False], ids=["writer", "other-process"])
+def test_a_full_disk_while_spooling_names_the_directory(compose_cfg, tmp_path, monkeypatch, writer):
+    """The writer spools into the run dir; another process of a distributed run into a
+    private temporary dir, which is removed when the run fails, and its error names the
+    temporary directory, not hydra.run.dir."""
+    import tempfile
+
+    from sensorimotor_jax import distributed
+    from sensorimotor_jax.app import error_message
+    from tests.test_streaming import _spool_to_a_full_disk
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    monkeypatch.setattr(distributed, "is_writer", lambda: writer)
+    _spool_to_a_full_disk(monkeypatch)
+    cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=2000", "run.figures=false",
+                       "run.counts_memory_gb=0.0005", "search.n_trials=10"])
+    run_dir = tmp_path / "run"
+    with pytest.raises(OSError) as e:
+        run_from_config(cfg, run_dir)
+    message = error_message(e.value, run_dir)
+    assert "No space left on device" in message and "slab_" in message, message
+    if writer:
+        assert str(run_dir / "spool") in message and "hydra.run.dir" in message
+    else:
+        assert str(tmp) in message and "TMPDIR" in message and "hydra.run.dir" not in message, message
+        assert not list(tmp.iterdir()), "the private work dir outlived the failure"
 
 
 def test_atexit_handlers_run_after_a_finished_run(tmp_path):
