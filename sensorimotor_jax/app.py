@@ -22,6 +22,7 @@ import inspect
 import json
 import logging
 import logging.handlers
+import math
 import os
 import platform
 import secrets
@@ -511,7 +512,9 @@ class RunGuard(Callback):
             sweep = Path(str(OmegaConf.select(config, "hydra.sweep.dir")))
         except Exception:
             return
-        failed = sorted(sweep.glob(f"**/{ERROR_NAME}"))
+        start = sweep / "multirun.yaml"  # Hydra writes it when the sweep starts
+        since = start.stat().st_mtime if start.is_file() else -math.inf
+        failed = sorted(p for p in sweep.glob(f"**/{ERROR_NAME}") if p.stat().st_mtime >= since)  # not older sweeps'
         if not failed:
             return
         for path in failed:

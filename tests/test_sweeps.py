@@ -197,3 +197,27 @@ def test_a_sweep_rerun_into_its_dir_where_every_job_fails_tabulates_nothing_stal
     assert len(lines) == 1 and lines[0].startswith(f"error: no finished job under {sweep}: job 0 failed: "), lines
     assert "job 1 failed: kmeans.n_samples = 5" in lines[0], lines
     assert not (sweep / "summary.csv").exists()
+
+
+def test_a_sweep_reports_only_its_own_failed_jobs(tmp_path, capsys):
+    """An error.json left by an earlier sweep into the same dir is not this sweep's failure."""
+    from omegaconf import OmegaConf
+
+    from sensorimotor_jax.app import ERROR_NAME, RunGuard
+
+    old = tmp_path / "5"
+    old.mkdir()
+    (old / ERROR_NAME).write_text(json.dumps({"error": "from an earlier sweep", "overrides": ["seed=5"]}))
+    os.utime(old / ERROR_NAME, (1_000_000, 1_000_000))
+    (tmp_path / "multirun.yaml").write_text("{}")
+    cfg = OmegaConf.create({"hydra": {"sweep": {"dir": str(tmp_path)}}})
+    RunGuard().on_multirun_end(cfg)  # nothing of this sweep failed: no exit
+    assert "earlier sweep" not in capsys.readouterr().err
+    new = tmp_path / "0"
+    new.mkdir()
+    (new / ERROR_NAME).write_text(json.dumps({"error": "this sweep's", "overrides": ["seed=0"]}))
+    with pytest.raises(SystemExit) as e:
+        RunGuard().on_multirun_end(cfg)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "this sweep's" in err and "earlier sweep" not in err and "1 job(s)" in err
