@@ -37,6 +37,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sensorimotor_jax._checks import is_integer
+from sensorimotor_jax.information import _check_values
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
 from sensorimotor_jax.streaming import StreamedCounts
@@ -127,16 +129,22 @@ def decoded_patches(prototypes, sensor: Sensor, layout: RetinaLayout) -> tuple[n
       from :func:`~sensorimotor_jax.sensor.decode_vector`.
 
     Raises:
-      ValueError: when the prototypes do not fit the layout.
+      ValueError: when the prototypes do not fit the layout, are not real numbers, or hold NaN
+        or infinite values.
     """
     if len(prototypes) != layout.n_layers:
         raise ValueError(f"prototypes needs one (A_l, N_l, d_l) array per layer ({layout.n_layers}); "
                          f"got {len(prototypes)}.")
-    protos = [np.asarray(p, np.float64) for p in prototypes]
+    protos = [np.asarray(p) for p in prototypes]
     for layer, p in enumerate(protos):
         want = (len(layout.rfs_of_layer[layer]), layout.n_states[layer], layout.layer_dim(layer))
         if p.shape != want:
             raise ValueError(f"prototypes[{layer}] must have shape (A_l, N_l, d_l) = {want}; got {p.shape}.")
+        if p.dtype.kind not in "iuf":
+            raise ValueError(f"prototypes[{layer}] must be a real (integer or float) array; got dtype {p.dtype}.")
+        if not np.isfinite(p).all():
+            raise ValueError(f"prototypes[{layer}] holds NaN or infinite values; pass the K-means centres.")
+    protos = [p.astype(np.float64) for p in protos]
     # decode_vector indexes the sensor with Python ints: NumPy copies avoid a device slice per RF.
     host = Sensor(np.asarray(sensor.alpha), np.asarray(sensor.beta), tuple(np.asarray(p) for p in sensor.perm))
     out = []
@@ -198,14 +206,18 @@ def permutation_chance(predicted: np.ndarray, true: np.ndarray) -> float:
 
 # --------------------------------------------------------------------------- matches
 def _check_inputs(counts, layout: RetinaLayout, saccades) -> tuple[np.ndarray, np.ndarray]:
+    """Shapes and dtypes, and the counts' values as the information functions check them (of a
+    StreamedCounts only the dtype here: each block is checked as it is read)."""
     counts = counts if isinstance(counts, StreamedCounts) else np.asarray(counts)
     saccades = np.asarray(saccades)
-    if saccades.ndim != 2 or saccades.shape[1] != 2:
-        raise ValueError(f"saccades must have shape (Q, 2); got {saccades.shape}.")
+    if saccades.ndim != 2 or saccades.shape[1] != 2 or (saccades.size and saccades.dtype.kind not in "iu"):
+        raise ValueError(f"saccades must be a (Q, 2) integer array; got shape {saccades.shape}, "
+                         f"dtype {saccades.dtype}.")
     s = layout.total_states
     if counts.shape != (len(saccades), s, s):
         raise ValueError(f"counts must have shape (Q, S, S) = {(len(saccades), s, s)} for this layout and "
                          f"{len(saccades)} saccades; got {counts.shape}.")
+    _check_values(np.zeros(0, counts.dtype) if isinstance(counts, StreamedCounts) else counts)
     return counts, saccades
 
 
@@ -251,7 +263,9 @@ def feature_matches(
       ``true_distance``). A value over no state is None.
 
     Raises:
-      ValueError: for inputs that do not fit the layout, ``min_count < 1`` or an unknown ``how``.
+      ValueError: for inputs that do not fit the layout, counts that are not whole numbers in
+        [0, 2^63) (as :func:`~sensorimotor_jax.normalized_mutual_information` checks them),
+        prototypes that are not finite real numbers, ``min_count < 1`` or an unknown ``how``.
     """
     min_count = _check_min_count(min_count)
     if how not in REDUCTIONS:
@@ -267,6 +281,8 @@ def feature_matches(
     rows = {k: [] for k in names}
     for m, (q, a, b) in enumerate(blocks):
         block = counts[q, off[a] : off[a] + n_states[a], off[b] : off[b] + n_states[b]]
+        if isinstance(counts, StreamedCounts):
+            _check_values(block, (q, off[a], off[b]))
         seen = block.sum(axis=1)
         # predictive_block's rows, in float64 on the host (no device program per block shape).
         p = np.where(seen[:, None] > 0, block / np.maximum(seen, 1)[:, None], 1.0 / n_states[b])
