@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Int
 
+from sensorimotor_jax._checks import check_memory
 from sensorimotor_jax.distributed import host_array
 
 __all__ = [
@@ -480,7 +481,16 @@ def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None, we
     return _scatter_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors)
 
 
+def _check_table_memory(shape, backend, n_tables: int = 1) -> None:
+    """ValueError giving the size when ``n_tables`` int32 tables of ``shape`` exceed the memory
+    that holds them (the host's for numba, else the default device's)."""
+    check_memory(4 * n_tables * int(np.prod(shape, dtype=object)),
+                 f"{'the int32 low and high words of ' if n_tables == 2 else ''}counts of shape (Q, S, S) = {shape}",
+                 "count fewer states (n_states) or saccades (n_motors) at a time", host=backend == "numba")
+
+
 def _check_table(shape, backend) -> None:
+    _check_table_memory(shape, backend)
     if backend == "scatter" and int(np.prod(shape, dtype=np.int64)) >= 2**30:
         raise ValueError(
             f"counts of shape {shape} have 2^30 cells or more, past the scatter kernel's int32 flat index "
@@ -599,6 +609,7 @@ class Counter:
         self.n_states, self.n_motors, self.mesh = n_states, n_motors, mesh
         s = sum(n_states)
         self.shape = (n_motors, s, s)
+        _check_table_memory(self.shape, self.name, n_tables=2)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_states={self.n_states}, n_motors={self.n_motors}, mesh={self.mesh})"

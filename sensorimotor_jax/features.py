@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sensorimotor_jax._checks import is_integer
+from sensorimotor_jax._checks import check_memory, is_integer, is_real
 from sensorimotor_jax.information import _check_values
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
@@ -372,8 +372,21 @@ def connected_components(n_nodes: int, edges) -> np.ndarray:
     Args:
       n_nodes: number of nodes.
       edges: (E, 2) int node pairs (self-loops and repeats are allowed).
+
+    Raises:
+      ValueError: for ``n_nodes`` not an integer >= 0 or past the memory, and for edges that are
+        not integer node indices in [0, n_nodes).
     """
-    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    if not is_integer(n_nodes) or n_nodes < 0:
+        raise ValueError(f"n_nodes must be an integer >= 0; got {n_nodes!r}.")
+    n_nodes = int(n_nodes)
+    check_memory(128 * n_nodes, f"the union-find of n_nodes = {n_nodes} nodes", "pass fewer nodes")
+    edges = np.asarray(edges)
+    if edges.size and edges.dtype.kind not in "iu":
+        raise ValueError(f"edges must be an (E, 2) array of integer node indices; got dtype {edges.dtype}.")
+    if edges.size % 2 or (edges.size and edges.shape[-1] != 2):
+        raise ValueError(f"edges must have shape (E, 2); got {edges.shape}.")
+    edges = edges.astype(np.int64).reshape(-1, 2)
     if edges.size and (edges.min() < 0 or edges.max() >= n_nodes):
         raise ValueError(f"edges must hold node indices in [0, {n_nodes}); got values in "
                          f"[{edges.min()}, {edges.max()}].")
@@ -393,6 +406,12 @@ def connected_components(n_nodes: int, edges) -> np.ndarray:
     return np.unique(roots, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
+def _check_level(level) -> None:
+    if not is_real(level):
+        raise ValueError(f"level must be a finite number (the labels' binarisation level, in pixel units); "
+                         f"got {level!r}.")
+
+
 def feature_labels(patches: tuple[np.ndarray, ...], layout: RetinaLayout, *, level: float = 127.5,
                    how: str = "sample") -> np.ndarray:
     """(S,) int decoded feature of every global state: its binary pattern at the coarsest resolution.
@@ -402,6 +421,7 @@ def feature_labels(patches: tuple[np.ndarray, ...], layout: RetinaLayout, *, lev
     read as an integer (row-major, first pixel = lowest bit). States of any resolution that
     encode the same visual feature share it (a 2x2 pattern, 16 labels, on the paper's retina).
     """
+    _check_level(level)
     k = max(layout.decimation)
     side = layout.rf_size // k
     if side * side > 62:
@@ -461,7 +481,11 @@ def feature_groups(
       mutual: link only matches confident both ways.
       level: binarisation level of the labels, in pixel units.
       how: reduction for the labels (:func:`reduce_patches`).
-      n_shuffles, seed: the chance baseline.
+      n_shuffles, seed: the chance baseline (``n_shuffles >= 1``).
+
+    Raises:
+      ValueError: for a ``threshold`` outside (0, 1], ``min_count < 1``, ``n_shuffles < 1``, a
+        ``level`` that is not a finite number, or a ``layout`` other than the matches'.
 
     Returns:
       A :class:`FeatureGroups`; its ``summary`` holds ``feature_group_purity``,
@@ -474,6 +498,10 @@ def feature_groups(
     if not 0.0 < float(threshold) <= 1.0:
         raise ValueError(f"threshold must be in (0, 1]; got {threshold!r}.")
     min_count = _check_min_count(min_count)
+    if not is_integer(n_shuffles) or n_shuffles < 1:
+        raise ValueError(f"n_shuffles must be an integer >= 1 (the shuffles of the chance baseline); "
+                         f"got {n_shuffles!r}.")
+    _check_level(level)
     if len(matches.patches) != layout.n_rf:
         raise ValueError(f"matches has {len(matches.patches)} RFs but the layout {layout.n_rf}: pass the layout "
                          f"feature_matches measured.")

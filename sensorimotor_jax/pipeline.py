@@ -11,7 +11,6 @@ import contextlib
 import dataclasses
 import functools
 import logging
-import os
 import tempfile
 import threading
 import time
@@ -23,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensorimotor_jax import visual_field
+from sensorimotor_jax import _checks, visual_field
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.counts import BACKENDS, Counter, counter, device_mesh
 from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_seeds, make_environments, squares_environment
@@ -157,20 +156,7 @@ MAX_SACCADES_PER_ENVIRONMENT = (1 << 30) - 1
 def memory_budget() -> int:
     """Bytes a run may use: the device's memory limit off the CPU, else the host's RAM (or
     the cgroup limit, when lower)."""
-    device = jax.local_devices()[0]  # this process's (under jax.distributed, jax.devices()[0] may be remote)
-    if device.platform != "cpu":
-        try:
-            return int(device.memory_stats()["bytes_limit"])
-        except Exception:  # no memory_stats on this backend
-            pass
-    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    try:
-        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
-        if limit.isdigit():
-            total = min(total, int(limit))
-    except OSError:
-        pass
-    return int(total)
+    return _checks.memory_budget()
 
 
 def table_rows(config: ExperimentConfig, options: RunOptions | None = None) -> int:

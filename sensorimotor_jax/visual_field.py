@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sensorimotor_jax._checks import check_memory, is_integer, is_real
 from sensorimotor_jax.counts import _as_sizes
 
 __all__ = [
@@ -230,6 +231,11 @@ def _check_couplings(couplings, n_rf, n_motors, weights) -> tuple[np.ndarray, np
         if not isinstance(v, int | np.integer) or isinstance(v, bool | np.bool_) or v < 1:
             raise ValueError(f"{name} must be a positive integer; got {v!r}.")
     cp = np.asarray(couplings)
+    # The dense per-(q, a) tables of coupling_support and the per-RF and per-saccade arrays of the fit.
+    k = len(cp) if cp.ndim else 0
+    check_memory(8 * (4 * int(n_motors) * int(n_rf) + 8 * k * int(n_motors)) + 256 * (int(n_rf) + int(n_motors)),
+                 f"the coupling tables of n_rf = {n_rf} RFs, n_motors = {n_motors} saccades and {k} couplings",
+                 "pass the retina's numbers of RFs and saccades")
     if cp.ndim != 2 or cp.shape[1] != 3:
         raise ValueError(f"couplings must be a (K, 3) integer array of (q, a, b) rows; got shape {cp.shape}.")
     if cp.size and (cp.dtype.kind not in "iu" and not (cp.dtype.kind == "f" and np.all(cp == np.round(cp)))):
@@ -258,12 +264,14 @@ def argmax_couplings(score, *, min_score: float | None = None) -> tuple[np.ndarr
     Args:
       score: (Q, A, A) dependence of RF a's state before saccade q and RF b's after it (e.g. the
         normalised MI, or the z of :func:`~sensorimotor_jax.block_statistics`).
-      min_score: keep only the (q, a) whose best score exceeds it (None: keep all).
+      min_score: keep only the (q, a) whose best score exceeds it (a finite number; None: keep all).
 
     Returns:
       ``(couplings, weights)``: (K, 3) int64 rows (q, a, b), and (K,) float64 scores clipped at 0,
       as :func:`structure_map` takes them.
     """
+    if min_score is not None and not is_real(min_score):
+        raise ValueError(f"min_score must be a finite number or None (keep all); got {min_score!r}.")
     s = np.asarray(score, dtype=np.float64)
     if s.ndim != 3 or s.shape[1] != s.shape[2] or s.shape[1] < 1:
         raise ValueError(f"score must have shape (Q, A, A); got {s.shape}.")
@@ -707,15 +715,18 @@ def structure_map(couplings, n_rf: int, n_motors: int, weights=None, *, max_roun
         significance test; duplicates and self-couplings are allowed (the latter are outliers).
       n_rf, n_motors: A and Q.
       weights: (K,) confidences >= 0 (e.g. MI or z clipped at 0); 0 ignores a coupling. None: 1.
-      max_rounds: rounds of step 2 per start.
+      max_rounds: rounds of step 2 per start (>= 1).
 
     Returns:
       :class:`StructureMap`. RFs no inlier locates are ``placed = False`` and sit at the origin.
 
     Raises:
-      ValueError: for malformed couplings or weights, or couplings that fix no 2-D layout (fewer
-        than 3 RFs, saccades all parallel, or RFs all on a line).
+      ValueError: for malformed couplings or weights, ``max_rounds < 1``, sizes whose tables exceed
+        the memory, or couplings that fix no 2-D layout (fewer than 3 RFs, saccades all parallel,
+        or RFs all on a line).
     """
+    if not is_integer(max_rounds) or max_rounds < 1:
+        raise ValueError(f"max_rounds must be an integer >= 1; got {max_rounds!r}.")
     cp, w, n_rf, n_motors = _check_couplings(couplings, n_rf, n_motors, weights)
     if len(cp) == 0:
         raise ValueError("need at least 2 couplings of positive weight to place RFs.")

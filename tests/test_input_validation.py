@@ -1,5 +1,7 @@
 """Bad values the library must refuse with a ValueError (issue 19: items 5, 6, 19 and 21)."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -75,3 +77,90 @@ def test_feature_matches_refuses_fractional_saccades():
     counts, protos, sensor, saccades = _world()
     with pytest.raises(ValueError, match="saccades must be a"):
         feature_matches(counts, protos, sensor, LAYOUT, saccades + 0.5)
+
+
+# --------------------------------------------------------------------- item 19: sizes past the memory
+def _budget_gib():
+    from sensorimotor_jax.pipeline import memory_budget
+
+    return memory_budget() / 2**30
+
+
+@pytest.mark.parametrize("backend", ["numba", "onehot", "scatter"])
+def test_counts_past_the_memory_are_one_value_error_giving_the_size(backend):
+    from sensorimotor_jax.counts import counter, transition_counts
+
+    pre, motor = np.zeros((2, 3), np.int32), np.zeros(2, np.int32)
+    cells = 300000**2  # one saccade, (1, 300000, 300000)
+    assert 4 * cells > 4 * _budget_gib() * 2**30 or pytest.fail("this host holds the table: raise n_states")
+    with pytest.raises(ValueError, match=re.escape(f"(1, 300000, 300000) would take {4 * cells / 2**30:.4g} GiB")):
+        transition_counts(pre, pre, motor, n_states=[100000] * 3, n_motors=1, backend=backend)
+    with pytest.raises(ValueError, match=re.escape(f"(1, 300000, 300000) would take {8 * cells / 2**30:.4g} GiB")):
+        counter([100000] * 3, 1, backend=backend)
+
+
+@pytest.mark.parametrize("sizes", [(10**12, 8), (49, 10**12)])
+def test_structure_map_past_the_memory_is_a_value_error_giving_the_size(sizes):
+    from sensorimotor_jax.visual_field import coupling_support, structure_map
+
+    n_rf, n_motors = sizes
+    cp = np.array([[0, 0, 1], [1, 1, 2], [0, 2, 3], [1, 0, 2]])
+    for fn in (structure_map, coupling_support):
+        with pytest.raises(ValueError, match=rf"n_rf = {n_rf} RFs, n_motors = {n_motors} saccades .* GiB"):
+            fn(cp, n_rf, n_motors)
+
+
+def test_connected_components_past_the_memory_is_a_value_error_giving_the_size():
+    for n in (10**9, 10**12):
+        if 128 * n > _budget_gib() * 2**30:
+            want = f"n_nodes = {n} nodes would take {128 * n / 2**30:.4g} GiB"
+            with pytest.raises(ValueError, match=re.escape(want)):
+                connected_components(n, [(0, 1)])
+
+
+# --------------------------------------------------------------------- item 21: bad values refused
+def test_argmax_couplings_refuses_a_min_score_that_is_not_a_finite_number():
+    from sensorimotor_jax.visual_field import argmax_couplings
+
+    score = np.random.default_rng(0).random((2, 3, 3))
+    for bad in (np.nan, np.inf, -np.inf, "0.1", True):
+        with pytest.raises(ValueError, match="min_score must be a finite number"):
+            argmax_couplings(score, min_score=bad)
+    cp, w = argmax_couplings(score, min_score=0.5)  # a finite threshold still works
+    best = score.max(axis=2)
+    assert len(cp) == int((best > 0.5).sum()) and np.all(w > 0.5)
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, None])
+def test_structure_map_refuses_max_rounds_below_one(bad):
+    from sensorimotor_jax.visual_field import structure_map
+
+    cp = np.array([[0, 0, 1], [1, 1, 2], [0, 2, 3], [1, 0, 2]])
+    with pytest.raises(ValueError, match="max_rounds must be an integer >= 1"):
+        structure_map(cp, 4, 2, max_rounds=bad)
+
+
+def test_feature_groups_refuses_bad_shuffles_and_levels():
+    counts, protos, sensor, saccades = _world()
+    m = feature_matches(counts, protos, sensor, LAYOUT, saccades)
+    for bad in (-1, 0, 2.5, True):
+        with pytest.raises(ValueError, match="n_shuffles must be an integer >= 1"):
+            feature_groups(m, LAYOUT, n_shuffles=bad)
+    for bad in (np.nan, np.inf, "127"):
+        with pytest.raises(ValueError, match="level must be a finite number"):
+            feature_groups(m, LAYOUT, level=bad)
+    feature_groups(m, LAYOUT, n_shuffles=1, level=100)
+
+
+@pytest.mark.parametrize("n_nodes", [-1, 2.0, True, None])
+def test_connected_components_refuses_a_bad_number_of_nodes(n_nodes):
+    with pytest.raises(ValueError, match="n_nodes must be an integer >= 0"):
+        connected_components(n_nodes, np.zeros((0, 2), np.int64))
+
+
+def test_connected_components_refuses_fractional_or_misshapen_edges():
+    with pytest.raises(ValueError, match="integer node indices"):
+        connected_components(4, np.array([[0.0, 1.7]]))
+    with pytest.raises(ValueError, match=r"shape \(E, 2\)"):
+        connected_components(4, np.array([[0, 1, 2]]))
+    np.testing.assert_array_equal(connected_components(0, []), np.zeros(0, np.int64))
