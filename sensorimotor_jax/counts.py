@@ -58,6 +58,9 @@ __all__ = [
 BACKENDS = ("auto", "numba", "onehot", "scatter")
 _CARRY_BITS = 30
 _CARRY_LIMIT = 1 << _CARRY_BITS
+# A cell holds high * 2^30 + low with int32 words: below 2^61. restore takes at most 2^60, which
+# leaves 2^60 (about 1.2e18) transitions of room; a concrete update that would carry past it raises.
+_MAX_RESTORE = 1 << 60
 _ONEHOT_MAX_T = 1 << 24  # float32 accumulation is exact below this many rows
 _SCATTER_BLOCK = 2048  # saccades per scatter step (bounds the index buffer)
 _NUMBA_BLOCK = 1 << 16  # saccades per numba call (its index buffers stay small and warm)
@@ -658,7 +661,8 @@ class Counter:
 
         Raises:
           ValueError: as :func:`validate_transitions`, for a total weight of 2^30 or more,
-            and for the numba kernel under a trace.
+            for a cell whose total has reached 2^61 (see :meth:`restore`), and for the numba
+            kernel under a trace.
         """
         padded = n_valid is not None and n_valid < int(pre.shape[0])
         if padded and (validate or weight is not None or n_valid < 0):
@@ -698,7 +702,13 @@ class Counter:
             return CountsState(s.low & (_CARRY_LIMIT - 1), s.high + (s.low >> _CARRY_BITS), xp.zeros((), xp.int32))
 
         if not traced:
-            return carry(state) if int(state.since_carry) + total >= _CARRY_LIMIT else state
+            if int(state.since_carry) + total < _CARRY_LIMIT:
+                return state
+            xp = np if isinstance(state.low, np.ndarray) else jnp
+            if bool(xp.any(state.high > _INT32_MAX - (state.low >> _CARRY_BITS))):  # the high word would wrap
+                raise ValueError("a total has reached 2^61, past what the int32 high words of CountsState carry; "
+                                 "totals must stay below 2^61 (restore takes at most 2^60).")
+            return carry(state)
         need = state.since_carry + jnp.minimum(total, _CARRY_LIMIT - 1) >= _CARRY_LIMIT  # no int32 overflow
         return jax.lax.cond(need, carry, lambda s: CountsState(*(jnp.asarray(v) for v in s)), state)
 
@@ -717,15 +727,21 @@ class Counter:
         return low + (int(np.sum(host_array(state.high[:, :n0, :n0]), dtype=np.int64)) << _CARRY_BITS)
 
     def restore(self, total: np.ndarray) -> CountsState:
-        """A state holding given (Q, S, S) integer totals, in [0, 2^61) (to resume a run)."""
+        """A state holding given (Q, S, S) integer totals, in [0, 2^60] (to resume a run).
+
+        A state holds totals below 2^61 (its int32 high words); the bound 2^60 leaves room for
+        2^60 more transitions. Past 2^61 the next carry raises a ValueError instead of wrapping
+        (under ``jit`` it cannot be checked).
+        """
         total = np.asarray(total)
         if total.ndim != 3 or total.shape != self.shape:
             raise ValueError(f"total must have shape (Q, S, S) = {self.shape}; got {total.shape}.")
         if not _is_int_dtype(total.dtype):
             raise ValueError(f"total must be an integer array; got dtype {total.dtype}.")
-        if total.size and (int(total.min()) < 0 or int(total.max()) >= 2**61):
-            bad = tuple(int(i) for i in np.argwhere((total < 0) | (total >= 2**61))[0])
-            raise ValueError(f"total{list(bad)} = {int(total[bad])} is not a count in [0, 2^61).")
+        if total.size and (int(total.min()) < 0 or int(total.max()) > _MAX_RESTORE):
+            bad = tuple(int(i) for i in np.argwhere((total < 0) | (total > _MAX_RESTORE))[0])
+            raise ValueError(f"total{list(bad)} = {int(total[bad])} is not a count in [0, 2^60] (a state holds "
+                             f"totals below 2^61; 2^60 leaves room for 2^60 more transitions).")
         total = total.astype(np.int64)
         state = self.init()
         low = (total & (_CARRY_LIMIT - 1)).astype(np.int32)

@@ -546,7 +546,7 @@ def test_total_and_restore_round_trip_past_2_31(backend, rng):
     again = c.update(again, pre, post, motor, weight=weight)
     np.testing.assert_array_equal(c.total(again), base + 5 * one)
     top = np.zeros(c.shape, np.int64)  # the largest total restore takes
-    top[1, 2, 3] = 2**61 - 1
+    top[1, 2, 3] = 2**60
     np.testing.assert_array_equal(c.total(c.restore(top)), top)
 
 
@@ -617,7 +617,7 @@ def test_total_past_2_31_numba():
 
 def test_scatter_refuses_tables_past_its_int32_index():
     with pytest.raises(ValueError, match="2\\^30 cells"):
-        counter([40_000, 40_000], 2, backend="scatter").init()
+        counter([20_000, 20_000], 1, backend="scatter").init()  # 12.8 GB: past the index, not the memory
     with pytest.raises(ValueError, match="2\\^30 cells"):  # 2^30: dropped entries need room past the table
         counter([2**14, 2**14], 1, backend="scatter").init()
     with pytest.raises(ValueError, match="2\\^30 cells"):

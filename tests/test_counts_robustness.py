@@ -452,7 +452,7 @@ def test_transitions_near_2_31_are_refused_without_allocating():
     "total, match",
     [
         (np.full((1, 2, 2), -1, np.int64), r"total\[0, 0, 0\] = -1 is not a count"),
-        (np.full((1, 2, 2), 2**62, np.int64), r"is not a count in \[0, 2\^61\)"),
+        (np.full((1, 2, 2), 2**62, np.int64), r"is not a count in \[0, 2\^60\]"),
         (np.zeros((1, 2, 3), np.int64), "total must have shape"),
         (np.zeros((1, 2, 2), np.float64), "total must be an integer array"),
     ],
@@ -464,12 +464,12 @@ def test_restore_refuses_bad_totals(total, match, backend):
 
 
 def test_restore_counts_saccades_past_int64_sums():
-    """2^60 in each of 8 cells sums past int64: the number of saccades still comes out exact."""
-    total = np.full((2, 2, 2), 2**60, np.int64)
-    total[0, 0, 0] += 7
-    total[1, 1, 1] += 9
-    c = counter((2,), 2, backend="scatter")
-    assert c.n_seen(c.restore(total)) == 8 * 2**60 + 16
+    """Near 2^60 in each of 16 cells sums past int64: the number of saccades still comes out exact."""
+    total = np.full((4, 2, 2), 2**60, np.int64)
+    total[0, 0, 0] -= 7
+    total[1, 1, 1] -= 9
+    c = counter((2,), 4, backend="scatter")
+    assert c.n_seen(c.restore(total)) == 16 * 2**60 - 16
 
 
 def test_default_backend_is_scatter_without_numba(monkeypatch):

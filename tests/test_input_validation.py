@@ -164,3 +164,50 @@ def test_connected_components_refuses_fractional_or_misshapen_edges():
     with pytest.raises(ValueError, match=r"shape \(E, 2\)"):
         connected_components(4, np.array([[0, 1, 2]]))
     np.testing.assert_array_equal(connected_components(0, []), np.zeros(0, np.int64))
+
+
+# --------------------------------------------------------------------- item 6: the range of Counter.restore
+@pytest.mark.parametrize("backend", ["numba", "onehot", "scatter"])
+def test_restore_near_2_61_is_refused_instead_of_wrapping(backend):
+    """Issue 19's repro: restore(2^61 - 1) then 2^30 more transitions wrapped to -2.3e18 (the int32
+    high word). restore now takes at most 2^60, and from there 2^30 more transitions count exactly."""
+    from sensorimotor_jax.counts import counter
+
+    c = counter((2,), 1, backend=backend)
+    one = (np.zeros((1, 1), np.int32), np.zeros((1, 1), np.int32), np.zeros(1, np.int32))
+    for top in (2**61 - 1, 2**60 + 1):
+        total = np.zeros(c.shape, np.int64)
+        total[0, 0, 0] = top
+        with pytest.raises(ValueError, match=r"not a count in \[0, 2\^60\]"):
+            c.restore(total)
+    total = np.zeros(c.shape, np.int64)
+    total[0, 0, 0] = 2**60
+    state = c.restore(total)
+    for w in (2**30 - 1, 1, 2**29):  # three updates: a carry on the second and on the third
+        state = c.update(state, *one, weight=np.array([w], np.int64))
+    want = total.copy()
+    want[0, 0, 0] += 2**30 + 2**29
+    np.testing.assert_array_equal(c.total(state), want)
+    assert c.n_seen(state) == 2**60 + 2**30 + 2**29
+
+
+@pytest.mark.parametrize("backend", ["numba", "onehot", "scatter"])
+def test_a_carry_past_2_61_raises_instead_of_wrapping(backend):
+    """A state grown (here built by hand) to 2^61 raises on the carry that would wrap its high word."""
+    import jax.numpy as jnp
+
+    from sensorimotor_jax.counts import CountsState, counter
+
+    c = counter((2,), 1, backend=backend)
+    xp = np if backend == "numba" else jnp
+    low = np.zeros(c.shape, np.int32)
+    high = np.zeros(c.shape, np.int32)
+    low[0, 1, 1], high[0, 1, 1] = 2**30, 2**31 - 1  # (2^31 - 1) 2^30 + 2^30 = 2^61
+    state = CountsState(xp.asarray(low), xp.asarray(high), xp.asarray(np.int32(2**30 - 1)))
+    one = (np.ones((1, 1), np.int32), np.ones((1, 1), np.int32), np.zeros(1, np.int32))
+    assert c.total(state)[0, 1, 1] == 2**61
+    with pytest.raises(ValueError, match="reached 2\\^61"):
+        c.update(state, *one)
+    low[0, 1, 1] = 2**30 - 1  # one below: the carry fits
+    state = CountsState(xp.asarray(low), xp.asarray(high), xp.asarray(np.int32(2**30 - 1)))
+    assert c.total(c.update(state, *one))[0, 1, 1] == 2**61
