@@ -63,7 +63,25 @@ def _check_points(x, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be an (n, k) array with n >= 2 points; got shape {arr.shape}.")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} holds NaN or infinite values; pass finite coordinates.")
-    return arr
+    return _unit_scale(arr)
+
+
+_SCALE_WINDOW = (2.0**-32, 2.0**32)
+
+
+def _unit_scale(x: np.ndarray) -> np.ndarray:
+    """``x`` as is when its largest |value| lies in [2^-32, 2^32], else times the power of two
+    that brings it into [0.5, 1) (exact).
+
+    Every score here is invariant to a scale of either argument. Past that window, squares
+    would overflow or underflow (from about 1e150 or 1e-150) and a least-squares design
+    [x, 1] would lose x's columns to the rank cut-off (from about 1e13 or 1e-13); inside it,
+    the scores are computed from the input itself, as before.
+    """
+    top = float(np.max(np.abs(x)))
+    if top == 0.0 or _SCALE_WINDOW[0] <= top <= _SCALE_WINDOW[1]:
+        return x
+    return np.ldexp(x, -int(np.frexp(top)[1]))
 
 
 def _check_pair(true, estimate, same_width: bool) -> tuple[np.ndarray, np.ndarray]:
