@@ -180,7 +180,8 @@ def predictive_block(
     for name, v, n in (("q", q, counts.shape[0]), ("a", a, len(n_states)), ("b", b, len(n_states))):
         if not (name == "q" and traced_q) and not 0 <= _as_int(v, name) < n:
             raise ValueError(f"{name} = {v} is out of range [0, {n}).")
-    a, b = int(a), int(b)
+    q = q if traced_q else _as_int(q, "q")  # 1.0 indexes as 1
+    a, b = _as_int(a, "a"), _as_int(b, "b")
     off = np.concatenate([[0], np.cumsum(n_states)])
     block = counts[q, off[a] : off[a + 1], off[b] : off[b + 1]]
     _check_values(block[None], (0 if traced_q else int(q), int(off[a]), int(off[b])))

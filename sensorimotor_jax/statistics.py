@@ -320,11 +320,17 @@ def benjamini_yekutieli(
 
     Returns:
       bool array of the shape of ``p_values``.
+
+    Raises:
+      ValueError: for p-values that are not real numbers in [0, 1], ``alpha`` outside (0, 1),
+        or a ``tested`` that is not a bool array of their shape.
     """
     if not isinstance(alpha, jax.core.Tracer) and not 0.0 < float(alpha) < 1.0:
         raise ValueError(f"alpha must be in (0, 1); got {alpha!r}.")
     if not isinstance(p_values, jax.core.Tracer):
         host = np.asarray(p_values)
+        if host.dtype.kind not in "iuf":
+            raise ValueError(f"p_values must be a real (integer or float) array; got dtype {host.dtype}.")
         bad = ~((host >= 0) & (host <= 1))  # NaN too
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])

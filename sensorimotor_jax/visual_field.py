@@ -56,6 +56,9 @@ __all__ = [
 def _check_points(x, name: str) -> np.ndarray:
     """(n, k) finite float64 copy of ``x``; ValueError otherwise."""
     try:
+        kind = np.asarray(x).dtype.kind
+        if kind not in "iufO":  # complex would lose its imaginary part, bool and text are no coordinates
+            raise TypeError(kind)
         arr = np.array(x, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name} must be an (n, k) array of numbers; got {type(x).__name__}.") from err
@@ -97,7 +100,7 @@ def _standardise(x: np.ndarray, name: str) -> np.ndarray:
     """Centred, with unit Frobenius norm (as scipy.spatial.procrustes); ValueError if all points coincide."""
     c = x - x.mean(axis=0)
     norm = np.linalg.norm(c)
-    if not norm > 0:
+    if not norm > 0 or not np.any(x != x[0]):  # equal rows leave the mean's rounding in c
         raise ValueError(f"{name} must contain more than one distinct point.")
     return c / norm
 

@@ -6,6 +6,8 @@ number or another exception. Whether an input is valid is decided here, from the
 contract, independently of the code under test.
 """
 
+import inspect
+
 import jax
 import numpy as np
 import pytest
@@ -13,7 +15,9 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from sensorimotor_jax.counts import counter, transition_counts
-from sensorimotor_jax.information import normalized_mutual_information, predictive_model
+from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
+from sensorimotor_jax.statistics import benjamini_yekutieli
+from sensorimotor_jax.visual_field import procrustes_disparity
 
 BACKENDS = ("numba", "scatter", "onehot")
 # Few shapes, so that the jitted kernels compile a bounded number of programs.
@@ -370,3 +374,270 @@ def test_information_is_exact_or_refuses(table, which):
     # float32 against float64: ~1e-7 per operation. These tables stay below 2^24 per cell and a
     # ratio of 1000 between cells; more skewed tables lose more digits in float32.
     np.testing.assert_allclose(out, ref, atol=2e-6 if which == "nmi" else 1e-6, rtol=0)
+
+
+def _whole_counts(x) -> bool:
+    """Whether every cell is a count: a whole number in [0, 2^63), of an integer or float dtype."""
+    if x.dtype.kind not in "iuf":
+        return False
+    v = x.astype(object).ravel() if x.dtype.kind in "iu" else x.astype(np.float64).ravel()
+    if x.dtype.kind == "f":
+        return bool(np.all(np.isfinite(v) & (v == np.floor(v)) & (v >= 0) & (v < 2.0**63)))
+    return all(0 <= int(c) < 2**63 for c in v)
+
+
+@SETTINGS
+@given(table=count_tables(), data=st.data())
+def test_predictive_block_is_exact_or_refuses(table, data):
+    """Only block (q, a, b) is read, so only its cells must be counts; sizes, shape and dtype as the table's."""
+    counts, n_states, _ = table
+    good_sizes = isinstance(n_states, tuple) and bool(n_states) and all(_is_size(n) and n > 0 for n in n_states)
+    sizes = n_states if good_sizes else (1,)
+    q_top = counts.shape[0] - 1 if counts.ndim == 3 else 0
+    q = data.draw(st.sampled_from([0, q_top] if not _coin(data.draw, 0.2) else [-1, q_top + 1, 0.0, 0.5, True]))
+    a = data.draw(st.sampled_from([0, len(sizes) - 1] if not _coin(data.draw, 0.1) else [len(sizes), -1]))
+    b = data.draw(st.sampled_from([0, len(sizes) - 1] if not _coin(data.draw, 0.1) else [len(sizes), 1.0]))
+    valid = good_sizes and counts.ndim == 3 and counts.shape[1:] == (sum(sizes),) * 2 and counts.dtype.kind in "iuf"
+    index_ok = (not isinstance(q, bool) and float(q).is_integer() and 0 <= q < counts.shape[0]
+                and 0 <= a < len(sizes) and 0 <= b < len(sizes))
+    valid = valid and index_ok
+    if valid:
+        q, a, b = int(q), int(a), int(b)
+        edges = np.concatenate([[0], np.cumsum(n_states)])
+        cells = counts[q, edges[a] : edges[a + 1], edges[b] : edges[b + 1]]
+        valid = _whole_counts(cells)
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            predictive_block(counts, q, a, b, n_states=n_states)
+        return
+    want = ref_predictive(counts.astype(np.float64), n_states)[q, edges[a] : edges[a + 1], edges[b] : edges[b + 1]]
+    np.testing.assert_allclose(np.asarray(predictive_block(counts, q, a, b, n_states=n_states), np.float64), want,
+                               atol=1e-6, rtol=0)
+
+
+# --------------------------------------------------------------------- statistics and scores
+P_GRID = [0.0, 1 / 1024, 1 / 64, 0.03125, 0.25, 0.5, 1.0]  # exact in float32
+BAD_P = [-0.5, 1.5, np.nan, np.inf]
+
+
+@SETTINGS
+@given(data=st.data())
+def test_benjamini_yekutieli_is_exact_or_refuses(data):
+    shape = data.draw(st.sampled_from([(0,), (1,), (5,), (2, 3)]))
+    size = int(np.prod(shape))
+    p = np.asarray(data.draw(st.lists(st.sampled_from(P_GRID), min_size=size, max_size=size)), np.float64)
+    dtype = data.draw(st.sampled_from([np.float64, np.float32, np.float16, np.int64] if not _coin(data.draw, 0.15)
+                                      else [np.bool_, np.complex64, object]))
+    if size and _coin(data.draw, 0.15):
+        p[data.draw(st.integers(0, size - 1))] = data.draw(st.sampled_from(BAD_P))
+    if np.dtype(dtype).kind in "iub":
+        p = np.round(np.nan_to_num(p, nan=-1.0, posinf=2.0, neginf=-1.0))
+    p = p.astype(dtype).reshape(shape)
+    # The contract, on the array as passed: real numbers in [0, 1].
+    valid = p.dtype.kind in "iuf" and bool(np.all((p.astype(np.float64) >= 0) & (p.astype(np.float64) <= 1)))
+    alpha = data.draw(st.sampled_from([0.01, 0.05, 0.2] if not _coin(data.draw, 0.15) else [0.0, 1.0, -0.1, np.nan]))
+    valid &= 0 < alpha < 1
+    tested = None
+    if data.draw(st.booleans()):
+        tested = np.asarray(data.draw(st.lists(st.booleans(), min_size=size, max_size=size)), bool).reshape(shape)
+        if _coin(data.draw, 0.1):
+            tested = tested.astype(np.int8) if data.draw(st.booleans()) else np.ones(size + 1, bool)
+            valid = False
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            benjamini_yekutieli(p, alpha=alpha, tested=tested)
+        return
+    got = np.asarray(benjamini_yekutieli(p, alpha=alpha, tested=tested))
+    # Reference: the step-up rule in float64 over the tested p-values.
+    keep = np.ones(shape, bool) if tested is None else tested
+    flat, use = p.astype(np.float64).ravel(), keep.ravel()
+    m = int(use.sum())
+    want = np.zeros(size, bool)
+    if m:
+        c_m = np.sum(1.0 / np.arange(1, m + 1))
+        order = np.sort(flat[use])
+        ok = [k for k in range(1, m + 1) if order[k - 1] <= k * alpha / (m * c_m)]
+        if ok:
+            want = use & (flat <= order[max(ok) - 1])
+    # float32 thresholds can differ from float64 ones only for p within 1e-6 of k alpha / (m c(m)).
+    near = [abs(order[k - 1] - k * alpha / (m * c_m)) < 1e-6 for k in range(1, m + 1)] if m else []
+    if not any(near):
+        np.testing.assert_array_equal(got.ravel(), want)
+
+
+@st.composite
+def point_pairs(draw):
+    """(true, estimate, valid): (n, k) points, maybe of a bad shape, dtype or value."""
+    n = draw(st.sampled_from([1, 2, 3, 6]))
+    k = draw(st.sampled_from([1, 2, 3]))
+    rng = np.random.default_rng(draw(st.integers(0, 2**16)))
+    t = rng.normal(size=(n, k)) * 10.0 ** draw(st.sampled_from([-300, -20, 0, 20, 300]))
+    e = rng.normal(size=(n, k)) * 10.0 ** draw(st.sampled_from([-300, 0, 300]))
+    valid = n >= 2
+    change = draw(st.sampled_from(["none"] * 5 + ["nan", "inf", "shape", "width", "coincide", "complex", "text"]))
+    if change in ("nan", "inf"):
+        e[draw(st.integers(0, n - 1)), 0] = np.nan if change == "nan" else np.inf
+        valid = False
+    elif change == "shape":
+        e, valid = e[:-1], False
+    elif change == "width":
+        e, valid = np.concatenate([e, e[:, :1]], axis=1), False
+    elif change == "coincide":
+        t, valid = np.broadcast_to(t[:1], t.shape).copy(), False
+    elif change == "complex":
+        e, valid = e + 1j, False
+    elif change == "text":
+        e, valid = np.full(e.shape, "x"), False
+    return t, e, valid
+
+
+@SETTINGS
+@given(case=point_pairs())
+def test_procrustes_disparity_is_exact_or_refuses(case):
+    import scipy.spatial
+
+    t, e, valid = case
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            procrustes_disparity(t, e)
+        return
+    scale = lambda x: x / np.max(np.abs(x))  # noqa: E731 (scipy squares its input: unit scale first)
+    want = scipy.spatial.procrustes(scale(t), scale(e))[2] if np.ptp(e, axis=0).any() else 1.0
+    assert abs(procrustes_disparity(t, e) - want) < 1e-12
+
+
+# --------------------------------------------------------------------- feature_matches
+FM_LAYOUT = None
+
+
+def _fm_layout():
+    global FM_LAYOUT
+    if FM_LAYOUT is None:
+        from sensorimotor_jax.retina import RetinaLayout
+
+        FM_LAYOUT = RetinaLayout(grid=3, rf_size=4, decimation=(1, 2), n_states=(3, 2))
+    return FM_LAYOUT
+
+
+@st.composite
+def feature_inputs(draw):
+    """(counts, prototypes, sensor, saccades, valid) for a small layout, maybe corrupted."""
+    from sensorimotor_jax.retina import saccade_set
+    from sensorimotor_jax.sensor import Sensor
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(draw(st.integers(0, 2**16)))
+    r = lay.size_px
+    beta = rng.uniform(0.0, 255.0, (r, r))
+    alpha = rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))
+    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
+                 for l in range(lay.n_layers))
+    saccades = saccade_set(lay)
+    s = lay.total_states
+    counts = rng.integers(0, 4, (len(saccades), s, s)) * (rng.random((len(saccades), s, 1)) < 0.8)
+    protos = [rng.uniform(0, 255, (len(lay.rfs_of_layer[l]), lay.n_states[l], lay.layer_dim(l)))
+              for l in range(lay.n_layers)]
+    valid = True
+    dtype = draw(st.sampled_from([np.int64, np.int32, np.uint8, np.float32, np.float64, np.bool_, np.complex64,
+                                  object]))
+    counts = counts.astype(dtype)
+    valid &= np.dtype(dtype).kind in "iuf"
+    change = draw(st.sampled_from(["none"] * 6 + ["cell", "proto", "proto_dtype", "shape", "saccades"]))
+    if change == "cell" and np.dtype(dtype).kind in "fi":
+        bad = draw(st.sampled_from(BAD_CELLS if np.dtype(dtype).kind == "f" else [-1]))
+        counts[tuple(draw(st.integers(0, d - 1)) for d in counts.shape)] = bad
+        valid = False
+    elif change == "proto":
+        layer = draw(st.integers(0, lay.n_layers - 1))
+        protos[layer][0, 0, draw(st.integers(0, lay.layer_dim(layer) - 1))] = draw(
+            st.sampled_from([np.nan, np.inf, -np.inf]))
+        valid = False
+    elif change == "proto_dtype":
+        protos[1] = protos[1].astype(draw(st.sampled_from([np.complex128, np.bool_, object])))
+        valid = False
+    elif change == "shape":
+        counts, valid = counts[:, :-1], False
+    elif change == "saccades":
+        saccades, valid = saccades + 0.5, False
+    return counts, tuple(protos), Sensor(alpha, beta, perm), saccades, valid
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=feature_inputs(), min_count=st.sampled_from([1, 2]))
+def test_feature_matches_is_exact_or_refuses(case, min_count):
+    from sensorimotor_jax.features import feature_matches, reduce_patches
+
+    counts, protos, sensor, saccades, valid = case
+    lay = _fm_layout()
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            feature_matches(counts, protos, sensor, lay, saccades, min_count=min_count)
+        return
+    m = feature_matches(counts, protos, sensor, lay, saccades, min_count=min_count)
+    # Reference: every coupled block by grid geometry, in (q, a) order; argmax / argmin by loops.
+    off, ns, c = lay.state_offsets, lay.rf_n_states, np.asarray(counts, np.float64)
+    pred, true, seen = [], [], []
+    for q, (dr, dc) in enumerate(saccades):
+        for a in range(lay.n_rf):
+            row, col = divmod(a, lay.grid)
+            if not (0 <= row + dr < lay.grid and 0 <= col + dc < lay.grid):
+                continue
+            b = (row + dr) * lay.grid + col + dc
+            k = max(lay.decimation[lay.layer_of_rf[a]], lay.decimation[lay.layer_of_rf[b]])
+            for i in range(ns[a]):
+                cells = c[q, off[a] + i, off[b] : off[b] + ns[b]]
+                pred.append(int(np.argmax(cells)))
+                seen.append(int(cells.sum()))
+                ra = reduce_patches(m.patches[a][i], k)
+                d = [np.sqrt(np.mean((ra - reduce_patches(m.patches[b][j], k)) ** 2)) for j in range(ns[b])]
+                true.append(int(np.argmin(d)))
+    np.testing.assert_array_equal(m.predicted, pred)
+    np.testing.assert_array_equal(m.true, true)
+    np.testing.assert_array_equal(m.row_count, seen)
+    np.testing.assert_array_equal(m.scored, np.asarray(seen) >= min_count)
+
+
+# --------------------------------------------------------------------- every public function
+# Public names that take no arrays: classes and constants, and functions of sizes, keys, configs
+# or layouts only. Every other name of __all__ must have a fuzz test above, in FUZZED.
+NO_ARRAYS = {
+    "BACKENDS", "BlockStatistics", "Counter", "CountsState", "ExperimentConfig", "KMeansState", "Readout",
+    "RetinaLayout", "RunOptions", "RunResult", "SearchPolicy", "SearchTrials", "Sensor",
+    "make_environments", "noise_environment", "squares_environment", "saccade_set", "run", "warmup",
+}
+FUZZED = {
+    "transition_counts": test_transition_counts_is_exact_or_refuses,
+    "counter": test_counter_update_is_exact_or_refuses,  # Counter.update's arrays
+    "normalized_mutual_information": test_information_is_exact_or_refuses,
+    "predictive_model": test_information_is_exact_or_refuses,
+    "predictive_block": test_predictive_block_is_exact_or_refuses,
+    "benjamini_yekutieli": test_benjamini_yekutieli_is_exact_or_refuses,
+    "procrustes_disparity": test_procrustes_disparity_is_exact_or_refuses,
+}
+# Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
+NOT_YET_FUZZED = {
+    "block_statistics", "continuity_map", "coupled_targets", "coupling_metrics", "decode_vector", "explore",
+    "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
+    "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_map",
+    "structure_metrics",
+}
+
+
+def test_every_public_name_is_fuzzed_or_takes_no_arrays():
+    import sensorimotor_jax
+
+    names = set(sensorimotor_jax.__all__)
+    assert not (NO_ARRAYS & set(FUZZED)) and not (NOT_YET_FUZZED & (NO_ARRAYS | set(FUZZED)))
+    missing = names - NO_ARRAYS - set(FUZZED) - NOT_YET_FUZZED
+    assert not missing, f"public names with no fuzz test: {sorted(missing)}; add one, or to NO_ARRAYS if no arrays"
+    stale = (NO_ARRAYS | set(FUZZED) | NOT_YET_FUZZED) - names
+    assert not stale, f"names no longer public: {sorted(stale)}"
+    for name in NO_ARRAYS:  # nothing that takes arrays hides here: classes, constants, or no array parameter
+        obj = getattr(sensorimotor_jax, name)  # (a PRNG key is no data array)
+        assert isinstance(obj, type | tuple) or not any(
+            ("Array" in str(p.annotation) or "ndarray" in str(p.annotation)) and p.name != "key"
+            for p in inspect.signature(obj).parameters.values()), name
