@@ -394,7 +394,8 @@ def test_predictive_block_is_exact_or_refuses(table, data):
     good_sizes = isinstance(n_states, tuple) and bool(n_states) and all(_is_size(n) and n > 0 for n in n_states)
     sizes = n_states if good_sizes else (1,)
     q_top = counts.shape[0] - 1 if counts.ndim == 3 else 0
-    q = data.draw(st.sampled_from([0, q_top] if not _coin(data.draw, 0.2) else [-1, q_top + 1, 0.0, 0.5, True]))
+    good_q, bad_q = [0, q_top, float(q_top)], [-1, q_top + 1, 0.5, True]
+    q = data.draw(st.sampled_from(good_q if not _coin(data.draw, 0.2) else bad_q))
     a = data.draw(st.sampled_from([0, len(sizes) - 1] if not _coin(data.draw, 0.1) else [len(sizes), -1]))
     b = data.draw(st.sampled_from([0, len(sizes) - 1] if not _coin(data.draw, 0.1) else [len(sizes), 1.0]))
     valid = good_sizes and counts.ndim == 3 and counts.shape[1:] == (sum(sizes),) * 2 and counts.dtype.kind in "iuf"
