@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
-from sensorimotor_jax.statistics import benjamini_yekutieli
+from sensorimotor_jax.statistics import benjamini_yekutieli, block_statistics
 from sensorimotor_jax.visual_field import procrustes_disparity
 
 BACKENDS = ("numba", "scatter", "onehot")
@@ -418,6 +418,48 @@ def test_predictive_block_is_exact_or_refuses(table, data):
 
 
 # --------------------------------------------------------------------- statistics and scores
+def ref_block_g(counts, n_states):
+    """(dof, g) per block in float64: (K_a - 1)(K_b - 1) over the observed states, 2 sum n log(n N / (n_i n_j))."""
+    counts = np.asarray(counts, np.float64)
+    edges = np.concatenate([[0], np.cumsum(n_states)])
+    a_n = len(n_states)
+    dof, g = np.zeros((counts.shape[0], a_n, a_n), np.int64), np.zeros((counts.shape[0], a_n, a_n))
+    for q in range(counts.shape[0]):
+        for a in range(a_n):
+            for b in range(a_n):
+                n = counts[q, edges[a] : edges[a + 1], edges[b] : edges[b + 1]]
+                rows, cols, total = n.sum(axis=1), n.sum(axis=0), n.sum()
+                dof[q, a, b] = max(int((rows > 0).sum()) - 1, 0) * max(int((cols > 0).sum()) - 1, 0)
+                if dof[q, a, b]:
+                    nz = n > 0
+                    with np.errstate(divide="ignore", invalid="ignore"):  # 0 / 0 off the observed cells
+                        g[q, a, b] = 2 * np.sum(n[nz] * np.log((n * total / np.outer(rows, cols))[nz]))
+    return dof, g
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(table=count_tables())
+def test_block_statistics_is_exact_or_refuses(table):
+    import scipy.stats
+
+    counts, n_states, valid = table
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            block_statistics(counts, n_states)
+        return
+    out = block_statistics(counts, n_states)
+    dof, g = ref_block_g(counts, n_states)
+    np.testing.assert_array_equal(np.asarray(out.dof), dof)
+    np.testing.assert_allclose(np.asarray(out.g, np.float64), g, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(out.nmi, np.float64), ref_nmi(counts.astype(np.float64), n_states),
+                               atol=2e-5, rtol=0)
+    want_p = np.where(dof > 0, scipy.stats.chi2.sf(np.asarray(out.g, np.float64), np.maximum(dof, 1)), 1.0)
+    np.testing.assert_allclose(np.asarray(out.p_value, np.float64), want_p, rtol=1e-4, atol=1e-6)
+    for field in out:
+        assert np.isfinite(np.asarray(field)).all()
+
+
 P_GRID = [0.0, 1 / 1024, 1 / 64, 0.03125, 0.25, 0.5, 1.0]  # exact in float32
 BAD_P = [-0.5, 1.5, np.nan, np.inf]
 
@@ -617,11 +659,12 @@ FUZZED = {
     "predictive_model": test_information_is_exact_or_refuses,
     "predictive_block": test_predictive_block_is_exact_or_refuses,
     "benjamini_yekutieli": test_benjamini_yekutieli_is_exact_or_refuses,
+    "block_statistics": test_block_statistics_is_exact_or_refuses,
     "procrustes_disparity": test_procrustes_disparity_is_exact_or_refuses,
 }
 # Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
 NOT_YET_FUZZED = {
-    "block_statistics", "continuity_map", "coupled_targets", "coupling_metrics", "decode_vector", "explore",
+    "continuity_map", "coupled_targets", "coupling_metrics", "decode_vector", "explore",
     "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
     "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_map",
     "structure_metrics",
