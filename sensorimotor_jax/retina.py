@@ -203,9 +203,17 @@ def coupled_targets(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
 
     Args:
       layout: the retina.
-      saccades: (Q, 2) content displacements from :func:`saccade_set`.
+      saccades: (Q, 2) integer content displacements from :func:`saccade_set`.
+
+    Raises:
+      ValueError: unless ``saccades`` is a (Q, 2) integer array.
     """
-    rc = layout.rf_rowcol[None, :, :] + np.asarray(saccades)[:, None, :]  # (Q, A, 2)
+    s = np.asarray(saccades)
+    if s.ndim != 2 or s.shape[1] != 2 or (s.size and s.dtype.kind not in "iu"):
+        raise ValueError(f"saccades must be a (Q, 2) integer array; got shape {s.shape}, dtype {s.dtype}.")
+    g = int(layout.grid)  # a displacement past the grid leaves it: clipping keeps every result, and int64 sums
+    s = np.minimum(s, np.uint64(g)).astype(np.int64) if s.dtype.kind == "u" else np.clip(s.astype(np.int64), -g, g)
+    rc = layout.rf_rowcol[None, :, :] + s[:, None, :]  # (Q, A, 2)
     inside = ((rc >= 0) & (rc < layout.grid)).all(axis=-1)
     b = rc[..., 0] * layout.grid + rc[..., 1]
     return np.where(inside, b, -1).astype(np.int32)

@@ -644,6 +644,34 @@ def test_feature_matches_is_exact_or_refuses(case, min_count):
     np.testing.assert_array_equal(m.scored, np.asarray(seen) >= min_count)
 
 
+@SETTINGS
+@given(data=st.data())
+def test_coupled_targets_is_exact_or_refuses(data):
+    from sensorimotor_jax.retina import coupled_targets
+
+    lay = _fm_layout()
+    q = data.draw(st.sampled_from([0, 1, 4]))
+    dtype = data.draw(st.sampled_from(INT_DTYPES if not _coin(data.draw, 0.15) else OTHER_DTYPES))
+    shape = (q, 2) if not _coin(data.draw, 0.1) else data.draw(st.sampled_from([(q,), (q, 3), (1, q, 2)]))
+    saccades = data.draw(int_arrays(shape, 4, dtype, p_edge=0.3))
+    narrow = np.dtype(dtype).kind == "i" or (np.dtype(dtype).kind == "u" and np.dtype(dtype).itemsize < 8)
+    if narrow and _coin(data.draw, 0.5):  # negative displacements too (int64 may wrap: the array is the input)
+        saccades = saccades.astype(np.int64) - 2
+    valid = saccades.ndim == 2 and saccades.shape[1] == 2 and (saccades.dtype.kind in "iu" or saccades.size == 0)
+    event("valid" if valid else "refused")
+    if not valid:
+        with pytest.raises(ValueError):
+            coupled_targets(lay, saccades)
+        return
+    want = np.full((len(saccades), lay.n_rf), -1)
+    for k, (dr, dc) in enumerate(saccades.astype(object)):  # Python ints: no wrap
+        for a in range(lay.n_rf):
+            r, c = divmod(a, lay.grid)
+            if 0 <= r + dr < lay.grid and 0 <= c + dc < lay.grid:
+                want[k, a] = (r + dr) * lay.grid + c + dc
+    np.testing.assert_array_equal(coupled_targets(lay, saccades), want)
+
+
 # --------------------------------------------------------------------- every public function
 # Public names that take no arrays: classes and constants, and functions of sizes, keys, configs
 # or layouts only. Every other name of __all__ must have a fuzz test above, in FUZZED.
@@ -661,10 +689,11 @@ FUZZED = {
     "benjamini_yekutieli": test_benjamini_yekutieli_is_exact_or_refuses,
     "block_statistics": test_block_statistics_is_exact_or_refuses,
     "procrustes_disparity": test_procrustes_disparity_is_exact_or_refuses,
+    "coupled_targets": test_coupled_targets_is_exact_or_refuses,
 }
 # Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
 NOT_YET_FUZZED = {
-    "continuity_map", "coupled_targets", "coupling_metrics", "decode_vector", "explore",
+    "continuity_map", "coupling_metrics", "decode_vector", "explore",
     "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
     "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_map",
     "structure_metrics",
