@@ -672,6 +672,68 @@ def test_coupled_targets_is_exact_or_refuses(data):
     np.testing.assert_array_equal(coupled_targets(lay, saccades), want)
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_structure_map_is_exact_or_refuses(data):
+    """All true couplings of a grid: positions exactly an affine image of it. Other valid couplings:
+    a map or a ValueError (they may fix no layout). Malformed input: a ValueError."""
+    from sensorimotor_jax.retina import coupled_targets, saccade_set
+    from sensorimotor_jax.visual_field import affine_disparity, structure_map
+
+    lay = _fm_layout()
+    sac = saccade_set(lay)
+    tgt = coupled_targets(lay, sac)
+    true = np.array([[(q, a, int(tgt[q, a])) for a in range(lay.n_rf) if tgt[q, a] >= 0] for q in range(len(sac))],
+                    dtype=object)
+    cp = np.asarray([row for rows in true for row in rows], np.int64)
+    n_rf, n_motors, weights, max_rounds = lay.n_rf, len(sac), None, 20
+    complete, valid = True, True
+    change = data.draw(st.sampled_from(["none"] * 3 + ["drop", "wrong", "dtype", "range", "weights", "sizes",
+                                                       "rounds", "shape"]))
+    if change == "drop":
+        keep = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(cp), max_size=len(cp))), bool)
+        cp, complete = cp[keep], keep.all()
+    elif change == "wrong":
+        cp[data.draw(st.integers(0, len(cp) - 1)), 2] = data.draw(st.integers(0, lay.n_rf - 1))
+        complete = False
+    elif change == "dtype":
+        cp = cp.astype(data.draw(st.sampled_from([np.float64, np.int32, np.uint8, np.bool_, np.complex64])))
+        if cp.dtype.kind == "f":
+            cp[0, 0] += 0.5
+        valid = cp.dtype.kind in "iu"
+    elif change == "range":
+        cp[data.draw(st.integers(0, len(cp) - 1)), data.draw(st.integers(0, 2))] = data.draw(
+            st.sampled_from([-1, lay.n_rf + len(sac), 2**40]))
+        valid = False
+    elif change == "weights":
+        weights = np.ones(len(cp))
+        weights[data.draw(st.integers(0, len(cp) - 1))] = data.draw(st.sampled_from([np.nan, -1.0, np.inf]))
+        valid = False
+    elif change == "sizes":
+        n_rf, n_motors = data.draw(st.sampled_from([(0, n_motors), (n_rf, -1), (2.0, n_motors), (n_rf, True)]))
+        valid = False
+    elif change == "rounds":
+        max_rounds, valid = data.draw(st.sampled_from([0, -1, 2.5, None])), False
+    elif change == "shape":
+        cp, valid = cp[:, :2], False
+    event(change if not valid else ("exact" if complete else "valid"))
+    if not valid:
+        with pytest.raises(ValueError):
+            structure_map(cp, n_rf, n_motors, weights, max_rounds=max_rounds)
+        return
+    try:
+        m = structure_map(cp, n_rf, n_motors, weights, max_rounds=max_rounds)
+    except ValueError:
+        assert not complete  # every true coupling fixes the layout
+        return
+    assert m.positions.shape == (lay.n_rf, 2) and np.isfinite(m.positions).all()
+    assert m.inliers.shape == (len(cp),) and m.placed.shape == (lay.n_rf,)
+    if complete:
+        centres = lay.rf_rowcol.astype(np.float64)
+        assert m.placed.all() and m.inliers.all()
+        assert affine_disparity(centres, m.positions) < 1e-20
+
+
 # --------------------------------------------------------------------- every public function
 # Public names that take no arrays: classes and constants, and functions of sizes, keys, configs
 # or layouts only. Every other name of __all__ must have a fuzz test above, in FUZZED.
@@ -690,13 +752,13 @@ FUZZED = {
     "block_statistics": test_block_statistics_is_exact_or_refuses,
     "procrustes_disparity": test_procrustes_disparity_is_exact_or_refuses,
     "coupled_targets": test_coupled_targets_is_exact_or_refuses,
+    "structure_map": test_structure_map_is_exact_or_refuses,
 }
 # Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
 NOT_YET_FUZZED = {
     "continuity_map", "coupling_metrics", "decode_vector", "explore",
     "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
-    "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_map",
-    "structure_metrics",
+    "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_metrics",
 }
 
 
