@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from sensorimotor_jax._checks import is_integer, is_real
 from sensorimotor_jax.environment import FIELD_SIDE, field_pixels
 from sensorimotor_jax.retina import RetinaLayout
 
@@ -245,7 +246,20 @@ def decode_vector(
 
     Returns:
       (rf_size, rf_size) float64 image in [0, 255].
+
+    Raises:
+      ValueError: for an ``rf`` outside [0, A), a ``vector`` that is not a finite real (d,)
+        array, or a ``min_abs_alpha`` that is not a finite number > 0.
     """
+    if not is_integer(rf) or not 0 <= rf < layout.n_rf:
+        raise ValueError(f"rf must be an integer in [0, {layout.n_rf}); got {rf!r}.")
+    if not is_real(min_abs_alpha) or min_abs_alpha <= 0:
+        raise ValueError(f"min_abs_alpha must be a finite number > 0; got {min_abs_alpha!r}.")
+    vec = np.asarray(vector)
+    d = layout.layer_dim(int(layout.layer_of_rf[rf]))
+    if vec.shape != (d,) or vec.dtype.kind not in "iuf" or not np.isfinite(vec).all():
+        raise ValueError(f"vector must be a finite real ({d},) array, the sensory vector of RF {rf}; got shape "
+                         f"{vec.shape}, dtype {vec.dtype}{'' if vec.dtype.kind not in 'iuf' else ' (or NaN / inf)'}.")
     layer = int(layout.layer_of_rf[rf])
     pos = int(np.searchsorted(layout.rfs_of_layer[layer], rf))
     # Host-side on purpose: indexing device arrays with Python ints compiles per RF.
@@ -255,7 +269,7 @@ def decode_vector(
     beta = np.asarray(sensor.beta, np.float64)[px[:, 0], px[:, 1]]
     safe = np.where(np.abs(alpha) < min_abs_alpha, np.copysign(min_abs_alpha, alpha), alpha)
     raw = np.empty_like(alpha)
-    raw[perm] = np.clip((np.asarray(vector, np.float64) - beta) / safe, 0.0, 255.0)
+    raw[perm] = np.clip((vec.astype(np.float64) - beta) / safe, 0.0, 255.0)
     k = layout.decimation[layer]
     side = layout.rf_size // k
     return np.kron(raw.reshape(side, side), np.ones((k, k)))

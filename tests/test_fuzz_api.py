@@ -734,6 +734,53 @@ def test_structure_map_is_exact_or_refuses(data):
         assert affine_disparity(centres, m.positions) < 1e-20
 
 
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_decode_vector_is_exact_or_refuses(data):
+    """The vector an RF senses on a known patch (encoded here, by loops) decodes to that patch."""
+    from sensorimotor_jax.sensor import Sensor, decode_vector
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    r = lay.size_px
+    beta = rng.uniform(0.0, 255.0, (r, r))
+    alpha = rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))
+    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
+                 for l in range(lay.n_layers))
+    sensor = Sensor(alpha, beta, perm)
+    rf = data.draw(st.integers(0, lay.n_rf - 1))
+    layer = int(lay.layer_of_rf[rf])
+    k, side = lay.decimation[layer], lay.rf_size // lay.decimation[layer]
+    patch = np.kron(rng.uniform(1.0, 254.0, (side, side)), np.ones((k, k)))  # one value per sensed block
+    pos = int(np.searchsorted(lay.rfs_of_layer[layer], rf))
+    px = lay.sample_pixels(layer)[pos]
+    origin = lay.rf_rowcol[rf] * lay.rf_size
+    vector = np.array([alpha[tuple(px[j])] * patch[tuple(px[j] - origin)] + beta[tuple(px[j])]
+                       for j in perm[layer][pos]])
+    valid, min_abs_alpha = True, 0.05
+    change = data.draw(st.sampled_from(["none"] * 4 + ["rf", "nan", "shape", "dtype", "alpha"]))
+    if change == "rf":
+        rf, valid = data.draw(st.sampled_from([-1, lay.n_rf, 1.0, True, None])), False
+    elif change == "nan":
+        vector[data.draw(st.integers(0, len(vector) - 1))] = data.draw(st.sampled_from([np.nan, np.inf]))
+        valid = False
+    elif change == "shape":
+        vector, valid = data.draw(st.sampled_from([vector[:-1], vector[None], np.append(vector, 1.0)])), False
+    elif change == "dtype":
+        vector, valid = vector.astype(data.draw(st.sampled_from([np.complex128, np.bool_, object, str]))), False
+    elif change == "alpha":
+        min_abs_alpha, valid = data.draw(st.sampled_from([0.0, -1.0, np.nan, np.inf])), False
+    else:
+        vector = vector.astype(data.draw(st.sampled_from([np.float64, np.float32])))
+    event(change)
+    if not valid:
+        with pytest.raises(ValueError):
+            decode_vector(sensor, lay, rf, vector, min_abs_alpha=min_abs_alpha)
+        return
+    tol = 1e-9 if vector.dtype == np.float64 else 1e-3  # float32 holds the vector to ~3e-5 of 255
+    np.testing.assert_allclose(decode_vector(sensor, lay, rf, vector), patch, atol=tol / 0.2, rtol=0)
+
+
 # --------------------------------------------------------------------- every public function
 # Public names that take no arrays: classes and constants, and functions of sizes, keys, configs
 # or layouts only. Every other name of __all__ must have a fuzz test above, in FUZZED.
@@ -753,10 +800,11 @@ FUZZED = {
     "procrustes_disparity": test_procrustes_disparity_is_exact_or_refuses,
     "coupled_targets": test_coupled_targets_is_exact_or_refuses,
     "structure_map": test_structure_map_is_exact_or_refuses,
+    "decode_vector": test_decode_vector_is_exact_or_refuses,
 }
 # Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
 NOT_YET_FUZZED = {
-    "continuity_map", "coupling_metrics", "decode_vector", "explore",
+    "continuity_map", "coupling_metrics", "explore",
     "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
     "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_metrics",
 }
