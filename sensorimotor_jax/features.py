@@ -282,7 +282,7 @@ def feature_matches(
     for m, (q, a, b) in enumerate(blocks):
         block = counts[q, off[a] : off[a] + n_states[a], off[b] : off[b] + n_states[b]]
         if isinstance(counts, StreamedCounts):
-            _check_values(block, (q, off[a], off[b]))
+            _check_values(block[None], (q, int(off[a]), int(off[b])))
         seen = block.sum(axis=1)
         # predictive_block's rows, in float64 on the host (no device program per block shape).
         p = np.where(seen[:, None] > 0, block / np.maximum(seen, 1)[:, None], 1.0 / n_states[b])

@@ -211,3 +211,25 @@ def test_a_carry_past_2_61_raises_instead_of_wrapping(backend):
     low[0, 1, 1] = 2**30 - 1  # one below: the carry fits
     state = CountsState(xp.asarray(low), xp.asarray(high), xp.asarray(np.int32(2**30 - 1)))
     assert c.total(c.update(state, *one))[0, 1, 1] == 2**61
+
+
+def test_feature_matches_checks_each_block_of_streamed_counts():
+    """A StreamedCounts is checked block by block as it is read: a NaN in a kept block or in the store."""
+    from sensorimotor_jax.retina import coupled_targets
+    from sensorimotor_jax.streaming import StreamedCounts
+
+    counts, protos, sensor, saccades = _world()
+    off, ns = LAYOUT.state_offsets, LAYOUT.rf_n_states
+    q, a = 0, int(np.flatnonzero(coupled_targets(LAYOUT, saccades)[0] >= 0)[0])
+    b = int(coupled_targets(LAYOUT, saccades)[q, a])
+    c = counts.astype(np.float64)
+    c[q, off[a] + 1, off[b]] = np.nan
+    store = StreamedCounts(c, LAYOUT.rf_n_states)
+    with pytest.raises(ValueError, match=rf"counts\[{q}, {off[a] + 1}, {off[b]}\] = nan is not a count"):
+        feature_matches(store, protos, sensor, LAYOUT, saccades)
+    kept = StreamedCounts(counts.astype(np.float64), LAYOUT.rf_n_states,
+                          {(q, a, b): c[q, off[a] : off[a] + ns[a], off[b] : off[b] + ns[b]]})
+    with pytest.raises(ValueError, match="is not a count"):
+        feature_matches(kept, protos, sensor, LAYOUT, saccades)
+    good = feature_matches(StreamedCounts(counts, LAYOUT.rf_n_states), protos, sensor, LAYOUT, saccades)
+    np.testing.assert_array_equal(good.predicted, feature_matches(counts, protos, sensor, LAYOUT, saccades).predicted)
