@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sensorimotor_jax._checks import check_memory, is_integer, is_real
 from sensorimotor_jax.counts import _as_sizes
 
 __all__ = [
@@ -55,6 +56,9 @@ __all__ = [
 def _check_points(x, name: str) -> np.ndarray:
     """(n, k) finite float64 copy of ``x``; ValueError otherwise."""
     try:
+        kind = np.asarray(x).dtype.kind
+        if kind not in "iufO":  # complex would lose its imaginary part, bool and text are no coordinates
+            raise TypeError(kind)
         arr = np.array(x, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name} must be an (n, k) array of numbers; got {type(x).__name__}.") from err
@@ -62,7 +66,25 @@ def _check_points(x, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be an (n, k) array with n >= 2 points; got shape {arr.shape}.")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} holds NaN or infinite values; pass finite coordinates.")
-    return arr
+    return _unit_scale(arr)
+
+
+_SCALE_WINDOW = (2.0**-32, 2.0**32)
+
+
+def _unit_scale(x: np.ndarray) -> np.ndarray:
+    """``x`` as is when its largest |value| lies in [2^-32, 2^32], else times the power of two
+    that brings it into [0.5, 1) (exact).
+
+    Every score here is invariant to a scale of either argument. Past that window, squares
+    would overflow or underflow (from about 1e150 or 1e-150) and a least-squares design
+    [x, 1] would lose x's columns to the rank cut-off (from about 1e13 or 1e-13); inside it,
+    the scores are computed from the input itself, as before.
+    """
+    top = float(np.max(np.abs(x)))
+    if top == 0.0 or _SCALE_WINDOW[0] <= top <= _SCALE_WINDOW[1]:
+        return x
+    return np.ldexp(x, -int(np.frexp(top)[1]))
 
 
 def _check_pair(true, estimate, same_width: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +100,7 @@ def _standardise(x: np.ndarray, name: str) -> np.ndarray:
     """Centred, with unit Frobenius norm (as scipy.spatial.procrustes); ValueError if all points coincide."""
     c = x - x.mean(axis=0)
     norm = np.linalg.norm(c)
-    if not norm > 0:
+    if not norm > 0 or not np.any(x != x[0]):  # equal rows leave the mean's rounding in c
         raise ValueError(f"{name} must contain more than one distinct point.")
     return c / norm
 
@@ -230,6 +252,11 @@ def _check_couplings(couplings, n_rf, n_motors, weights) -> tuple[np.ndarray, np
         if not isinstance(v, int | np.integer) or isinstance(v, bool | np.bool_) or v < 1:
             raise ValueError(f"{name} must be a positive integer; got {v!r}.")
     cp = np.asarray(couplings)
+    # The dense per-(q, a) tables of coupling_support and the per-RF and per-saccade arrays of the fit.
+    k = len(cp) if cp.ndim else 0
+    check_memory(8 * (4 * int(n_motors) * int(n_rf) + 8 * k * int(n_motors)) + 256 * (int(n_rf) + int(n_motors)),
+                 f"the coupling tables of n_rf = {n_rf} RFs, n_motors = {n_motors} saccades and {k} couplings",
+                 "pass the retina's numbers of RFs and saccades")
     if cp.ndim != 2 or cp.shape[1] != 3:
         raise ValueError(f"couplings must be a (K, 3) integer array of (q, a, b) rows; got shape {cp.shape}.")
     if cp.size and (cp.dtype.kind not in "iu" and not (cp.dtype.kind == "f" and np.all(cp == np.round(cp)))):
@@ -258,12 +285,14 @@ def argmax_couplings(score, *, min_score: float | None = None) -> tuple[np.ndarr
     Args:
       score: (Q, A, A) dependence of RF a's state before saccade q and RF b's after it (e.g. the
         normalised MI, or the z of :func:`~sensorimotor_jax.block_statistics`).
-      min_score: keep only the (q, a) whose best score exceeds it (None: keep all).
+      min_score: keep only the (q, a) whose best score exceeds it (a finite number; None: keep all).
 
     Returns:
       ``(couplings, weights)``: (K, 3) int64 rows (q, a, b), and (K,) float64 scores clipped at 0,
       as :func:`structure_map` takes them.
     """
+    if min_score is not None and not is_real(min_score):
+        raise ValueError(f"min_score must be a finite number or None (keep all); got {min_score!r}.")
     s = np.asarray(score, dtype=np.float64)
     if s.ndim != 3 or s.shape[1] != s.shape[2] or s.shape[1] < 1:
         raise ValueError(f"score must have shape (Q, A, A); got {s.shape}.")
@@ -707,15 +736,18 @@ def structure_map(couplings, n_rf: int, n_motors: int, weights=None, *, max_roun
         significance test; duplicates and self-couplings are allowed (the latter are outliers).
       n_rf, n_motors: A and Q.
       weights: (K,) confidences >= 0 (e.g. MI or z clipped at 0); 0 ignores a coupling. None: 1.
-      max_rounds: rounds of step 2 per start.
+      max_rounds: rounds of step 2 per start (>= 1).
 
     Returns:
       :class:`StructureMap`. RFs no inlier locates are ``placed = False`` and sit at the origin.
 
     Raises:
-      ValueError: for malformed couplings or weights, or couplings that fix no 2-D layout (fewer
-        than 3 RFs, saccades all parallel, or RFs all on a line).
+      ValueError: for malformed couplings or weights, ``max_rounds < 1``, sizes whose tables exceed
+        the memory, or couplings that fix no 2-D layout (fewer than 3 RFs, saccades all parallel,
+        or RFs all on a line).
     """
+    if not is_integer(max_rounds) or max_rounds < 1:
+        raise ValueError(f"max_rounds must be an integer >= 1; got {max_rounds!r}.")
     cp, w, n_rf, n_motors = _check_couplings(couplings, n_rf, n_motors, weights)
     if len(cp) == 0:
         raise ValueError("need at least 2 couplings of positive weight to place RFs.")
