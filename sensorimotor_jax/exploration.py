@@ -475,8 +475,12 @@ class Schedule(NamedTuple):
 
 
 def schedule(n_environments: int, n_saccades: int, chunk_size: int, env_size: int, layout: RetinaLayout,
-             margin: int) -> Schedule:
+             margin: int, multiple: int = 1) -> Schedule:
     """The checked :class:`Schedule` of an exploration.
+
+    A ``chunk_size`` past ``n_saccades`` becomes ``n_saccades``, rounded up to a
+    ``multiple`` (the mesh's devices): one chunk either way, so the same saccades and
+    counts, but programs of the size the memory estimate assumes.
 
     Raises:
       ValueError: for sizes below 1, or an environment too small for the retina.
@@ -486,7 +490,8 @@ def schedule(n_environments: int, n_saccades: int, chunk_size: int, env_size: in
     if chunk_size < 1:
         raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
     lo, hi = position_range(env_size, layout, margin)
-    return Schedule(int(n_environments), int(n_saccades), int(chunk_size), lo, hi)
+    chunk_size = min(int(chunk_size), -(-int(n_saccades) // int(multiple)) * int(multiple))
+    return Schedule(int(n_environments), int(n_saccades), chunk_size, lo, hi)
 
 
 class _EnvironmentData:
@@ -657,7 +662,8 @@ def explore(
       progress: where to resume (its ``counts`` is the sink's state, consumed); None: from
         the start, with ``sink.init()``.
       n_saccades: saccades per environment.
-      chunk_size: saccades per jitted chunk (static shape; the last chunk is masked).
+      chunk_size: saccades per jitted chunk (static shape; the last chunk is masked; at most
+        n_saccades, rounded up to the mesh's devices: see :func:`schedule`).
       margin: pixels kept free around the retina for the saccades.
       progress_every: chunks between reports within an environment (None or < 1: only
         at the end of each environment).
@@ -677,8 +683,10 @@ def explore(
       ValueError: for sizes below 1 or an environment too small for the retina (at once,
         not on the first ``next``).
     """
+    mesh = getattr(sink, "mesh", None)
+    multiple = 1 if mesh is None else mesh.devices.size
     if field_seeds is None:
-        plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin)
+        plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin, multiple)
     else:
         if getattr(field_seeds, "shape", None) != (envs.shape[0], 2):
             raise ValueError(f"field_seeds must have shape (E, 2) = ({envs.shape[0]}, 2), one key per environment; "
@@ -686,7 +694,7 @@ def explore(
         if states:
             raise ValueError(f"a field has {(FIELD_SIDE - layout.size_px + 1) ** 2:.3g} retina positions: it cannot "
                              f"have a state map; use run.state_map=auto or false.")
-        plan, states = schedule(envs.shape[0], n_saccades, chunk_size, FIELD_SIDE, layout, margin), False
+        plan, states = schedule(envs.shape[0], n_saccades, chunk_size, FIELD_SIDE, layout, margin, multiple), False
     if progress is None:
         progress = Progress(0, 0, sink.init(), 0, 0)
     if states is None:

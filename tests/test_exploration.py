@@ -169,3 +169,39 @@ def test_a_ragged_last_chunk_counts_only_its_saccades(setup, key, backend, state
     assert (out.env, out.chunk, out.n_views) == (2, 0, 2 * 2 * 450)
     assert c.n_seen(out.counts) == 2 * 450
     assert c.total(out.counts).sum() == 2 * 450 * layout.n_rf**2
+
+
+@pytest.mark.parametrize("states", [False, True], ids=["sensed", "mapped"])
+def test_a_chunk_past_the_saccades_builds_programs_of_the_saccades(setup, key, monkeypatch, states):
+    """chunk_size 5000 for 450 saccades: every program is built at 450 (what the memory
+    estimate assumes), and the counts are those of chunk_size = n_saccades."""
+    from sensorimotor_jax import exploration
+
+    layout, readout, envs, centroids = setup
+    sizes = []
+    for name, size_arg in (("explore_chunk", "chunk_size"), ("saccade_histogram", "chunk_size"),
+                           ("state_map", "block")):
+        real = getattr(exploration, name)
+        monkeypatch.setattr(exploration, name,
+                            lambda *a, _real=real, _arg=size_arg, **kw: sizes.append(kw[_arg]) or _real(*a, **kw))
+    c = counter(layout.rf_n_states, 3)
+
+    def drive(chunk_size):
+        return run_to_end(explore(key, envs, readout, centroids, SHIFTS, layout, c, n_saccades=450,
+                                  chunk_size=chunk_size, margin=6, states=states))
+
+    big = drive(5000)
+    assert sizes and set(sizes) == {450}, sizes
+    ref = drive(450)
+    np.testing.assert_array_equal(c.total(big.counts), c.total(ref.counts))
+    assert (big.env, big.chunk, big.n_uniform, big.n_views) == (ref.env, ref.chunk, ref.n_uniform, ref.n_views)
+
+
+def test_the_schedule_rounds_a_long_chunk_to_the_devices():
+    from sensorimotor_jax.exploration import schedule
+
+    for chunk, multiple, expected in ((10**12, 1, 450), (10**12, 4, 452), (452, 4, 452), (200, 4, 200),
+                                      (450, 1, 450), (7, 1, 7)):
+        plan = schedule(2, 450, chunk, 45, LAYOUT, 6, multiple)
+        assert plan.chunk_size == expected, (chunk, multiple, plan)
+        assert plan.n_chunks == -(-450 // chunk)  # the same chunks, so the same saccades
