@@ -33,9 +33,14 @@ __all__ = [
 TEXTURES = ("none", "stripes", "checker")
 
 
-def _check_int(name: str, value, lo: int) -> None:
-    if not is_integer(value) or value < lo:
-        raise ValueError(f"env.generator.{name} must be an integer >= {lo}; got {value!r}.")
+# Generator sizes stay well inside int32 (the programs' coordinates and square indices).
+MAX_SIDE = 1 << 16
+MAX_SIZE = 1 << 30
+
+
+def _check_int(name: str, value, lo: int, hi: int = MAX_SIZE) -> None:
+    if not is_integer(value) or not lo <= value <= hi:
+        raise ValueError(f"env.generator.{name} must be an integer between {lo} and {hi}; got {value!r}.")
 
 
 def squares_environment(
@@ -69,9 +74,9 @@ def squares_environment(
     Returns:
       (size, size) uint8 image.
     """
-    for name, value, lo in (("size", size, 1), ("n_squares", n_squares, 0), ("min_side", min_side, 1),
-                            ("max_side", max_side, 1)):
-        _check_int(name, value, lo)
+    for name, value, lo, hi in (("size", size, 1, MAX_SIDE), ("n_squares", n_squares, 0, MAX_SIZE),
+                                ("min_side", min_side, 1, MAX_SIZE), ("max_side", max_side, 1, MAX_SIZE)):
+        _check_int(name, value, lo, hi)
     if not 1 <= min_side <= max_side:
         raise ValueError(f"need 1 <= min_side <= max_side; got {min_side}, {max_side}.")
     if n_squares < 0:
@@ -110,7 +115,7 @@ def noise_environment(key: PRNGKeyArray, *, size: int = 256) -> UInt8[Array, "h 
     Returns:
       (size, size) uint8 image.
     """
-    _check_int("size", size, 1)
+    _check_int("size", size, 1, MAX_SIDE)
     return jax.random.randint(key, (size, size), 0, 256).astype(jnp.uint8)
 
 
@@ -130,7 +135,7 @@ def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h 
     return jax.vmap(make_one)(jax.random.split(key, n))
 
 
-FIELD_SIDE = 1 << 16  # a field's side: (row, col) pack into one 32-bit word
+FIELD_SIDE = MAX_SIDE  # a field's side: (row, col) pack into one 32-bit word
 
 
 def field_pixels(seed: UInt32[Array, "2 ..."], rows: Int[Array, "..."], cols: Int[Array, "..."]) -> UInt8[Array, "..."]:
@@ -185,9 +190,7 @@ class NoiseField:
     size: int = 256
 
     def __post_init__(self):
-        _check_int("size", self.size, 1)
-        if self.size > FIELD_SIDE:
-            raise ValueError(f"env.generator.size must be at most the field's side {FIELD_SIDE}; got {self.size}.")
+        _check_int("size", self.size, 1, FIELD_SIDE)  # at most the field's side
 
     def __call__(self, key: PRNGKeyArray) -> UInt8[Array, "h w"]:
         px = jnp.arange(self.size, dtype=jnp.int32)

@@ -152,6 +152,7 @@ _INT_FIELDS = {
 # Saccade and view indices are int32 inside the programs, and a state-map tally must stay
 # below the counting kernels' per-update bound of 2^30.
 MAX_SACCADES_PER_ENVIRONMENT = (1 << 30) - 1
+MAX_KMEANS_ITER = 2**31 - 1
 
 
 def memory_budget() -> int:
@@ -194,8 +195,9 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
       options: how it runs (the counts' memory allowance; default :class:`RunOptions`).
 
     Returns:
-      ``{hydra key: bytes}`` for the environments, the counts table, one exploration
-      chunk, the state maps (two live at a time), the K-means samples and the search trials.
+      ``{hydra key: bytes}`` for the environments (and the squares generator's arrays),
+      the counts table, one exploration chunk, the state maps (two live at a time), the
+      K-means samples, the search trials and their per-saccade record.
     """
     lay = config.layout
     if env_shape is None:
@@ -205,10 +207,14 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     s = lay.total_states
     dims = sum(len(rfs) * lay.layer_dim(l) for l, rfs in enumerate(lay.rfs_of_layer))
     view = 4 * (dims + s)
-    chunk = min(int(config.chunk_size), int(config.n_saccades))
+    n_dev = 1 if options is None or not is_integer(options.devices) or options.devices < 0 else \
+        options.devices or jax.device_count()
+    chunk = min(int(config.chunk_size), -(-int(config.n_saccades) // n_dev) * n_dev)  # as exploration.schedule
     rows = table_rows(config, options)  # below Q: the blocks the analyses read are kept too
+    trials, k = int(config.search_trials), int(config.search_max_saccades)
     return {
         "exploration.n_environments": 2 * int(config.n_environments) * h * w,
+        "env.generator.n_squares": _generator_memory(config.environment, int(config.n_environments), h, w),
         "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
             slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
         "exploration.chunk_size": 2 * chunk * view,
@@ -216,8 +222,28 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
             8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
         "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
         "exploration.n_fixations": 2 * int(config.n_fixations) * view,
-        "search.n_trials": 4 * int(config.search_trials) * view,
+        "search.n_trials": 4 * trials * view,
+        # (n_trials, K) int32 saccade record: the loop's, the output, its host copy, and the
+        # metrics' (K, n_trials) bool masks; two K-long lists of floats in the results.
+        "search.max_saccades": 16 * trials * k + 128 * k,
     }
+
+
+def _generator_memory(environment, n_environments: int, h: int, w: int) -> int:
+    """Bytes the squares generator's arrays take for ``n_environments`` images at once (0
+    for other generators): (n_squares, H) masks and, with a texture, (n_squares, H, W)
+    coverage (XLA's memory analysis: about 9 and 1 bytes per cell)."""
+    keywords = {}
+    while isinstance(environment, functools.partial):  # partials of partials too
+        keywords = {**environment.keywords, **keywords}
+        environment = environment.func
+    if environment is not squares_environment:
+        return 0
+    n = keywords.get("n_squares", 24)
+    if not is_integer(n) or n < 0:
+        return 0  # refused by the generator
+    textured = keywords.get("texture", "none") != "none"
+    return n_environments * int(n) * (16 * (h + w) + (2 * h * w if textured else 0))
 
 
 def check_config(config: ExperimentConfig, options: RunOptions | None = None) -> None:
@@ -237,6 +263,9 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
             raise ValueError(f"{key} must be an integer; got {value!r}.")
         if value < 1:
             raise ValueError(f"{key} must be >= 1; got {value}.")
+    if config.kmeans_max_iter > MAX_KMEANS_ITER:
+        raise ValueError(f"kmeans.max_iter = {config.kmeans_max_iter} is past {MAX_KMEANS_ITER}, what the int32 "
+                         f"iteration counter of K-means holds; K-means stops at kmeans.tol long before.")
     if config.n_saccades > MAX_SACCADES_PER_ENVIRONMENT:
         raise ValueError(
             f"exploration.n_saccades = {config.n_saccades} is past the {MAX_SACCADES_PER_ENVIRONMENT} saccades one "
@@ -253,7 +282,8 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
     if len(shape) != 2 or shape[0] != shape[1]:
         raise ValueError(f"the environment must be a square (H, W) image; the generator gives shape {shape}.")
     saccades = saccade_set(config.layout, config.saccades)
-    position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
+    lo, hi = position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
+    _check_sizes(config, int(shape[0]), (hi - lo + 1) ** 2)
     if isinstance(config.environment, NoiseField) and options is not None and options.state_map:
         raise ValueError("a noise field (env=noise_field) has 4.3e9 retina positions per environment, too many for a "
                          "state map: use run.state_map=auto or false.")
@@ -265,6 +295,40 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
             f"this run needs about {sum(need.values()) / 2**30:.3g} GiB, more than the {budget / 2**30:.3g} GiB "
             f"here; most of it ({top / 2**30:.3g} GiB) is set by {key}: lower it."
         )
+
+
+# Pixels of all environments together: the sensor's flat gather indexes them in int32.
+MAX_ENVIRONMENT_PIXELS = 2**31 - 1
+
+
+def _check_sizes(config: ExperimentConfig, side: int, n_positions: int) -> None:
+    """The bounds that do not depend on the memory: the environments' pixels, the search's
+    saccades, and the states an RF can take in the views K-means samples from."""
+    lay, n_env = config.layout, int(config.n_environments)
+    if n_env * side * side > MAX_ENVIRONMENT_PIXELS:
+        raise ValueError(
+            f"{n_env} environments of {side}x{side} px hold {n_env * side * side:.3g} pixels, past the "
+            f"{MAX_ENVIRONMENT_PIXELS} that int32 indices address: lower exploration.n_environments or "
+            f"env.generator.size."
+        )
+    n_search = (side - lay.size_px + 1) ** 2
+    if config.search_max_saccades > n_search:
+        raise ValueError(
+            f"search.max_saccades = {config.search_max_saccades} is past the {n_search} retina positions of a "
+            f"{side}x{side} px environment: a trial's path is deterministic, so by then it has visited every "
+            f"position it ever will, and more saccades change nothing; use at most {n_search}."
+        )
+    for layer, k in enumerate(lay.n_states):
+        d = lay.layer_dim(layer)
+        distinct = min(n_env * n_positions, 256 ** min(d, 8))  # (environment, position) pairs; 8-bit patterns
+        if k > distinct:
+            why = (f"the {n_env} environments allow only {n_env} x {n_positions} retina positions"
+                   if distinct == n_env * n_positions else f"{d} pixels of 8 bits show at most {distinct} patterns")
+            raise ValueError(
+                f"retina.n_states[{layer}] = {k}, but an RF of layer {layer} can see at most {distinct} distinct "
+                f"sensory vectors ({why}): lower retina.n_states[{layer}], or use more or larger environments "
+                f"(exploration.n_environments, env.generator.size)."
+            )
 
 
 def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | None = None) -> None:
@@ -294,6 +358,35 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
                     f"RF {layout.paper_number(rf)} (layer {layer}) saw only {n_distinct} distinct sensory vectors in "
                     f"{x.shape[1]} samples{where}, fewer than its {k} states: lower retina.n_states[{layer}], raise "
                     f"kmeans.n_samples, or use a larger or richer environment (env.generator.size)."
+                )
+
+
+def _check_distinct_views(layout: RetinaLayout, envs, readout, lo: int, hi: int) -> None:
+    """Refuse, before K-means samples, an RF that sees fewer distinct pixel patterns at
+    every retina position in [lo, hi]^2 of every environment than it has states (so would
+    any sample of them; the sensor maps distinct patterns to distinct vectors).
+
+    Costs (E, P, d) bytes per RF: for runs whose positions are few (see :func:`run`).
+
+    Raises:
+      ValueError: naming the first such RF (paper numbering) and what to change.
+    """
+    envs = np.asarray(envs)
+    r = np.arange(lo, hi + 1)
+    pos = np.stack(np.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)
+    for layer, (rows, cols) in enumerate(zip(readout.rows, readout.cols)):
+        k = layout.n_states[layer]
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        for i in range(rows.shape[0]):
+            pix = np.ascontiguousarray(envs[:, pos[:, :1] + rows[i], pos[:, 1:] + cols[i]]).reshape(-1, rows.shape[1])
+            n = len(np.unique(pix.view(np.dtype((np.void, pix.shape[1])))))
+            if n < k:
+                rf = layout.rfs_of_layer[layer][i]
+                raise ValueError(
+                    f"RF {layout.paper_number(rf)} (layer {layer}) sees only {n} distinct sensory vectors at the "
+                    f"{len(pos)} retina positions of each of the {envs.shape[0]} environments, fewer than its {k} "
+                    f"states: lower retina.n_states[{layer}], or use a larger or richer environment "
+                    f"(env.generator.size)."
                 )
 
 
@@ -479,6 +572,8 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
 def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tuple[jax.Array, ...]:
     """K-means prototypes per layer, (A_l, N_l, d_l), computed (not just dispatched)."""
     layout = config.layout
+    if config.n_environments * (setup.hi - setup.lo + 1) ** 2 <= config.kmeans_samples:  # positions are few
+        _check_distinct_views(layout, setup.envs, setup.readout, setup.lo, setup.hi)
     samples = _sample(keys.samples, setup.envs, setup.readout, n_samples=config.kmeans_samples, lo=setup.lo,
                       hi=setup.hi)
     states = _fit(keys.kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)

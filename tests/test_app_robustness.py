@@ -45,7 +45,7 @@ def _error_lines(stderr: str) -> list[str]:
 # after kmeans.n_samples=1 aborted about 1 run in 25 while a daemon thread imported matplotlib).
 BAD_OVERRIDES = [
     (["exploration.n_saccades=1e12"], "exploration.n_saccades", 1),
-    (["exploration.chunk_size=1e12"], "exploration.chunk_size", 1),
+    (["exploration.n_saccades=1e9", "exploration.chunk_size=1e12"], "exploration.chunk_size", 1),
     (["kmeans.n_samples=1e10"], "kmeans.n_samples", 1),
     (["seed=9223372036854775808"], "seed", 1),
     (["seed=abc"], "seed", 1),

@@ -6,6 +6,7 @@ fresh random inputs; a streamed run is compared with the same run holding one ta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -291,3 +292,22 @@ def test_the_memory_estimate_streams_a_table_past_the_allowance():
     assert slab_memory(5, 2532) <= one < 2 * 2**30
     whole = estimate_memory(config, (640, 640), RunOptions(counts_memory_gb=100.0))[key]
     assert whole == slab_memory(224, 2532)  # one table: no blocks kept apart
+
+
+def test_a_streamed_run_with_a_chunk_past_its_saccades_counts_as_one_chunk(tmp_path):
+    """exploration.chunk_size = 10^9 for 3000 saccades (it deadlocked streamed, and ran out of
+    memory in one table): the run finishes with the counts of chunk_size = n_saccades."""
+    import jax
+
+    from sensorimotor_jax import run
+    from sensorimotor_jax.pipeline import RunOptions
+    from tests.test_pipeline import tiny_config
+
+    config = tiny_config(n_saccades=3000, chunk_size=3000, search_trials=100, n_fixations=500)
+    whole = run(config, jax.random.key(3), options=RunOptions(state_map=False), progress_bar=False)
+    s = config.layout.total_states
+    options = RunOptions(state_map=False, counts_memory_gb=slab_memory(3, s) / 2**30, work_dir=str(tmp_path))
+    long = dataclasses.replace(config, chunk_size=10**9)
+    streamed = run(long, jax.random.key(3), options=options, prototypes=whole.prototypes, progress_bar=False)
+    np.testing.assert_array_equal(np.asarray(streamed.counts), whole.counts)
+    assert streamed.metrics["uniform_view_fraction"] == whole.metrics["uniform_view_fraction"]
