@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
+from sensorimotor_jax._checks import check_array, check_key, is_integer
 from sensorimotor_jax.distributed import place
 from sensorimotor_jax.environment import FIELD_SIDE
 from sensorimotor_jax.kmeans import nearest_prototype
@@ -89,10 +90,27 @@ def quantise(
 
     Returns:
       (T, A) int32 states.
+
+    Raises:
+      ValueError: unless both are per-layer tuples of finite float arrays of the shapes above
+        (one T for every layer; values checked on concrete input only).
     """
+    _check_quantise(sensed, centroids, layout)
     labels = jnp.concatenate([nearest_prototype(x, c) for x, c in zip(sensed, centroids)], axis=0)
     inverse = np.argsort(np.concatenate(layout.rfs_of_layer))
     return labels[inverse].T
+
+
+def _check_quantise(sensed, centroids, layout: RetinaLayout) -> None:
+    for name, x in (("sensed", sensed), ("centroids", centroids)):
+        if not isinstance(x, tuple | list) or len(x) != layout.n_layers:
+            raise ValueError(f"{name} must be a tuple of {layout.n_layers} per-layer arrays; got "
+                             f"{len(x) if isinstance(x, tuple | list) else type(x).__name__}.")
+    t = None
+    for layer, (x, c) in enumerate(zip(sensed, centroids)):
+        a_l, d_l = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
+        t = check_array(f"sensed[{layer}]", x, (a_l, t, d_l)).shape[1]
+        check_array(f"centroids[{layer}]", c, (a_l, layout.n_states[layer], d_l))
 
 
 def position_range(env_size: int, layout: RetinaLayout, margin: int) -> tuple[int, int]:
@@ -280,6 +298,8 @@ def explore_chunk(
     Returns:
       :class:`Transitions` with T = chunk_size.
     """
+    check_array("shifts_px", shifts_px, (None, 2), kinds="iu")  # shapes and dtypes only: the values are traced
+    check_array("envs", envs, (None, None, None), kinds="iuf")
     n_motors = shifts_px.shape[0]
     pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors, mesh)
     post_pos = pos + shifts_px[motor]
@@ -674,9 +694,20 @@ def explore(
       environment, and every ``progress_every`` chunks within one.
 
     Raises:
-      ValueError: for sizes below 1 or an environment too small for the retina (at once,
-        not on the first ``next``).
+      ValueError: for sizes below 1 or an environment too small for the retina, a bad key,
+        environments that are not an (E, H, W) real array, or saccades that are not a (Q, 2)
+        integer array of displacements within ``margin`` (at once, not on the first ``next``).
     """
+    check_key(key)
+    check_array("envs", envs, (None, None, None), kinds="iuf")
+    for name, v in (("n_saccades", n_saccades), ("chunk_size", chunk_size), ("margin", margin)):
+        if not is_integer(v):
+            raise ValueError(f"{name} must be an integer; got {v!r}.")
+    shifts = np.asarray(check_array("shifts_px", shifts_px, (None, 2), kinds="iu"))
+    if shifts.shape[0] < 1 or margin < 0 or (shifts.size and np.abs(shifts.astype(np.float64)).max() > margin):
+        raise ValueError(f"shifts_px must hold Q >= 1 saccades of at most margin = {margin} px each way (a larger "
+                         f"one would leave the environment); got {shifts.shape[0]} with largest "
+                         f"{np.abs(shifts.astype(np.float64)).max(initial=0):.0f} px.")
     if field_seeds is None:
         plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin)
     else:

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from sensorimotor_jax._checks import check_array, check_key, is_integer, is_real
 from sensorimotor_jax.retina import RetinaLayout
 
 __all__ = [
@@ -74,10 +75,16 @@ def kmeans_init(key: PRNGKeyArray, x: Float[Array, "n d"], k: int) -> KMeansStat
 
     Returns:
       A :class:`KMeansState` with the seeds; counts and inertia are for those seeds.
+
+    Raises:
+      ValueError: for a bad key, an ``x`` that is not a finite (n, d) float array (values
+        checked on concrete input only), or a k that is not an integer in [1, n].
     """
+    check_key(key)
+    x = jnp.asarray(check_array("x", x, (None, None)))
     n, d = x.shape
-    if not 1 <= k <= n:
-        raise ValueError(f"k-means needs 1 <= k <= n points; got k = {k} for {n} points.")
+    if not is_integer(k) or not 1 <= k <= n:
+        raise ValueError(f"k-means needs an integer 1 <= k <= n points; got k = {k} for {n} points.")
     n_trials = 2 + int(math.log(k))
     x_sq = jnp.sum(x * x, axis=-1)
     k_first, k_rest = jax.random.split(key)
@@ -126,8 +133,17 @@ def kmeans_update(state: KMeansState, x: Float[Array, "n d"]) -> KMeansState:
       that moved them (to the *previous* centres, as in scikit-learn's iteration log),
       so one update costs one distance computation. :func:`kmeans_fit` reports the
       inertia of its final centres.
+
+    Raises:
+      ValueError: for an ``x`` that is not a finite (n, d) float array with n >= k and the
+        centres' d, or centres that are not a finite (k, d) float array (values checked on
+        concrete input only).
     """
-    k = state.centroids.shape[0]
+    centroids = check_array("state.centroids", state.centroids, (None, None))
+    k, d = centroids.shape
+    x = jnp.asarray(check_array("x", x, (None, d)))
+    if x.shape[0] < k:
+        raise ValueError(f"x has {x.shape[0]} points, fewer than the k = {k} centres.")
     x_sq = jnp.sum(x * x, axis=-1)
     dist = _sq_distances(x, x_sq, state.centroids)
     labels = jnp.argmin(dist, axis=1)
@@ -166,7 +182,12 @@ def kmeans_fit(
 
     Returns:
       The final :class:`KMeansState`.
+
+    Raises:
+      ValueError: as :func:`kmeans_init`, and for a ``max_iter`` that is not an integer >= 0
+        or a ``tol`` that is not a finite number >= 0.
     """
+    _check_fit_options(max_iter, tol)
     threshold = tol * jnp.mean(jnp.var(x, axis=0))
 
     def cond(carry):
@@ -179,6 +200,13 @@ def kmeans_fit(
 
     _, state = jax.lax.while_loop(cond, body, (0, kmeans_init(key, x, k)))
     return _assign(x, jnp.sum(x * x, axis=-1), state.centroids, state.shift)
+
+
+def _check_fit_options(max_iter, tol) -> None:
+    if not is_integer(max_iter) or max_iter < 0:
+        raise ValueError(f"max_iter must be an integer >= 0; got {max_iter!r}.")
+    if not isinstance(tol, jax.core.Tracer) and (not is_real(tol) or tol < 0):
+        raise ValueError(f"tol must be a finite number >= 0; got {tol!r}.")
 
 
 def fit_prototypes(
@@ -202,16 +230,21 @@ def fit_prototypes(
     Returns:
       Per layer, a :class:`KMeansState` with leading axis A_l
       (centroids (A_l, N_l, d_l)).
+
+    Raises:
+      ValueError: for a bad key or options, or samples that are not, per layer, a finite
+        (A_l, n, d_l) float array with n >= N_l (values checked on concrete input only).
     """
-    if len(samples) != layout.n_layers:
-        raise ValueError(f"need samples for {layout.n_layers} layers; got {len(samples)}.")
+    check_key(key)
+    _check_fit_options(max_iter, tol)
+    if not isinstance(samples, tuple | list) or len(samples) != layout.n_layers:
+        raise ValueError(f"need a tuple of samples for {layout.n_layers} layers; got "
+                         f"{len(samples) if isinstance(samples, tuple | list) else type(samples).__name__}.")
     for layer, x in enumerate(samples):  # check every layer before fitting any
-        expected = (len(layout.rfs_of_layer[layer]), layout.layer_dim(layer))
-        if x.ndim != 3 or (x.shape[0], x.shape[2]) != expected:
-            raise ValueError(
-                f"samples[{layer}] must have shape (A_l, n, d_l) = ({expected[0]}, n, {expected[1]}); "
-                f"got {tuple(x.shape)}."
-            )
+        x = check_array(f"samples[{layer}]", x, (len(layout.rfs_of_layer[layer]), None, layout.layer_dim(layer)))
+        if x.shape[1] < layout.n_states[layer]:
+            raise ValueError(f"samples[{layer}] has {x.shape[1]} samples per RF, fewer than the "
+                             f"{layout.n_states[layer]} states of layer {layer}.")
     out = []
     for layer, (x, k_layer) in enumerate(zip(samples, jax.random.split(key, layout.n_layers))):
         n_rf = len(layout.rfs_of_layer[layer])

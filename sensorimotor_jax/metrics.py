@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sensorimotor_jax._checks import check_array
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.search import SearchTrials
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli
@@ -25,9 +26,14 @@ def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, sacc
       is of the same or of another layer's resolution, 0.0 when there are none),
       ``coupled_mi_mean`` (mean of mi[q, a, b*]), ``uncoupled_mi_mean`` (mean over
       every other (q, a, b)), and ``n_coupled``.
+
+    Raises:
+      ValueError: for saccades as :func:`~sensorimotor_jax.coupled_targets`, or MI that is
+        not a finite real (Q, A, A) array.
     """
-    mi = np.asarray(mutual_information, np.float64)
     target = coupled_targets(layout, saccades)
+    mi = np.asarray(check_array("mutual_information", mutual_information, (*target.shape, layout.n_rf),
+                                kinds="iuf"), np.float64)
     q, a = np.nonzero(target >= 0)
     b = target[q, a]
     coupled = np.zeros(mi.shape, bool)
@@ -50,11 +56,18 @@ def search_metrics(trials: SearchTrials) -> dict:
       ``search_success_by_step_nontrivial`` (the same over trials whose target patch is not
       uniform; NaN-free: 0.0 when there are none), ``uniform_target_fraction`` and
       ``search_trials``.
+
+    Raises:
+      ValueError: unless ``success`` and ``uniform_target`` are (n,) bool, ``steps`` (n,)
+        integer and ``chosen_path`` (n, K) integer arrays with n >= 1 and K >= 1.
     """
-    success = np.asarray(trials.success)
-    uniform = np.asarray(trials.uniform_target)
-    steps = np.asarray(trials.steps)
-    k = np.asarray(trials.chosen_path).shape[1]
+    success = np.asarray(check_array("trials.success", trials.success, (None,), kinds="b"))
+    n = success.shape[0]
+    uniform = np.asarray(check_array("trials.uniform_target", trials.uniform_target, (n,), kinds="b"))
+    steps = np.asarray(check_array("trials.steps", trials.steps, (n,), kinds="iu"))
+    k = check_array("trials.chosen_path", trials.chosen_path, (n, None), kinds="iu").shape[1]
+    if n < 1 or k < 1:
+        raise ValueError(f"trials must hold n >= 1 trials of K >= 1 saccades; got n = {n}, K = {k}.")
     nontrivial = ~uniform
     # (K, n): trial succeeded within j + 1 saccades.
     within = success[None] & (steps[None] <= np.arange(1, k + 1)[:, None])
@@ -103,6 +116,7 @@ def coupling_metrics(
         if value.shape != shape:
             raise ValueError(f"stats.{name} has shape {value.shape}; expected (Q, A, A) = {shape} "
                              f"for {len(target)} saccades and {layout.n_rf} RFs.")
+        check_array(f"stats.{name}", value, shape, kinds="iu" if name == "dof" else "iuf")
     q, a = np.nonzero(target >= 0)
     b = target[q, a]
     coupled = np.zeros(shape, bool)

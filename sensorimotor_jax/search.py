@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt8
 
+from sensorimotor_jax._checks import check_array, check_key
 from sensorimotor_jax.exploration import quantise, sample_positions
 from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.kmeans import nearest_prototype
@@ -102,16 +103,15 @@ def search_policy(
       A :class:`SearchPolicy`.
 
     Raises:
-      ValueError: for MI or counts whose shapes do not match the layout and saccades.
+      ValueError: for saccades as :func:`~sensorimotor_jax.coupled_targets`, MI that is not a
+        finite real (Q, A, A) array, or counts that are not (Q, S, S) counts (in the blocks read).
     """
-    mi = np.asarray(mutual_information)
-    q, a, s = len(saccades), layout.n_rf, layout.total_states
-    if mi.shape != (q, a, a):
-        raise ValueError(f"mutual_information must have shape (Q, A, A) = {(q, a, a)}; got {mi.shape}.")
+    target = coupled_targets(layout, saccades)  # (Q, A)
+    q, a, s = len(target), layout.n_rf, layout.total_states
+    mi = np.asarray(check_array("mutual_information", mutual_information, (q, a, a), kinds="iuf"))
     if np.shape(counts) != (q, s, s):
         raise ValueError(f"counts must have shape (Q, S, S) = {(q, s, s)}; got {np.shape(counts)}.")
     fovea = layout.fovea
-    target = coupled_targets(layout, saccades)  # (Q, A)
     candidates = np.flatnonzero((target == fovea).any(axis=0))
     saccade = np.argmax(mi[:, candidates, fovea], axis=0)
     n_max = max(layout.rf_n_states[a] for a in candidates)
@@ -159,8 +159,12 @@ def run_search(
       :class:`SearchTrials`.
 
     Raises:
-      ValueError: for K < 1 or a start range that leaves the environment.
+      ValueError: for K < 1, a start range that leaves the environment, or (from the
+        shapes and dtypes alone: the values are traced) a bad key, environment or saccades.
     """
+    check_key(key)
+    check_array("env", env, (None, None), kinds="iuf")
+    check_array("shifts_px", shifts_px, (None, 2), kinds="iu")
     if isinstance(max_saccades, bool | np.bool_) or not isinstance(max_saccades, int | np.integer) or max_saccades < 1:
         raise ValueError(f"max_saccades must be an integer >= 1 (1 is the paper's one saccade); got {max_saccades!r}.")
     max_saccades = int(max_saccades)

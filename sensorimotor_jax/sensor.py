@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from sensorimotor_jax._checks import is_integer, is_real
+from sensorimotor_jax._checks import check_array, check_key, is_integer, is_real
 from sensorimotor_jax.environment import FIELD_SIDE, field_pixels
 from sensorimotor_jax.retina import RetinaLayout
 
@@ -67,7 +67,11 @@ def init_sensor(key: PRNGKeyArray, layout: RetinaLayout) -> Sensor:
 
     Returns:
       A :class:`Sensor`.
+
+    Raises:
+      ValueError: for a ``key`` that is not one PRNG key.
     """
+    check_key(key)
     k_beta, k_alpha, k_perm = jax.random.split(key, 3)
     r = layout.size_px
     beta = jax.random.uniform(k_beta, (r, r), minval=0.0, maxval=255.0)
@@ -91,7 +95,24 @@ def readout_tables(sensor: Sensor, layout: RetinaLayout) -> Readout:
     Returns:
       A :class:`Readout`; ``rows[l][a, j]``, ``cols[l][a, j]`` is the retina pixel that
       feeds entry j of the vector of the a-th RF of layer l.
+
+    Raises:
+      ValueError: for maps that are not finite (R, R) float arrays, or orders that are not,
+        per layer, an (A_l, d_l) integer array whose rows are permutations of 0..d_l - 1
+        (values checked on concrete input only; a bad order would read other pixels).
     """
+    r = layout.size_px
+    for name in ("alpha", "beta"):
+        check_array(f"sensor.{name}", getattr(sensor, name), (r, r))
+    perms = sensor.perm
+    if not isinstance(perms, tuple | list) or len(perms) != layout.n_layers:
+        raise ValueError(f"sensor.perm must be a tuple of {layout.n_layers} per-layer pixel orders; got "
+                         f"{len(perms) if isinstance(perms, tuple | list) else type(perms).__name__}.")
+    for layer, perm in enumerate(sensor.perm):
+        d = layout.layer_dim(layer)
+        perm = check_array(f"sensor.perm[{layer}]", perm, (len(layout.rfs_of_layer[layer]), d), kinds="iu")
+        if not isinstance(perm, jax.core.Tracer) and not (np.sort(np.asarray(perm), axis=1) == np.arange(d)).all():
+            raise ValueError(f"sensor.perm[{layer}] must hold one permutation of 0..{d - 1} per RF of layer {layer}.")
     rows, cols, alpha, beta = [], [], [], []
     for layer in range(layout.n_layers):
         px = jnp.asarray(layout.sample_pixels(layer), jnp.int32)  # (A_l, d_l, 2)
@@ -185,6 +206,8 @@ def sense_field(
 def _check_views(readout: Readout, envs, env_index, position) -> None:
     if getattr(envs, "ndim", None) != 3:
         raise ValueError(f"envs must have shape (E, H, W); got {getattr(envs, 'shape', type(envs).__name__)}.")
+    if not isinstance(envs, jax.ShapeDtypeStruct):
+        check_array("envs", envs, (None, None, None), kinds="iuf")
     for name, x, ndim in (("env_index", env_index, 1), ("position", position, 2)):
         if getattr(x, "ndim", None) != ndim or not jnp.issubdtype(x.dtype, jnp.integer):
             raise ValueError(f"{name} must be an integer array of shape {'(T,)' if ndim == 1 else '(T, 2)'}; "
@@ -223,7 +246,18 @@ def sense_views(readout: Readout, views: Float[Array, "t r r"]) -> tuple[Float[A
 
     Returns:
       Per layer, (A_l, T, d_l) float32 sensory vectors.
+
+    Raises:
+      ValueError: for views that are not a finite real (T, H, W) array covering the pixels
+        the retina samples (values checked on concrete input only).
     """
+    views = check_array("views", views, (None, None, None), kinds="iuf")
+    if not any(isinstance(x, jax.core.Tracer) for x in (*readout.rows, *readout.cols)):
+        size = (1 + max(int(np.max(np.asarray(r))) for r in readout.rows),
+                1 + max(int(np.max(np.asarray(c))) for c in readout.cols))
+        if views.shape[1] < size[0] or views.shape[2] < size[1]:
+            raise ValueError(f"views must be (T, R, R) retina images; got {tuple(views.shape)}, smaller than the "
+                             f"{size[0]}x{size[1]} px the retina samples.")
     views = jnp.asarray(views, jnp.float32)
     return encode(readout, tuple(jnp.moveaxis(views[:, rows, cols], 0, 1) for rows, cols in
                                  zip(readout.rows, readout.cols)))  # (A_l, T, d_l) each

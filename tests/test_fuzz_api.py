@@ -9,6 +9,7 @@ contract, independently of the code under test.
 import inspect
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
-from sensorimotor_jax.statistics import benjamini_yekutieli, block_statistics
+from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
 from sensorimotor_jax.visual_field import procrustes_disparity
 
 BACKENDS = ("numba", "scatter", "onehot")
@@ -781,6 +782,665 @@ def test_decode_vector_is_exact_or_refuses(data):
     np.testing.assert_allclose(decode_vector(sensor, lay, rf, vector), patch, atol=tol / 0.2, rtol=0)
 
 
+# --------------------------------------------------------------------- sensor, K-means, exploration, search, metrics
+# One small retina, few shapes (the jitted kernels compile per shape), modest max_examples.
+FEW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+BAD_KEYS = [3, None, np.zeros(2, np.float32), np.zeros(3, np.uint32), np.zeros((2, 2), np.uint32)]
+
+
+def _key(draw):
+    """(key, valid): a typed or raw key, or sometimes a bad one."""
+    seed = draw(st.integers(0, 2**16))
+    if _coin(draw, 0.1):
+        return draw(st.sampled_from(BAD_KEYS)), False
+    return (jax.random.key(seed) if draw(st.booleans()) else jax.random.PRNGKey(seed)), True
+
+
+def _random_sensor(rng):
+    from sensorimotor_jax.sensor import Sensor
+
+    lay = _fm_layout()
+    r = lay.size_px
+    beta = rng.uniform(0.0, 255.0, (r, r)).astype(np.float32)
+    alpha = (rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))).astype(np.float32)
+    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
+                 for l in range(lay.n_layers))
+    return Sensor(alpha, beta, perm)
+
+
+def _ref_tables(sensor):
+    """Per layer (rows, cols, alpha, beta), (A_l, d_l) each, by loops over the RFs."""
+    lay = _fm_layout()
+    out = []
+    for l in range(lay.n_layers):
+        px = np.stack([lay.sample_pixels(l)[i][np.asarray(sensor.perm[l])[i]] for i in range(len(lay.rfs_of_layer[l]))])
+        r, c = px[..., 0], px[..., 1]
+        out.append((r, c, np.asarray(sensor.alpha, np.float64)[r, c], np.asarray(sensor.beta, np.float64)[r, c]))
+    return out
+
+
+def _corrupt(draw, x, kinds="f"):
+    """(x, valid): x, or x with a NaN / inf cell, another dtype or another rank."""
+    change = draw(st.sampled_from(["none"] * 5 + ["nan", "dtype", "rank"]))
+    if change == "nan" and x.size and np.asarray(x).dtype.kind == "f":
+        x = np.array(x)
+        x.reshape(-1)[draw(st.integers(0, x.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+        return x, False
+    if change == "dtype":
+        bad = [np.complex64, np.bool_, object] + ([np.int32, np.uint64] if kinds == "f" else [np.float32])
+        return np.asarray(x).astype(draw(st.sampled_from(bad))), False
+    if change == "rank":
+        return (np.asarray(x)[None] if draw(st.booleans()) else np.asarray(x)[..., 0]), False
+    return x, True
+
+
+@FEW
+@given(data=st.data())
+def test_init_sensor_and_readout_tables_are_exact_or_refuse(data):
+    from sensorimotor_jax.sensor import init_sensor, readout_tables
+
+    lay = _fm_layout()
+    key, valid = _key(data.draw)
+    if not valid:
+        with pytest.raises(ValueError):
+            init_sensor(key, lay)
+        return
+    sensor = init_sensor(key, lay)
+    a, b = np.asarray(sensor.alpha, np.float64), np.asarray(sensor.beta, np.float64)
+    assert a.shape == b.shape == (lay.size_px,) * 2
+    assert (b >= 0).all() and (b <= 255).all() and (b + 255 * a >= -1e-3).all() and (b + 255 * a <= 255 + 1e-3).all()
+    for l in range(lay.n_layers):
+        np.testing.assert_array_equal(np.sort(np.asarray(sensor.perm[l]), axis=1),
+                                      np.broadcast_to(np.arange(lay.layer_dim(l)), sensor.perm[l].shape))
+    change = data.draw(st.sampled_from(["none"] * 4 + ["alpha", "perm_value", "perm", "layers"]))
+    valid = True
+    if change == "alpha":
+        alpha, valid = _corrupt(data.draw, np.asarray(sensor.alpha))
+        if data.draw(st.booleans()):
+            alpha, valid = np.asarray(sensor.alpha)[:-1], False
+        sensor = sensor._replace(alpha=alpha)
+    elif change == "perm_value":
+        perm = np.array(sensor.perm[1])
+        perm[data.draw(st.integers(0, perm.shape[0] - 1)), 0] = data.draw(st.sampled_from([-1, 4, 2**40, 1]))
+        sensor, valid = sensor._replace(perm=(sensor.perm[0], perm)), np.array_equal(np.sort(perm, axis=1),
+                                                                                     np.sort(sensor.perm[1], axis=1))
+    elif change == "perm":
+        perm, valid = _corrupt(data.draw, np.asarray(sensor.perm[0]), kinds="iu")
+        sensor = sensor._replace(perm=(perm, sensor.perm[1]))
+    elif change == "layers":
+        sensor, valid = sensor._replace(perm=sensor.perm[:1]), False
+    event(change if not valid else "valid")
+    if not valid:
+        with pytest.raises(ValueError):
+            readout_tables(sensor, lay)
+        return
+    ro = readout_tables(sensor, lay)
+    for l, (r, c, al, be) in enumerate(_ref_tables(sensor)):
+        np.testing.assert_array_equal(ro.rows[l], r)
+        np.testing.assert_array_equal(ro.cols[l], c)
+        np.testing.assert_array_equal(np.asarray(ro.alpha[l], np.float64), al)
+        np.testing.assert_array_equal(np.asarray(ro.beta[l], np.float64), be)
+
+
+ENV_SHAPE = (2, 16, 16)
+
+
+@FEW
+@given(data=st.data(), which=st.sampled_from(["sense", "sense_views"]))
+def test_sense_is_exact_or_refuses(data, which):
+    from sensorimotor_jax.sensor import readout_tables, sense, sense_views
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    sensor = _random_sensor(rng)
+    ro, ref = readout_tables(sensor, lay), _ref_tables(sensor)
+    t = data.draw(st.sampled_from([1, 4]))
+    envs = rng.integers(0, 256, ENV_SHAPE).astype(data.draw(st.sampled_from([np.uint8, np.float32])))
+    top = ENV_SHAPE[1] - lay.size_px
+    env_index = rng.integers(0, ENV_SHAPE[0], t)
+    position = rng.integers(0, top + 1, (t, 2))
+    valid = True
+    change = data.draw(st.sampled_from(["none"] * 4 + ["envs", "index", "position", "shape"]))
+    if change == "envs":
+        envs, valid = _corrupt(data.draw, envs, kinds="iuf")
+        if envs.dtype.kind in "iu" and envs.ndim == 3:
+            valid = True  # any integer image is a real one
+    elif change == "index" and which == "sense":
+        env_index[0], valid = data.draw(st.sampled_from([-1, ENV_SHAPE[0], 2**40])), False
+        if data.draw(st.booleans()):
+            env_index, valid = env_index.astype(data.draw(st.sampled_from([np.float64, np.bool_, np.uint64]))), \
+                env_index.astype(np.float64).max() < 2**40 and data.draw(st.just(False))
+    elif change == "position" and which == "sense":
+        position[-1, data.draw(st.integers(0, 1))], valid = data.draw(st.sampled_from([-1, top + 1, 2**33])), False
+    elif change == "shape":
+        position, valid = position[:, :1], False
+    views = np.stack([envs[e, p[0]:p[0] + lay.size_px, p[1]:p[1] + lay.size_px]
+                      for e, p in zip(env_index.astype(np.int64) % ENV_SHAPE[0],
+                                      np.clip(position.reshape(t, -1)[:, [0, -1]], 0, top))])
+    if which == "sense_views":
+        if change == "envs":  # the same corruption, on the views
+            views, valid = _corrupt(data.draw, views, kinds="iuf")
+            valid = valid or (views.dtype.kind in "iu" and views.ndim == 3)
+        elif change == "shape":
+            views = views[:, :-2]
+    event(change if not valid else "valid")
+    call = (lambda: sense(ro, envs, env_index, position)) if which == "sense" else (lambda: sense_views(ro, views))
+    if not valid:
+        with pytest.raises(ValueError):
+            call()
+        return
+    out = call()
+    for l, (r, c, al, be) in enumerate(ref):
+        want = al[:, None, :] * views[:, r, c].astype(np.float64).transpose(1, 0, 2) + be[:, None, :]
+        np.testing.assert_allclose(np.asarray(out[l], np.float64), want, rtol=1e-6, atol=1e-4)
+
+
+def _ref_nearest(x, c):
+    """(labels, clear): float64 argmin over the centres; clear where the best beats the second by a margin."""
+    d = ((np.asarray(x, np.float64)[..., :, None, :] - np.asarray(c, np.float64)[..., None, :, :]) ** 2).sum(-1)
+    s = np.sort(d, axis=-1)
+    clear = s[..., 1] - s[..., 0] > 1e-3 * (1 + s[..., 0]) if d.shape[-1] > 1 else np.ones(s.shape[:-1], bool)
+    return np.argmin(d, axis=-1), clear
+
+
+@FEW
+@given(data=st.data())
+def test_quantise_is_exact_or_refuses(data):
+    from sensorimotor_jax.exploration import quantise
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    t = data.draw(st.sampled_from([1, 5]))
+    sensed = [rng.uniform(0, 255, (len(lay.rfs_of_layer[l]), t, lay.layer_dim(l))).astype(np.float32)
+              for l in range(lay.n_layers)]
+    cents = [rng.uniform(0, 255, (len(lay.rfs_of_layer[l]), lay.n_states[l], lay.layer_dim(l))).astype(np.float32)
+             for l in range(lay.n_layers)]
+    valid, change = True, data.draw(st.sampled_from(["none"] * 3 + ["sensed", "centroids", "t", "d", "layers"]))
+    layer = data.draw(st.integers(0, lay.n_layers - 1))
+    if change == "sensed":
+        sensed[layer], valid = _corrupt(data.draw, sensed[layer])
+    elif change == "centroids":
+        cents[layer], valid = _corrupt(data.draw, cents[layer])
+    elif change == "t" and t > 1:
+        sensed[layer], valid = sensed[layer][:, :-1], False
+    elif change == "d":
+        cents[layer], valid = cents[layer][..., :-1], False
+    elif change == "layers":
+        sensed, valid = sensed[:1], False
+    event(change if not valid else "valid")
+    if not valid:
+        with pytest.raises(ValueError):
+            quantise(tuple(sensed), tuple(cents), lay)
+        return
+    got = np.asarray(quantise(tuple(sensed), tuple(cents), lay))
+    assert got.shape == (t, lay.n_rf)
+    for l in range(lay.n_layers):
+        want, clear = _ref_nearest(sensed[l], cents[l])
+        cols = got[:, lay.rfs_of_layer[l]].T  # (A_l, T)
+        np.testing.assert_array_equal(cols[clear], want[clear])
+
+
+def _ref_assign(x, c):
+    d = ((x[:, None, :] - c[None, :, :]) ** 2).sum(-1)
+    return np.argmin(d, axis=1), d
+
+
+def _ref_lloyd(x, c):
+    """One float64 Lloyd step: means of the assigned points, the i-th empty cluster on the i-th farthest point."""
+    labels, d = _ref_assign(x, c)
+    k = len(c)
+    counts = np.bincount(labels, minlength=k)
+    new = np.array([x[labels == j].mean(axis=0) if counts[j] else np.zeros(x.shape[1]) for j in range(k)])
+    far = np.argsort(-d.min(axis=1), kind="stable")
+    for rank, j in enumerate(np.flatnonzero(counts == 0)):
+        new[j] = x[far[rank]]
+    return new, counts, d.min(axis=1).sum()
+
+
+@FEW
+@given(data=st.data(), which=st.sampled_from(["init", "update", "fit"]))
+def test_kmeans_is_exact_or_refuses(data, which):
+    from sensorimotor_jax.kmeans import KMeansState, kmeans_fit, kmeans_init, kmeans_update
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    n, d = data.draw(st.sampled_from([(6, 2), (10, 3)]))
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    k = data.draw(st.sampled_from([1, 3]))
+    key, valid = _key(data.draw)
+    if which == "update":
+        valid = True
+    change = data.draw(st.sampled_from(["none"] * 4 + ["x", "k", "options", "centres"]))
+    max_iter, tol = 5, 1e-4
+    if change == "x":
+        x, ok = _corrupt(data.draw, x)
+        valid &= ok
+        if data.draw(st.booleans()) and ok:
+            x = x[:0]
+            valid = False
+    elif change == "k":
+        k, valid = data.draw(st.sampled_from([0, -1, n + 1, 2.0, True])), False if which != "update" else valid
+    elif change == "options" and which == "fit":
+        max_iter, tol, valid = *data.draw(st.sampled_from([(-1, 1e-4), (2.5, 1e-4), (5, np.nan), (5, -1.0)])), False
+    centres = rng.normal(size=(3, d)).astype(np.float32)
+    if change == "centres" and which == "update":
+        centres, valid = _corrupt(data.draw, centres)
+        if valid:
+            centres, valid = centres[:, :1], False
+    if data.draw(st.booleans()):
+        x = jnp.asarray(x) if x.dtype != object else x
+    event(change if not valid else "valid")
+    state = KMeansState(centres, np.zeros(3, np.int32), np.float32(0), np.float32(0))
+    call = {"init": lambda: kmeans_init(key, x, k), "update": lambda: kmeans_update(state, x),
+            "fit": lambda: kmeans_fit(key, x, k=k, max_iter=max_iter, tol=tol)}[which]
+    if not valid:
+        with pytest.raises(ValueError):
+            call()
+        return
+    out = call()
+    x64 = np.asarray(x, np.float64)
+    if which == "update":
+        new, counts, inertia = _ref_lloyd(x64, centres.astype(np.float64))
+        np.testing.assert_allclose(np.asarray(out.centroids, np.float64), new, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(out.counts, counts)
+        np.testing.assert_allclose(float(out.inertia), inertia, rtol=1e-5)
+        return
+    c = np.asarray(out.centroids, np.float64)
+    assert c.shape == (k, d) and np.isfinite(c).all()
+    if which == "init":  # every seed is a data point
+        assert all((np.abs(x64 - row).max(axis=1) == 0).any() for row in c)
+    labels, dist = _ref_assign(x64, c)  # counts and inertia are those of the final centres
+    np.testing.assert_array_equal(out.counts, np.bincount(labels, minlength=k))
+    np.testing.assert_allclose(float(out.inertia), dist.min(axis=1).sum(), rtol=1e-4, atol=1e-5)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_fit_prototypes_is_exact_or_refuses(data):
+    from sensorimotor_jax.kmeans import fit_prototypes
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    samples = [rng.uniform(0, 255, (len(lay.rfs_of_layer[l]), 6, lay.layer_dim(l))).astype(np.float32)
+               for l in range(lay.n_layers)]
+    key, valid = _key(data.draw)
+    change = data.draw(st.sampled_from(["none"] * 3 + ["samples", "few", "layers", "options"]))
+    max_iter, tol, layer = 3, 1e-4, data.draw(st.integers(0, lay.n_layers - 1))
+    if change == "samples":
+        samples[layer], ok = _corrupt(data.draw, samples[layer])
+        valid &= ok
+    elif change == "few":
+        samples[0], valid = samples[0][:, :2], False  # 3 states, 2 samples
+    elif change == "layers":
+        samples, valid = samples[:1], False
+    elif change == "options":
+        max_iter, tol, valid = *data.draw(st.sampled_from([(-1, 1e-4), (3, np.nan)])), False
+    event(change if not valid else "valid")
+    if not valid:
+        with pytest.raises(ValueError):
+            fit_prototypes(key, tuple(samples), lay, max_iter=max_iter, tol=tol)
+        return
+    out = fit_prototypes(key, tuple(samples), lay, max_iter=max_iter, tol=tol)
+    for l, state in enumerate(out):
+        c = np.asarray(state.centroids, np.float64)
+        assert c.shape == (len(lay.rfs_of_layer[l]), lay.n_states[l], lay.layer_dim(l)) and np.isfinite(c).all()
+        for i in range(c.shape[0]):  # counts and inertia: those of each RF's final centres
+            labels, dist = _ref_assign(samples[l][i].astype(np.float64), c[i])
+            np.testing.assert_array_equal(state.counts[i], np.bincount(labels, minlength=lay.n_states[l]))
+            np.testing.assert_allclose(float(state.inertia[i]), dist.min(axis=1).sum(), rtol=1e-4)
+
+
+def _explore_setup(rng):
+    from sensorimotor_jax.retina import saccade_set
+    from sensorimotor_jax.sensor import readout_tables
+
+    lay = _fm_layout()
+    ro = readout_tables(_random_sensor(rng), lay)
+    cents = tuple(rng.uniform(0, 255, (len(lay.rfs_of_layer[l]), lay.n_states[l], lay.layer_dim(l)))
+                  .astype(np.float32) for l in range(lay.n_layers))
+    shifts = (saccade_set(lay) * lay.rf_size).astype(np.int32)
+    envs = rng.integers(0, 256, (2, 24, 24)).astype(np.uint8)  # 12 px retina plus 4 px saccades each way
+    return lay, ro, cents, shifts, envs
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_explore_is_exact_or_refuses(data):
+    """Every saccade of every environment adds A^2 transitions: the total is E n_saccades A^2, in range."""
+    from sensorimotor_jax.exploration import explore, run_to_end
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    lay, ro, cents, shifts, envs = _explore_setup(rng)
+    margin, n_saccades = int(np.abs(shifts).max()), data.draw(st.sampled_from([3, 5]))
+    key, valid = _key(data.draw)
+    change = data.draw(st.sampled_from(["none"] * 3 + ["shifts", "beyond", "sizes", "envs", "centroids"]))
+    if change == "shifts":
+        shifts, ok = _corrupt(data.draw, shifts, kinds="iu")
+        valid &= ok
+    elif change == "beyond":
+        shifts = shifts.copy()
+        shifts[0, 0], valid = margin + 1, False  # the retina would leave the environment
+    elif change == "sizes":
+        n_saccades, valid = data.draw(st.sampled_from([0, -1, 2.5, None])), False
+    elif change == "envs":
+        envs, ok = _corrupt(data.draw, envs, kinds="iuf")
+        valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
+    elif change == "centroids":
+        cents, valid = (cents[0][:, :1], cents[1]), False
+    event(change if not valid else "valid")
+    c = counter(lay.rf_n_states, len(shifts), backend="scatter")
+    call = lambda: run_to_end(explore(key, envs, ro, cents, shifts, lay, c, n_saccades=n_saccades,  # noqa: E731
+                                      chunk_size=4, margin=margin, states=False))
+    if not valid:
+        with pytest.raises(ValueError):
+            call()
+        return
+    progress = call()
+    total = c.total(progress.counts)
+    assert total.sum() == envs.shape[0] * n_saccades * lay.n_rf**2
+    assert progress.n_views == 2 * envs.shape[0] * n_saccades
+    off = lay.state_offsets
+    for a in range(lay.n_rf):  # every RF: n_saccades per environment in its own row and column block
+        block = total[:, off[a]:off[a] + lay.rf_n_states[a], :]
+        assert block.sum() == envs.shape[0] * n_saccades * lay.n_rf
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_explore_chunk_is_exact_or_refuses(data):
+    """The states are those of quantise(sense(...)) at some positions: in range; saccades past n_valid get Q."""
+    from sensorimotor_jax.exploration import explore_chunk, uniform_view_map
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    lay, ro, cents, shifts, envs = _explore_setup(rng)
+    margin, chunk = int(np.abs(shifts).max()), 4
+    lo, hi = margin, envs.shape[1] - lay.size_px - margin
+    key, valid = _key(data.draw)
+    n_valid = data.draw(st.integers(0, chunk))
+    change = data.draw(st.sampled_from(["none"] * 3 + ["shifts", "envs", "centroids"]))
+    if change == "shifts":
+        shifts, ok = _corrupt(data.draw, shifts, kinds="iu")
+        valid &= ok
+    elif change == "envs":
+        envs, ok = _corrupt(data.draw, envs, kinds="iuf")
+        valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
+        valid &= envs.dtype.kind != "f"  # NaN is a traced value here: keep to dtypes and shapes
+    elif change == "centroids":
+        cents, valid = (cents[0], cents[1][..., :-1]), False
+    event(change if not valid else "valid")
+    umap = uniform_view_map(np.asarray(envs[0], np.uint8) if np.asarray(envs).ndim == 3 else envs[0, 0],
+                            size=lay.size_px) if valid else np.zeros((13, 13), bool)
+    call = lambda: explore_chunk(key, envs, jnp.int32(1), umap, ro, cents, shifts, jnp.int32(0),  # noqa: E731
+                                 jnp.int32(n_valid), layout=lay, chunk_size=chunk, lo=lo, hi=hi)
+    if not valid:
+        with pytest.raises(ValueError):
+            call()
+        return
+    out = call()
+    lim = np.asarray(lay.rf_n_states)
+    for s in (out.pre, out.post):
+        assert s.shape == (chunk, lay.n_rf) and (np.asarray(s) >= 0).all() and (np.asarray(s) < lim).all()
+    m = np.asarray(out.motor)
+    assert (m[:n_valid] < len(shifts)).all() and (m[n_valid:] == len(shifts)).all()
+    assert 0 <= int(out.n_uniform) <= 2 * n_valid
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_search_is_exact_or_refuses(data):
+    """search_policy against loops over the layout; run_search's trials obey their documented rules."""
+    from sensorimotor_jax.retina import coupled_targets, saccade_set
+    from sensorimotor_jax.search import run_search, search_policy
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    lay, ro, cents, shifts, envs = _explore_setup(rng)
+    sac = saccade_set(lay)
+    q, s = len(sac), lay.total_states
+    mi = rng.uniform(size=(q, lay.n_rf, lay.n_rf))
+    counts = rng.integers(0, 5, (q, s, s))
+    valid, change = True, data.draw(st.sampled_from(["none"] * 3 + ["mi", "counts", "saccades"]))
+    if change == "mi":
+        mi, valid = _corrupt(data.draw, mi, kinds="iuf")
+        valid = valid or mi.dtype.kind in "iu" and mi.ndim == 3
+    elif change == "counts":
+        counts, valid = (counts[:, :-1] if data.draw(st.booleans()) else counts.astype(np.complex64)), False
+    elif change == "saccades":
+        sac, valid = sac + 0.5, False
+    event("policy " + (change if not valid else "valid"))
+    if not valid:
+        with pytest.raises(ValueError):
+            search_policy(mi, counts, lay, sac)
+        return
+    pol = search_policy(mi, counts, lay, sac)
+    tgt = coupled_targets(lay, sac)
+    cand = [a for a in range(lay.n_rf) if (tgt[:, a] == lay.fovea).any()]
+    np.testing.assert_array_equal(pol.candidates, cand)
+    np.testing.assert_array_equal(pol.saccade, [int(np.argmax(mi[:, a, lay.fovea])) for a in cand])
+    edges = np.concatenate([[0], np.cumsum(lay.rf_n_states)])
+    for i, (a, qa) in enumerate(zip(cand, np.asarray(pol.saccade))):
+        want = ref_predictive(counts, lay.rf_n_states)[qa, edges[a]:edges[a + 1], edges[lay.fovea]:edges[lay.fovea + 1]]
+        np.testing.assert_allclose(np.asarray(pol.prob[i, :len(want)], np.float64), want, atol=1e-6)
+    # run_search: a few draws of its own inputs
+    key, valid = _key(data.draw)
+    k_max, n_trials = data.draw(st.sampled_from([1, 3])), 5
+    margin = int(np.abs(shifts).max())
+    env, lo, hi = envs[0], margin, envs.shape[1] - lay.size_px - margin
+    change = data.draw(st.sampled_from(["none"] * 3 + ["k", "range", "env", "shifts"]))
+    if change == "k":
+        k_max, valid = data.draw(st.sampled_from([0, -1, 2.0, True])), False
+    elif change == "range":
+        lo, hi, valid = *data.draw(st.sampled_from([(-1, hi), (lo, envs.shape[1]), (hi, lo - 1)])), False
+    elif change == "env":
+        env, valid = data.draw(st.sampled_from([envs, env.astype(np.complex64), env > 3])), False
+    elif change == "shifts":
+        shifts, valid = data.draw(st.sampled_from([shifts + 0.5, shifts[:, :1]])), False
+    event("search " + (change if not valid else "valid"))
+    call = lambda: run_search(key, env, ro, cents, shifts, pol, layout=lay, n_trials=n_trials, lo=lo,  # noqa: E731
+                              hi=hi, max_saccades=k_max)
+    if not valid:
+        with pytest.raises(ValueError):
+            call()
+        return
+    tr = jax.tree.map(np.asarray, call())
+    assert np.isin(tr.target_rf, cand).all() and ((tr.start >= lo) & (tr.start <= hi)).all()
+    np.testing.assert_array_equal(tr.success, tr.reached == tr.target)
+    np.testing.assert_array_equal(tr.chosen_path[:, 0], tr.chosen_rf)
+    assert ((tr.steps >= 0) & (tr.steps <= k_max)).all() and tr.chosen_path.shape == (n_trials, k_max)
+    assert all(np.isin(row[:st_], cand).all() and (row[st_:] == -1).all() or not sc
+               for row, st_, sc in zip(tr.chosen_path, tr.steps, tr.success))
+
+
+def _ref_recovery(score, lay, sac):
+    """(all, same, cross) fraction of coupled (q, a) whose argmax over b is b*, by loops."""
+    from sensorimotor_jax.retina import coupled_targets
+
+    tgt = coupled_targets(lay, sac)
+    dec = [lay.decimation[lay.layer_of_rf[a]] for a in range(lay.n_rf)]
+    hits = {"": [], "same": [], "cross": []}
+    for q in range(len(sac)):
+        for a in range(lay.n_rf):
+            b = tgt[q, a]
+            if b >= 0:
+                hit = int(np.argmax(score[q, a])) == b
+                hits[""].append(hit)
+                hits["same" if dec[a] == dec[b] else "cross"].append(hit)
+    return tuple(float(np.mean(h)) if h else 0.0 for h in hits.values())
+
+
+@FEW
+@given(data=st.data())
+def test_structure_and_search_metrics_are_exact_or_refuse(data):
+    from sensorimotor_jax.metrics import search_metrics, structure_metrics
+    from sensorimotor_jax.retina import coupled_targets, saccade_set
+    from sensorimotor_jax.search import SearchTrials
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    sac = saccade_set(lay)
+    mi = rng.uniform(size=(len(sac), lay.n_rf, lay.n_rf))
+    change = data.draw(st.sampled_from(["none"] * 3 + ["mi", "shape", "saccades"]))
+    valid = True
+    if change == "mi":
+        mi, valid = _corrupt(data.draw, mi, kinds="iuf")
+        valid = valid or (mi.dtype.kind in "iu" and mi.ndim == 3)
+    elif change == "shape":
+        mi, valid = data.draw(st.sampled_from([mi[:, :-1], mi[:-1], mi[0]])), False
+    elif change == "saccades":
+        sac, valid = sac[:, :1], False
+    event("structure " + (change if not valid else "valid"))
+    if not valid:
+        with pytest.raises(ValueError):
+            structure_metrics(mi, lay, sac)
+    else:
+        out = structure_metrics(mi, lay, sac)
+        tgt = coupled_targets(lay, sac)
+        coupled = np.zeros(mi.shape, bool)
+        for q, a in zip(*np.nonzero(tgt >= 0)):
+            coupled[q, a, tgt[q, a]] = True
+        r, same, cross = _ref_recovery(mi.astype(np.float64), lay, sac)
+        assert (out["structure_recovery"], out["structure_recovery_same_resolution"],
+                out["structure_recovery_cross_resolution"]) == (r, same, cross)
+        assert out["n_coupled"] == coupled.sum()
+        np.testing.assert_allclose([out["coupled_mi_mean"], out["uncoupled_mi_mean"]],
+                                   [mi[coupled].mean(), mi[~coupled].mean()], rtol=1e-12)
+    n, k = data.draw(st.sampled_from([(1, 1), (6, 3)]))
+    steps = rng.integers(0, k + 1, n)
+    success = (rng.random(n) < 0.5) & (steps > 0)
+    uniform = rng.random(n) < 0.3
+    path = np.where(np.arange(k)[None] < steps[:, None], 1, -1)
+    fields = dict(success=success, uniform_target=uniform, steps=steps, chosen_path=path)
+    valid, change = True, data.draw(st.sampled_from(["none"] * 3 + list(fields) + ["empty"]))
+    if change in fields:
+        fields[change], valid = data.draw(st.sampled_from([fields[change][:-1], fields[change].astype(np.float32),
+                                                           fields[change][None]])), False
+        if change == "steps" and fields[change].dtype.kind == "f" and fields[change].ndim == 1 and n == 1:
+            valid = False
+    elif change == "empty":
+        fields = {f: v[:0] for f, v in fields.items()}
+        valid = False
+    trials = SearchTrials(*(np.zeros(n, int) for _ in range(4)), fields["success"], fields["uniform_target"],
+                          np.zeros((n, 2), int), fields["steps"], fields["chosen_path"])
+    event("search " + (change if not valid else "valid"))
+    if not valid:
+        with pytest.raises(ValueError):
+            search_metrics(trials)
+        return
+    out = search_metrics(trials)
+    by_step = [sum(bool(s) and t <= j for s, t in zip(success, steps)) / n for j in range(1, k + 1)]
+    nt = [i for i in range(n) if not uniform[i]]
+    assert out["search_success_rate"] == success.sum() / n and out["search_success_by_step"] == by_step
+    assert out["search_success_rate_nontrivial"] == (sum(success[i] for i in nt) / len(nt) if nt else 0.0)
+    assert out["search_success_by_step_nontrivial"] == (
+        [sum(bool(success[i]) and steps[i] <= j for i in nt) / len(nt) for j in range(1, k + 1)] if nt else [0.0] * k)
+    assert out["uniform_target_fraction"] == uniform.sum() / n and out["search_trials"] == n
+
+
+@FEW
+@given(data=st.data())
+def test_coupling_metrics_is_exact_or_refuses(data):
+    from sensorimotor_jax.metrics import coupling_metrics
+    from sensorimotor_jax.retina import coupled_targets, saccade_set
+
+    lay = _fm_layout()
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    sac = saccade_set(lay)
+    shape = (len(sac), lay.n_rf, lay.n_rf)
+    p_value = rng.choice(P_GRID, shape)
+    fields = dict(nmi_miller_madow=rng.uniform(size=shape), z=rng.normal(size=shape), p_value=p_value,
+                  dof=rng.integers(0, 3, shape))
+    alpha = 0.05
+    change = data.draw(st.sampled_from(["none"] * 4 + list(fields) + ["alpha"]))
+    valid = True
+    if change in fields:
+        fields[change], valid = _corrupt(data.draw, fields[change], kinds="iu" if change == "dof" else "iuf")
+        v = fields[change]
+        valid = valid or (v.ndim == 3 and v.dtype.kind in ("iu" if change == "dof" else "iuf")
+                          and (change != "p_value" or ((v >= 0) & (v <= 1)).all()))
+        if valid:
+            fields[change], valid = v[:, :-1], False
+    elif change == "alpha":
+        alpha, valid = data.draw(st.sampled_from([0.0, 1.0, np.nan])), False
+    stats = BlockStatistics(**{f: fields.get(f, np.zeros(shape)) for f in BlockStatistics._fields})
+    event(change if not valid else "valid")
+    if not valid:
+        with pytest.raises(ValueError):
+            coupling_metrics(stats, lay, sac, alpha=alpha)
+        return
+    out = coupling_metrics(stats, lay, sac, alpha=alpha)
+    for name, field in (("miller_madow", "nmi_miller_madow"), ("significance", "z")):
+        r, same, cross = _ref_recovery(fields[field].astype(np.float64), lay, sac)
+        key = f"structure_recovery_{name}"
+        assert (out[key], out[key + "_same_resolution"], out[key + "_cross_resolution"]) == (r, same, cross)
+    tested = fields["dof"] > 0
+    m = int(tested.sum())
+    c_m = np.sum(1.0 / np.arange(1, m + 1))
+    order = np.sort(p_value[tested])
+    ok = [k for k in range(1, m + 1) if order[k - 1] <= k * alpha / (m * c_m)]
+    detected = tested & (p_value <= order[max(ok) - 1]) if ok else np.zeros(shape, bool)
+    tgt = coupled_targets(lay, sac)
+    coupled = np.zeros(shape, bool)
+    for q, a in zip(*np.nonzero(tgt >= 0)):
+        coupled[q, a, tgt[q, a]] = True
+    hits = int((detected & coupled).sum())
+    assert out["coupling_graph"] == np.argwhere(detected).tolist() and out["n_couplings_tested"] == m
+    assert out["coupling_precision"] == (hits / detected.sum() if detected.any() else 1.0)
+    assert out["coupling_recall"] == hits / coupled.sum()
+
+
+def ref_information_distance(c, n_states):
+    """(A, A) float64 1 - I / H per block by loops, 1 where a block is empty or has H = 0; symmetrised."""
+    edges = np.concatenate([[0], np.cumsum(n_states)])
+    a_n = len(n_states)
+    d = np.ones((a_n, a_n))
+    for a in range(a_n):
+        for b in range(a_n):
+            n = np.asarray(c, np.float64)[edges[a]:edges[a + 1], edges[b]:edges[b + 1]]
+            if n.sum() == 0:
+                continue
+            p = n / n.sum()
+            h = lambda v: -np.sum(v[v > 0] * np.log(v[v > 0]))  # noqa: E731
+            h_ab = h(p.ravel())
+            if h_ab > 1e-12:
+                d[a, b] = 1 - (h(p.sum(1)) + h(p.sum(0)) - h_ab) / h_ab
+    np.fill_diagonal(d, 0.0)
+    return np.clip((d + d.T) / 2, 0, 1)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_continuity_map_is_exact_or_refuses(data):
+    from sensorimotor_jax.visual_field import continuity_map
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    n_states = (2, 3, 2, 2)
+    s = sum(n_states)
+    c = rng.integers(0, 20, (s, s)) * (rng.random((s, s)) < 0.7)
+    c = (c + c.T).astype(data.draw(st.sampled_from([np.int64, np.uint8, np.float64, np.float32])))
+    options, valid = {"steps": 3}, True
+    change = data.draw(st.sampled_from(["none"] * 3 + ["counts", "negative", "shape", "n_states", "options"]))
+    if change == "counts":
+        c, ok = _corrupt(data.draw, c, kinds="iuf")
+        valid = ok or (c.dtype.kind in "iu" and c.ndim == 2)
+    elif change == "negative":
+        c = c.astype(np.int64)
+        c[0, 1], valid = -1, False
+    elif change == "shape":
+        c, valid = c[:-1], False
+    elif change == "n_states":
+        n_states, valid = data.draw(st.sampled_from([(2, 3, 2), (2, 3, 2, 2.0), (2, 3, 2, 0), ()])), False
+    elif change == "options":
+        options, valid = data.draw(st.sampled_from([{"steps": 0}, {"n_knots": 0}, {"init": "pca"},
+                                                    {"steps": 3, "learning_rate": np.nan}])), False
+    event(change if not valid else "valid")
+    if not valid:
+        with pytest.raises(ValueError):
+            continuity_map(c, n_states, **options)
+        return
+    out = continuity_map(c, n_states, **options)
+    want = ref_information_distance(c, n_states)
+    np.testing.assert_allclose(out.distance, want, atol=1e-12)
+    assert out.positions.shape == (len(n_states), 2) and np.isfinite(out.positions).all()
+
+
 # --------------------------------------------------------------------- every public function
 # Public names that take no arrays: classes and constants, and functions of sizes, keys, configs
 # or layouts only. Every other name of __all__ must have a fuzz test above, in FUZZED.
@@ -801,13 +1461,26 @@ FUZZED = {
     "coupled_targets": test_coupled_targets_is_exact_or_refuses,
     "structure_map": test_structure_map_is_exact_or_refuses,
     "decode_vector": test_decode_vector_is_exact_or_refuses,
+    "init_sensor": test_init_sensor_and_readout_tables_are_exact_or_refuse,
+    "readout_tables": test_init_sensor_and_readout_tables_are_exact_or_refuse,
+    "sense": test_sense_is_exact_or_refuses,
+    "sense_views": test_sense_is_exact_or_refuses,
+    "quantise": test_quantise_is_exact_or_refuses,
+    "kmeans_init": test_kmeans_is_exact_or_refuses,
+    "kmeans_update": test_kmeans_is_exact_or_refuses,
+    "kmeans_fit": test_kmeans_is_exact_or_refuses,
+    "fit_prototypes": test_fit_prototypes_is_exact_or_refuses,
+    "explore": test_explore_is_exact_or_refuses,
+    "explore_chunk": test_explore_chunk_is_exact_or_refuses,
+    "search_policy": test_search_is_exact_or_refuses,
+    "run_search": test_search_is_exact_or_refuses,
+    "structure_metrics": test_structure_and_search_metrics_are_exact_or_refuse,
+    "search_metrics": test_structure_and_search_metrics_are_exact_or_refuse,
+    "coupling_metrics": test_coupling_metrics_is_exact_or_refuses,
+    "continuity_map": test_continuity_map_is_exact_or_refuses,
 }
 # Take arrays and have no fuzz entry yet (issue 19, left for a later round): shrink this set.
-NOT_YET_FUZZED = {
-    "continuity_map", "coupling_metrics", "explore",
-    "explore_chunk", "fit_prototypes", "init_sensor", "kmeans_fit", "kmeans_init", "kmeans_update", "quantise",
-    "readout_tables", "run_search", "search_metrics", "search_policy", "sense", "sense_views", "structure_metrics",
-}
+NOT_YET_FUZZED: set[str] = set()
 
 
 def test_every_public_name_is_fuzzed_or_takes_no_arrays():
