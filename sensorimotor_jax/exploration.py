@@ -298,7 +298,8 @@ def explore_chunk(
     Returns:
       :class:`Transitions` with T = chunk_size.
     """
-    check_array("shifts_px", shifts_px, (None, 2), kinds="iu")  # shapes and dtypes only: the values are traced
+    check_key(key)  # shapes and dtypes only: the values are traced
+    check_array("shifts_px", shifts_px, (None, 2), kinds="iu")
     check_array("envs", envs, (None, None, None), kinds="iuf")
     n_motors = shifts_px.shape[0]
     pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors, mesh)
