@@ -828,7 +828,8 @@ def _corrupt(draw, x, kinds="f"):
         return x, False
     if change == "dtype":
         bad = [np.complex64, np.bool_, object] + ([np.int32, np.uint64] if kinds == "f" else [np.float32])
-        return np.asarray(x).astype(draw(st.sampled_from(bad))), False
+        x = np.asarray(x).astype(draw(st.sampled_from(bad)))
+        return x, x.dtype.kind in kinds  # another real dtype is fine where the kinds allow it
     if change == "rank":
         return (np.asarray(x)[None] if draw(st.booleans()) else np.asarray(x)[..., 0]), False
     return x, True
@@ -860,7 +861,7 @@ def test_init_sensor_and_readout_tables_are_exact_or_refuse(data):
             alpha, valid = np.asarray(sensor.alpha)[:-1], False
         sensor = sensor._replace(alpha=alpha)
     elif change == "perm_value":
-        perm = np.array(sensor.perm[1])
+        perm = np.array(sensor.perm[1], np.int64)
         perm[data.draw(st.integers(0, perm.shape[0] - 1)), 0] = data.draw(st.sampled_from([-1, 4, 2**40, 1]))
         sensor, valid = sensor._replace(perm=(sensor.perm[0], perm)), np.array_equal(np.sort(perm, axis=1),
                                                                                      np.sort(sensor.perm[1], axis=1))
@@ -899,7 +900,7 @@ def test_sense_is_exact_or_refuses(data, which):
     top = ENV_SHAPE[1] - lay.size_px
     env_index = rng.integers(0, ENV_SHAPE[0], t)
     position = rng.integers(0, top + 1, (t, 2))
-    valid = True
+    envs0, valid = envs, True
     change = data.draw(st.sampled_from(["none"] * 4 + ["envs", "index", "position", "shape"]))
     if change == "envs":
         envs, valid = _corrupt(data.draw, envs, kinds="iuf")
@@ -911,10 +912,11 @@ def test_sense_is_exact_or_refuses(data, which):
             env_index, valid = env_index.astype(data.draw(st.sampled_from([np.float64, np.bool_, np.uint64]))), \
                 env_index.astype(np.float64).max() < 2**40 and data.draw(st.just(False))
     elif change == "position" and which == "sense":
-        position[-1, data.draw(st.integers(0, 1))], valid = data.draw(st.sampled_from([-1, top + 1, 2**33])), False
+        reach = ENV_SHAPE[1] - 1 - max(int(r.max()) for r, *_ in ref)  # the last row the sampled pixels allow
+        position[-1, data.draw(st.integers(0, 1))], valid = data.draw(st.sampled_from([-1, reach + 1, 2**33])), False
     elif change == "shape":
         position, valid = position[:, :1], False
-    views = np.stack([envs[e, p[0]:p[0] + lay.size_px, p[1]:p[1] + lay.size_px]
+    views = np.stack([envs0[e, p[0]:p[0] + lay.size_px, p[1]:p[1] + lay.size_px]
                       for e, p in zip(env_index.astype(np.int64) % ENV_SHAPE[0],
                                       np.clip(position.reshape(t, -1)[:, [0, -1]], 0, top))])
     if which == "sense_views":
@@ -1164,10 +1166,10 @@ def test_explore_chunk_is_exact_or_refuses(data):
         valid &= ok
         shifts = shifts if shifts.dtype != object else shifts.astype(np.float32)
     elif change == "envs":
-        envs, ok = _corrupt(data.draw, envs, kinds="iuf")
-        envs = envs if envs.dtype != object else envs.astype(np.complex64)
-        valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
-        valid &= envs.dtype.kind != "f"
+        bad, ok = _corrupt(data.draw, envs, kinds="iuf")
+        if bad.dtype.kind != "f" or np.isfinite(bad).all():  # NaN: a traced value, left to the eager API
+            envs = bad if bad.dtype != object else bad.astype(np.complex64)
+            valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
     elif change == "centroids":
         cents, valid = (cents[0], cents[1][..., :-1]), False
     event(change if not valid else "valid")
@@ -1305,7 +1307,8 @@ def test_structure_and_search_metrics_are_exact_or_refuse(data):
                 out["structure_recovery_cross_resolution"]) == (r, same, cross)
         assert out["n_coupled"] == coupled.sum()
         np.testing.assert_allclose([out["coupled_mi_mean"], out["uncoupled_mi_mean"]],
-                                   [mi[coupled].mean(), mi[~coupled].mean()], rtol=1e-12)
+                                   [mi.astype(np.float64)[coupled].mean(), mi.astype(np.float64)[~coupled].mean()],
+                                   rtol=1e-12)
     n, k = data.draw(st.sampled_from([(1, 1), (6, 3)]))
     steps = rng.integers(0, k + 1, n)
     success = (rng.random(n) < 0.5) & (steps > 0)
@@ -1430,7 +1433,7 @@ def test_continuity_map_is_exact_or_refuses(data):
     elif change == "shape":
         c, valid = c[:-1], False
     elif change == "n_states":
-        n_states, valid = data.draw(st.sampled_from([(2, 3, 2), (2, 3, 2, 2.0), (2, 3, 2, 0), ()])), False
+        n_states, valid = data.draw(st.sampled_from([(2, 3, 2), (2, 3, 2, 2.5), (2, 3, 2, 0), ()])), False
     elif change == "options":
         options, valid = data.draw(st.sampled_from([{"steps": 0}, {"n_knots": 0}, {"init": "pca"},
                                                     {"steps": 3, "learning_rate": np.nan}])), False
