@@ -16,6 +16,23 @@ sharded mesh) goes through plain ``jax.jit``. The outputs are those of ``jax.jit
 function. ``jax.export`` keeps no buffer donation, so a program read from disk is jitted with
 the stage's donated arguments.
 
+A static argument is part of the key only through a description of everything its program can
+depend on; without one, the call is not cached (plain ``jax.jit``, counted as ``bypassed``):
+
+- ``None``, ``bool``, ``int``, ``float``, ``str``, and tuples, lists and str-keyed dicts of them;
+- NumPy arrays and scalars (and single-device ``jax.Array`` values): their dtype, shape and the
+  sha256 of their bytes, so one changed pixel of an image gives another key;
+- a function of this package, found under its module and qualified name (no lambda, closure or
+  wrapper): its code is the package's source, already in the key;
+- a frozen dataclass of this package whose fields are all describable (e.g. ``NoiseField``);
+- a ``functools.partial`` of a describable callable with describable arguments.
+
+A callable from outside the package (a user's environment generator, say) is never described:
+it may read a file, a global or a closure when it is traced, and no digest of its module's source
+would see that data. Its programs run under plain ``jax.jit``. The staged function itself is the
+caller's: one from outside the package is keyed by the sha256 of its source file (or of its code
+object when it has no file), and it must read no outside state when traced.
+
 Each file is a header (magic, format version, payload length, sha256) followed by the names of
 the NamedTuple types in the program's inputs and outputs and the ``jax.export`` payload. A file
 whose header or checksum does not match, that cannot be deserialised, or whose program fails on
@@ -27,10 +44,12 @@ met, under ``module.qualname``, so the cache needs to know none of the types it 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import inspect
 import logging
+import marshal
 import os
 import struct
 import sys
@@ -41,6 +60,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +78,7 @@ _WARNED = False  # one warning per process; later problems go to the debug log
 # Flags that change what a function traces to.
 _FLAGS = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_default_matmul_precision", "jax_default_prng_impl",
           "jax_numpy_dtype_promotion", "jax_threefry_partitionable")
+_PACKAGE = __name__.rpartition(".")[0]  # the library whose source is in every key
 
 
 MAX_BYTES = 256 << 20  # default bound on the directory; least recently used programs go first
@@ -158,11 +179,16 @@ def stage(
     jitted = jax.jit(fun, static_argnames=static, donate_argnames=donate)
     label = name or f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', repr(fun))}"
     label += f"\ndonated {donate!r}"
+    code = _code_digest(fun)
+    label = None if code is None else f"{label}\ncode {code}"
     positional, n_only = _positional_names(fun)
     # Arguments from the first positional static on are passed by keyword, so the key sees the statics.
     moved = max(n_only, min((positional.index(k) for k in static if k in positional), default=len(positional)))
     programs: dict[str, Future] = {}  # key -> Future of the program (jitted or compiled)
     lock = threading.Lock()
+
+    def key_of(args, kwargs, statics) -> str | None:
+        return None if label is None else _key(label, args, kwargs, statics)
 
     def split(args, kwargs):
         """(args, kwargs, statics): positional statics and the arguments after them by keyword."""
@@ -208,7 +234,7 @@ def stage(
         if _DIR is None and not programs:
             return jitted(*args, **kwargs)
         args, kwargs, statics = split(args, kwargs)
-        key = _key(label, args, kwargs, statics)
+        key = key_of(args, kwargs, statics)
         if key is None or (_DIR is None and key not in programs):
             _STATS["bypassed"] += _DIR is not None
             return jitted(*args, **kwargs, **statics)
@@ -216,7 +242,7 @@ def stage(
 
     def prepare(*args, **kwargs) -> None:
         args, kwargs, statics = split(args, kwargs)
-        key = _key(label, args, kwargs, statics)
+        key = key_of(args, kwargs, statics)
         if key is None:
             return
         program(key, args, kwargs, statics, compile_now=True)
@@ -456,22 +482,75 @@ def _single_device(x: jax.Array) -> bool:
 
 
 def _describe(value: Any) -> str | None:
-    """A description of a static argument that is the same in every process, or None."""
-    if value is None or isinstance(value, (bool, int, float, str)):
+    """A description of a static argument that is the same in every process and changes with
+    anything its program can depend on (see the module docstring), or None."""
+    if value is None or type(value) in (bool, int, float, str):
         return repr(value)
-    if isinstance(value, (tuple, list)):
+    if type(value) in (tuple, list):
         parts = [_describe(v) for v in value]
         return None if any(p is None for p in parts) else f"{type(value).__name__}({', '.join(parts)})"
+    if type(value) is dict:
+        if not all(type(k) is str for k in value):
+            return None
+        inner = _describe(tuple(sorted(value.items())))
+        return None if inner is None else f"dict{inner}"
+    if isinstance(value, (np.ndarray, np.generic)) or (
+            isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer) and _single_device(value)):
+        return _describe_array(value)
     if isinstance(value, functools.partial):
         inner = _describe(value.func)
         args = _describe(value.args)
         kw = _describe(tuple(sorted(value.keywords.items())))
         return None if None in (inner, args, kw) else f"partial({inner}, {args}, {kw})"
-    if inspect.isfunction(value) and "<" not in value.__qualname__:  # not a lambda or a closure
-        return f"{value.__module__}.{value.__qualname__}"
-    if hasattr(value, "__dataclass_fields__") and type(value).__dataclass_params__.frozen:
-        return f"{type(value).__module__}.{value!r}"
+    if inspect.isfunction(value):
+        return f"{value.__module__}.{value.__qualname__}" if _package_object(value) else None
+    if (dataclasses.is_dataclass(value) and not isinstance(value, type) and type(value).__dataclass_params__.frozen
+            and _package_object(type(value))):
+        fields = [(f.name, _describe(getattr(value, f.name))) for f in dataclasses.fields(value)]
+        if any(d is None for _, d in fields):
+            return None
+        cls = type(value)
+        return f"{cls.__module__}.{cls.__qualname__}({', '.join(f'{n}={d}' for n, d in fields)})"
     return None
+
+
+def _describe_array(value) -> str | None:
+    """dtype, shape and sha256 of an array's bytes; None for object arrays."""
+    kind = "scalar" if isinstance(value, np.generic) else "jax" if isinstance(value, jax.Array) else "ndarray"
+    array = np.ascontiguousarray(np.asarray(value))
+    if array.dtype.hasobject:
+        return None
+    return f"{kind}({array.dtype.str}, {array.shape}, {hashlib.sha256(array.tobytes()).hexdigest()})"
+
+
+def _in_package(module: Any) -> bool:
+    return bool(_PACKAGE) and isinstance(module, str) and (module == _PACKAGE or module.startswith(f"{_PACKAGE}."))
+
+
+def _package_object(obj) -> bool:
+    """Whether ``obj`` is what its module and qualified name give, in a module of this package."""
+    module, qualname = getattr(obj, "__module__", None), getattr(obj, "__qualname__", "<")
+    if not _in_package(module) or "<" in qualname:  # a lambda or a closure
+        return False
+    found = sys.modules.get(module)
+    for part in qualname.split("."):
+        found = getattr(found, part, None)
+    return found is obj
+
+
+def _code_digest(fun: Callable) -> str | None:
+    """What the key needs of a staged function's code: nothing more for one of this package (its
+    source is in every key), else the sha256 of its source file, or of its code object when it
+    has no file; None (never cached) for a callable without code."""
+    if _in_package(getattr(fun, "__module__", None)):
+        return "package"
+    code = getattr(fun, "__code__", None)
+    if code is None:
+        return None
+    try:
+        return "file " + hashlib.sha256(Path(code.co_filename).read_bytes()).hexdigest()
+    except (OSError, ValueError):
+        return "code " + hashlib.sha256(marshal.dumps(code)).hexdigest()
 
 
 @functools.cache
