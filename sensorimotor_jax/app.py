@@ -46,7 +46,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from sensorimotor_jax import distributed, program_cache
-from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, CheckpointWriter, load_checkpoint
+from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, images_digest, load_checkpoint
 from sensorimotor_jax.model_file import FileWriteError, Model, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
@@ -54,6 +54,7 @@ from sensorimotor_jax.pipeline import (
     RunResult,
     check_config,
     check_options,
+    explored_images,
     run,
     warmup,
 )
@@ -332,7 +333,9 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
-    fingerprint = science_fingerprint(cfg)
+    # The images too: the same science may explore other images (a generator's files or code changed).
+    fingerprint = {**science_fingerprint(cfg),
+                   IMAGES_KEY: images_digest(explored_images(config, jax.random.key(seed)))}
     if write:
         _remove_temporary_files(out_dir)
     restored = load_checkpoint(out_dir, fingerprint, layout=config.layout,

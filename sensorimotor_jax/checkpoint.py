@@ -3,12 +3,12 @@
 A checkpoint is ``checkpoint.npz`` in the run dir, holding the exploration
 :class:`~sensorimotor_jax.exploration.Progress` (next environment and chunk, the exact
 count totals, the uniform-view tally), the K-means prototypes, and a fingerprint of the
-configuration. The totals are a (Q, S, S) integer array: a
+configuration and of the explored images (:data:`IMAGES_KEY`). The totals are a (Q, S, S) integer array: a
 :class:`~sensorimotor_jax.counts.Counter` gives them (``total``) and takes them back
 (``restore``). A streamed run's checkpoint holds instead its
 :class:`~sensorimotor_jax.streaming.SpoolState` (the rows and weights spooled per slab);
 its transitions are in the spool's files in the run dir. Resuming with another
-configuration is refused.
+configuration, or with other images (a generator's data or code changed), is refused.
 """
 
 from __future__ import annotations
@@ -34,7 +34,9 @@ __all__ = [
     "CHECKPOINT_NAME",
     "CheckpointMismatch",
     "CheckpointWriter",
+    "IMAGES_KEY",
     "fingerprint",
+    "images_digest",
     "save_checkpoint",
     "load_checkpoint",
 ]
@@ -45,6 +47,11 @@ CHECKPOINT_NAME = "checkpoint.npz"
 CHECKPOINT_VERSION = 3
 
 
+# The fingerprint's entry for the explored images: the same configuration can give other images
+# (a user's generator reads files, or its code changed), and the counts are of the old ones.
+IMAGES_KEY = "explored_images_sha256"
+
+
 class CheckpointMismatch(ValueError):
     """The checkpoint in the run dir was written by a run with another configuration."""
 
@@ -52,6 +59,14 @@ class CheckpointMismatch(ValueError):
 def fingerprint(config: dict) -> str:
     """A stable hash of a JSON-serialisable configuration."""
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def images_digest(images) -> str:
+    """sha256 of an (E, H, W) image stack: its dtype, shape and bytes (hex)."""
+    array = np.ascontiguousarray(np.asarray(images))
+    h = hashlib.sha256(f"{array.dtype.str} {array.shape}".encode())
+    h.update(array.tobytes())
+    return h.hexdigest()
 
 
 def save_checkpoint(
@@ -227,6 +242,14 @@ def _check_fingerprint(m: _Members, config: dict) -> None:
         old = None
     new = json.loads(json.dumps(config, default=str))
     changes = _diff(old, new) if isinstance(old, dict) else []
+    images = [c for c in changes if c.startswith(f"{IMAGES_KEY}:")]
+    if images and len(images) == len(changes):
+        raise CheckpointMismatch(
+            f"{m.path} was written by a run that explored other images: the configuration is the same, but the "
+            f"environments it gives now differ from the checkpoint's ({images[0]}), e.g. the files an environment "
+            f"generator reads or its code changed, so the counts are of other images. Use another hydra.run.dir, "
+            f"or delete the checkpoint to start over."
+        )
     raise CheckpointMismatch(
         f"{m.path} was written by a run with another configuration ({'; '.join(changes) or 'unknown change'}). "
         f"Use another hydra.run.dir, or delete the checkpoint to start over."

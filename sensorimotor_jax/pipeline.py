@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
-    "check_distinct_samples", "estimate_memory", "memory_budget", "saccade_shifts_px",
+    "check_distinct_samples", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
 ]
 
 
@@ -539,6 +539,13 @@ class _Setup(NamedTuple):
     hi: int
     field_seeds: jax.Array | None  # (E, 2) uint32 for NoiseField environments
     n_positions: int  # pre-saccadic positions the exploration draws from, per environment
+
+
+def explored_images(config: ExperimentConfig, key: jax.Array) -> np.ndarray:
+    """(E, H, W) uint8: the environments that ``run(config, key)`` explores (for noise fields,
+    their top-left corners), e.g. to fingerprint a checkpoint by its images."""
+    return np.asarray(_make_environments(_stage_keys(key).envs, make_one=config.environment,
+                                         n=config.n_environments))
 
 
 def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:

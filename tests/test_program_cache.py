@@ -1,6 +1,7 @@
 """The traced-program cache: same outputs as jax.jit, reused from disk, keyed on what matters."""
 
 import ast
+import dataclasses
 import functools
 import logging
 import os
@@ -513,3 +514,146 @@ def test_static_arguments_passed_by_position_are_keyed_and_read_back(cache_dir):
     after = program_cache.stats()
     assert {k: after[k] - before[k] for k in ("misses", "hits", "errors")} == {"misses": 2, "hits": 2, "errors": 0}
     assert len(list(cache_dir.glob("*.jaxexport"))) == 2
+
+
+# ------------------------------------------------------------------ a program is never reused for other content
+USER_MODULE = '''
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PATH = {path!r}
+
+
+def pick(key):
+    """One of the images of PATH, read when traced, drawn by the key."""
+    images = np.load(PATH)
+    return {expression}
+'''
+PICK = "jnp.asarray(images)[jax.random.randint(key, (), 0, len(images))]"
+
+
+def _import_user_module(directory: Path, monkeypatch, images_path: Path, expression: str = PICK):
+    """(Re)write and import ``user_worlds`` from ``directory``, as a new process would import it."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(directory))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)  # no stale .pyc after an edit within the same second
+    (directory / "user_worlds.py").write_text(USER_MODULE.format(path=str(images_path), expression=expression))
+    importlib.invalidate_caches()
+    monkeypatch.delitem(sys.modules, "user_worlds", raising=False)
+    return importlib.import_module("user_worlds")
+
+
+def _environments(make_one, n=3):
+    """The pipeline's environment stage, fresh (as in a new process): (n, H, W) and the stats' changes."""
+    from sensorimotor_jax.environment import make_environments
+
+    before = program_cache.stats()
+    envs = program_cache.stage(make_environments, static_argnames=("make_one", "n"))(
+        jax.random.key(3), make_one=make_one, n=n)
+    after = program_cache.stats()
+    return np.asarray(envs), {k: after[k] - before[k] for k in ("hits", "misses", "bypassed")}
+
+
+def _all_among(envs, images) -> bool:
+    return all(any(np.array_equal(e, i) for i in images) for e in envs)
+
+
+def _images(rng, n=2, side=40):
+    return rng.integers(0, 256, (n, side, side), dtype=np.uint8)
+
+
+def test_a_user_generator_reading_a_file_follows_the_file(cache_dir, tmp_path, rng, monkeypatch):
+    path = tmp_path / "images.npy"
+    old, new = _images(rng), _images(rng)
+    np.save(path, old)
+    envs, counts = _environments(_import_user_module(tmp_path, monkeypatch, path).pick)
+    assert _all_among(envs, old)
+    np.save(path, new)  # the folder's files swapped; the same code, a new process
+    envs, counts = _environments(_import_user_module(tmp_path, monkeypatch, path).pick)
+    assert _all_among(envs, new) and not _all_among(envs, old)
+    assert counts == {"hits": 0, "misses": 0, "bypassed": 1}  # a user's code is not cached
+
+
+def test_a_user_generator_edited_follows_the_edit(cache_dir, tmp_path, rng, monkeypatch):
+    path = tmp_path / "images.npy"
+    images = _images(rng)
+    np.save(path, images)
+    envs, _ = _environments(_import_user_module(tmp_path, monkeypatch, path).pick)
+    assert _all_among(envs, images)
+    edited = _import_user_module(tmp_path, monkeypatch, path, expression=f"255 - {PICK}")
+    envs, counts = _environments(edited.pick)
+    assert _all_among(envs, 255 - images)
+    assert counts["hits"] == 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Held:
+    """A user's generator holding its images (hashed by identity, as jax.jit needs)."""
+
+    images: np.ndarray
+
+    def __call__(self, key):
+        return jnp.asarray(self.images)[jax.random.randint(key, (), 0, len(self.images))]
+
+
+def _pick_from(key, images):
+    return jnp.asarray(images)[jax.random.randint(key, (), 0, len(images))]
+
+
+@pytest.mark.parametrize("hold", [_Held, lambda images: functools.partial(_pick_from, images=images)],
+                         ids=["dataclass", "partial"])
+def test_one_pixel_changed_finds_no_program_again(cache_dir, rng, hold):
+    images = _images(rng)  # 3200 pixels: their repr leaves the middle out
+    envs, _ = _environments(hold(images))
+    assert _all_among(envs, images)
+    changed = images.copy()
+    changed[:, 20, 20] ^= 0xFF  # every image: whichever the keys draw
+    envs, counts = _environments(hold(changed))
+    assert _all_among(envs, changed) and not _all_among(envs, images)
+    assert counts["hits"] == 0
+
+
+def _apply(rows, cols, *, fn):
+    return fn(rows, cols)
+
+
+def test_package_functions_holding_arrays_are_keyed_by_their_bytes(cache_dir):
+    from sensorimotor_jax.environment import field_pixels
+
+    seed = np.array([7, 11], np.uint32)
+    rows, cols = jnp.arange(6)[:, None], jnp.arange(5)[None, :]
+
+    def call(s):
+        before = program_cache.stats()
+        out = program_cache.stage(_apply, static_argnames="fn")(rows, cols, fn=functools.partial(field_pixels, s))
+        after = program_cache.stats()
+        return np.asarray(out), (after["hits"] - before["hits"], after["misses"] - before["misses"])
+
+    expected = np.asarray(jax.jit(field_pixels)(jnp.asarray(seed), rows, cols))
+    assert program_cache._describe(functools.partial(field_pixels, seed)) is not None
+    out, counts = call(seed)
+    assert counts == (0, 1)
+    np.testing.assert_array_equal(out, expected)
+    assert call(seed.copy())[1] == (1, 0)  # the same bytes: found again
+    other = seed.copy()
+    other[1] += 1
+    out, counts = call(other)
+    assert counts == (0, 1)
+    np.testing.assert_array_equal(out, np.asarray(jax.jit(field_pixels)(jnp.asarray(other), rows, cols)))
+
+
+@pytest.mark.parametrize("env", ["squares", "textured", "noise", "noise_field"])
+def test_the_package_environments_are_still_found_again(cache_dir, compose_cfg, env):
+    from sensorimotor_jax.app import experiment_config
+    from sensorimotor_jax.environment import make_environments
+
+    make_one = experiment_config(compose_cfg(["+experiment=tiny", f"env={env}", "env.generator.size=64"])).environment
+    first, counts = _environments(make_one, n=2)
+    assert counts == {"hits": 0, "misses": 1, "bypassed": 0}
+    again, counts = _environments(make_one, n=2)
+    assert counts == {"hits": 1, "misses": 0, "bypassed": 0}
+    expected = jax.jit(make_environments, static_argnames=("make_one", "n"))(jax.random.key(3), make_one, 2)
+    np.testing.assert_array_equal(first, np.asarray(expected))
+    np.testing.assert_array_equal(again, np.asarray(expected))
