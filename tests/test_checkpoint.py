@@ -492,3 +492,56 @@ def test_a_zip_with_an_unreadable_member_is_a_model_file_error(saved):
     path.write_bytes(bytes(data))
     with pytest.raises(ModelFileError, match="CRC"):
         load_checkpoint(run_dir, config)
+
+
+WORLD = '''
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def pick(key, *, path):
+    """One of the images of ``path``, read when traced, drawn by the key."""
+    images = np.load(path)
+    return jnp.asarray(images)[jax.random.randint(key, (), 0, len(images))]
+'''
+
+
+def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg, monkeypatch):
+    """The same configuration, a generator whose file now holds other images: the checkpoint's
+    counts are of the old images, so the resume is refused and the error says so."""
+    from omegaconf import open_dict
+
+    from sensorimotor_jax import app
+
+    (tmp_path / "ckpt_world.py").write_text(WORLD)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    images = tmp_path / "images.npy"
+    np.save(images, rng.integers(0, 256, (3, 128, 128), dtype=np.uint8))
+    cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "run.figures=false", "run.checkpoint_every=1",
+                       "exploration.n_saccades=4000", "exploration.chunk_size=1000"])
+    with open_dict(cfg):
+        cfg.env.generator = {"_target_": "ckpt_world.pick", "_partial_": True, "path": str(images)}
+
+    class Stop(Exception):
+        pass
+
+    save = CheckpointWriter.save
+
+    def save_then_stop(self, *args):  # the run is killed after its first checkpoint
+        save(self, *args)
+        raise Stop
+
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(CheckpointWriter, "save", save_then_stop)
+    with pytest.raises(Stop):
+        app.run_from_config(cfg, run_dir)
+    monkeypatch.setattr(CheckpointWriter, "save", save)
+    assert (run_dir / CHECKPOINT_NAME).exists()
+    written = np.load(images)
+    written[:, 64, 64] ^= 0xFF  # one pixel of every image
+    np.save(images, written)
+    with pytest.raises(CheckpointMismatch, match="explored other images") as e:
+        app.run_from_config(cfg, run_dir)
+    assert "explored_images_sha256" in str(e.value) and "delete the checkpoint" in str(e.value)
+    assert not (run_dir / "results.json").exists()
