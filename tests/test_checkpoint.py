@@ -519,7 +519,8 @@ def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg
     images = tmp_path / "images.npy"
     np.save(images, rng.integers(0, 256, (3, 128, 128), dtype=np.uint8))
     cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "run.figures=false", "run.checkpoint_every=1",
-                       "exploration.n_saccades=4000", "exploration.chunk_size=1000"])
+                       "exploration.n_saccades=4000", "exploration.chunk_size=1000", "kmeans.n_samples=1000",
+                       "kmeans.max_iter=5", "exploration.n_fixations=100", "search.n_trials=10"])
     with open_dict(cfg):
         cfg.env.generator = {"_target_": "ckpt_world.pick", "_partial_": True, "path": str(images)}
 
