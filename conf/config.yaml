@@ -85,6 +85,16 @@ hydra:
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
+  job_logging:
+    # At INFO the log holds this project's lines; other libraries' only from WARNING on
+    # (JAX logs its backend probing, e.g. "Unable to initialize backend 'tpu'", at INFO).
+    root:
+      level: WARNING
+    loggers:
+      sensorimotor_jax:
+        level: INFO
+      __main__:
+        level: INFO
   callbacks:
     # Locks the run dir (one run at a time) and reports a multirun's failed jobs at its end.
     run_guard:

@@ -86,6 +86,12 @@ def test_cli_run_writes_outputs(tmp_path):
     assert res["timings"]["total"] >= sum(res["timings"][k] for k in ("kmeans", "exploration", "figures"))
     assert res["metrics"]["structure_recovery"] == 1.0
     assert not (out / "checkpoint.npz").exists()
+    # At INFO the log and the console hold the project's own lines, not other libraries' (JAX's backend probing).
+    log_text = (out / "run.log").read_text()
+    assert "sensorimotor_jax.app][INFO]" in log_text
+    names = set(re.findall(r"\]\[([\w.]+)\]\[INFO\]", log_text + proc.stdout + proc.stderr))
+    assert names and all(n.startswith("sensorimotor_jax") for n in names), names
+    assert "Unable to initialize backend" not in log_text + proc.stdout + proc.stderr
 
 
 @pytest.mark.parametrize(
