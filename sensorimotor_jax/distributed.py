@@ -14,6 +14,7 @@ including one whose shards live partly on other processes' devices (where
 from __future__ import annotations
 
 import ipaddress
+import logging
 import socket
 import time
 
@@ -21,6 +22,8 @@ import jax
 import numpy as np
 
 from sensorimotor_jax._checks import is_integer
+
+log = logging.getLogger(__name__)
 
 __all__ = ["MAX_INITIALIZATION_TIMEOUT", "check_settings", "initialize", "is_writer", "process_count",
            "agree_with_writer", "host_array", "place", "same_on_every_process", "describe"]
@@ -136,6 +139,9 @@ def initialize(enabled: bool, coordinator_address: str | None = None, num_proces
     if coordinator_address is not None and process_id is not None and process_id != 0:
         _wait_for_coordinator(coordinator_address, initialization_timeout)
     left = max(1, round(initialization_timeout - (time.monotonic() - start)))
+    log.info("joining the run's processes (coordinator %s, %s processes, process id %s; timeout %d s)",
+             coordinator_address or "detected", num_processes or "detected",
+             "detected" if process_id is None else process_id, left)
     try:
         jax.distributed.initialize(coordinator_address, num_processes, process_id, initialization_timeout=left)
     except Exception as e:

@@ -133,7 +133,7 @@ def test_two_processes_equal_one_process_and_only_process_0_writes(reference, tm
     assert "process 1 of 2" not in (dirs[0] / "run.log").read_text()
     check_non_writer_dir(dirs[1])
     own = (dirs[1] / "process_1.log").read_text()
-    assert "process 1 of 2" in own and "Connecting to JAX distributed service" in own and "wrote" not in own
+    assert "process 1 of 2" in own and "joining the run's processes" in own and "wrote" not in own
 
 
 @pytest.mark.slow
