@@ -54,6 +54,7 @@ from sensorimotor_jax.pipeline import (
     RunResult,
     check_config,
     check_options,
+    check_views,
     explored_images,
     run,
     warmup,
@@ -334,8 +335,10 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
     # The images too: the same science may explore other images (a generator's files or code changed).
-    fingerprint = {**science_fingerprint(cfg),
-                   IMAGES_KEY: images_digest(explored_images(config, jax.random.key(seed)))}
+    images = explored_images(config, jax.random.key(seed))
+    check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
+    fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images_digest(images)}
+    del images
     if write:
         _remove_temporary_files(out_dir)
     restored = load_checkpoint(out_dir, fingerprint, layout=config.layout,

@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
-    "check_distinct_samples", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
+    "check_distinct_samples", "check_views", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
 ]
 
 
@@ -380,6 +380,30 @@ def _check_distinct_views(layout: RetinaLayout, envs, readout, lo: int, hi: int)
                 )
 
 
+def check_views(config: ExperimentConfig, envs) -> None:
+    """Refuse a run whose RFs cannot see as many distinct views as they have states, when
+    that can be known before K-means: when the environments' retina positions are no more
+    than ``config.kmeans_samples`` (otherwise the samples are checked, by
+    :func:`check_distinct_samples`). :func:`run` calls it; the app calls it before it
+    starts the warm-up, so that the error does not wait for a compile.
+
+    Args:
+      config: the run.
+      envs: (E, H, W) the environments it explores (:func:`explored_images`).
+
+    Raises:
+      ValueError: naming the first such RF (paper numbering) and what to change.
+    """
+    layout, envs = config.layout, np.asarray(envs)
+    margin = int(np.abs(saccade_shifts_px(layout, saccade_set(layout, config.saccades))).max())
+    lo, hi = position_range(envs.shape[1], layout, margin)
+    if envs.shape[0] * (hi - lo + 1) ** 2 > config.kmeans_samples:
+        return
+    # Which pixels each RF reads; their order (the sensor's permutation) does not change the count.
+    readout = _readout_tables(_init_sensor(jax.random.key(0), layout=layout), layout=layout)
+    _check_distinct_views(layout, envs, readout, lo, hi)
+
+
 def _one_environment(key, *, make_one):
     return make_one(key)
 
@@ -575,7 +599,7 @@ def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tup
     """K-means prototypes per layer, (A_l, N_l, d_l), computed (not just dispatched)."""
     layout = config.layout
     if config.n_environments * (setup.hi - setup.lo + 1) ** 2 <= config.kmeans_samples:  # positions are few
-        _check_distinct_views(layout, setup.envs, setup.readout, setup.lo, setup.hi)
+        _check_distinct_views(layout, setup.envs, setup.readout, setup.lo, setup.hi)  # check_views, on this sensor
     samples = _sample(keys.samples, setup.envs, setup.readout, n_samples=config.kmeans_samples, lo=setup.lo,
                       hi=setup.hi)
     states = _fit(keys.kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)

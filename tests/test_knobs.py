@@ -319,3 +319,18 @@ def test_the_distinct_view_check_counts_like_numpy(rng):
         states[layer] += 1
         with pytest.raises(ValueError, match=rf"\(layer {layer}\) sees only {fewest[layer]} distinct"):
             pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), envs, readout, lo, hi)
+
+
+def test_the_app_refuses_too_few_views_before_it_starts_the_warmup(compose_cfg, tmp_path, monkeypatch):
+    """The issue's repro, retina=r21 env.generator.size=300: the error came after the warm-up's
+    K-means compile had started, and the process waited for it (83 s, 1.3 GiB)."""
+    from sensorimotor_jax import app
+
+    def no_warmup(*a, **kw):
+        raise AssertionError("the warm-up started before the check")
+
+    monkeypatch.setattr(app, "warmup", no_warmup)
+    cfg = compose_cfg(["retina=r21", "env.generator.size=300", "run.compilation_cache=null",
+                       "run.program_cache=null"])
+    with pytest.raises(ValueError, match=r"RF \d+ \(layer 4\) sees only \d+ distinct sensory vectors"):
+        app.run_from_config(cfg, tmp_path / "run")
