@@ -2,7 +2,8 @@
 
 A thin layer over :func:`sensorimotor_jax.pipeline.run`: it builds the config, resumes
 from a checkpoint in the run dir if there is one, runs, and writes ``results.json``,
-``model.npz``, ``fig3.png`` and ``fig4.png`` (the log is written by Hydra).
+``model.npz`` and the figures ``fig3.png``, ``fig4.png``, ``fig_features.png`` and
+``fig_maps.png`` (the log is written by Hydra).
 
 With ``run.distributed.enabled=true`` several processes (one per host or GPU) run the
 same experiment together: each joins the others before anything touches a device, the

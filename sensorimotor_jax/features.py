@@ -51,7 +51,6 @@ __all__ = [
     "decoded_patches",
     "reduce_patches",
     "coarse_distances",
-    "true_matches",
     "permutation_chance",
     "feature_matches",
     "connected_components",
@@ -183,12 +182,6 @@ def coarse_distances(patches_a: np.ndarray, patches_b: np.ndarray, k: int, how: 
     ra = reduce_patches(patches_a, k, how).reshape(len(patches_a), -1)
     rb = reduce_patches(patches_b, k, how).reshape(len(patches_b), -1)
     return np.sqrt(((ra[:, None, :] - rb[None, :, :]) ** 2).mean(axis=-1))
-
-
-def true_matches(patches_a: np.ndarray, patches_b: np.ndarray, k: int, how: str = "sample") -> np.ndarray:
-    """(N^a,) int: for each feature of a, the nearest feature of b (:func:`coarse_distances`);
-    ties go to the lowest index."""
-    return np.argmin(coarse_distances(patches_a, patches_b, k, how), axis=1)
 
 
 def permutation_chance(predicted: np.ndarray, true: np.ndarray) -> float:

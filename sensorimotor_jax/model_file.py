@@ -179,22 +179,6 @@ def atomic_savez(path: str | os.PathLike, arrays: dict) -> Path:
     return path
 
 
-def _read_npz(path: str | os.PathLike, what: str = "model file") -> dict:
-    """Every member of an npz as a dict of arrays (no pickle; each member's size checked
-    against its header). Prefer :class:`~sensorimotor_jax.npz_reader.NpzReader`, which
-    reads only the members asked for.
-
-    Raises:
-      ModelFileError: a missing, non-regular, truncated or corrupt file.
-    """
-    path = Path(path)
-    try:
-        with NpzReader(path, what) as npz:
-            return {name: npz.read(name) for name in npz.names}
-    except NpzError as e:
-        raise ModelFileError(f"{path}: {e}") from None
-
-
 def load_model(path: str | os.PathLike) -> Model:
     """Read and validate a file written by :func:`save_model`.
 

@@ -1,8 +1,9 @@
 """A whole experiment as one function: ``run(config, key) -> RunResult``.
 
 Stages: sensor and environments, K-means prototypes, exploration and counts, mutual
-information, visual search in a fresh environment, metrics. Nothing here touches the
-disk; the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
+information, visual search in a fresh environment, metrics. A run touches the disk only
+when it streams its counts (its spool and ``counts.zarr`` go to ``RunOptions.work_dir``);
+the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ class RunResult(NamedTuple):
     saccades: (Q, 2) content displacements.
     sensor: the :class:`~sensorimotor_jax.sensor.Sensor`.
     prototypes: per layer, (A_l, N_l, d_l) K-means centres.
-    counts: (Q, S, S) int64 transition counts.
+    counts: (Q, S, S) int64 transition counts; for a streamed run a lazy
+      :class:`~sensorimotor_jax.streaming.StreamedCounts` of its store (``np.asarray`` reads it whole).
     mutual_information: (Q, A, A) float32.
     search: the :class:`~sensorimotor_jax.search.SearchTrials`.
     metrics: scalar metrics (see README).

@@ -272,7 +272,7 @@ def _non_uniform(img: np.ndarray) -> bool:
     return 0.08 <= bright <= 0.92 and float(np.ptp(img)) > 100.0
 
 
-def _ranked_states(result, layout, counts, decoder, rf: int) -> list[int]:
+def _ranked_states(layout, counts, decoder, rf: int) -> list[int]:
     """States of ``rf``: the non-uniform-looking ones by decreasing frequency, then the rest."""
     freq = _state_frequency(counts, layout, rf)
     order = [int(i) for i in np.argsort(-freq, kind="stable") if freq[i] > 0]
@@ -286,7 +286,7 @@ def _ambiguous_state(result, layout, counts, mi, decoder, rf: int) -> list[int]:
     Among the frequent (at least the median frequency) non-uniform-looking states, the ones
     whose second most probable foveal state is the most probable come first.
     """
-    ranked = _ranked_states(result, layout, counts, decoder, rf)
+    ranked = _ranked_states(layout, counts, decoder, rf)
     freq = _state_frequency(counts, layout, rf)
     good = [i for i in ranked if _non_uniform(decoder(rf, i)[1])]
     if not good or rf == layout.fovea:
@@ -321,7 +321,7 @@ def default_key_states(result, n: int = 4) -> list[tuple[int, int]]:
     ranks = {}
     for k, rf in enumerate(rfs):
         ranks[rf] = (_ambiguous_state(result, layout, counts, mi, decoder, rf) if k == 1
-                     else _ranked_states(result, layout, counts, decoder, rf))
+                     else _ranked_states(layout, counts, decoder, rf))
     out: list[tuple[int, int]] = []
     for k in range(max(int(n), 0)):
         rf = rfs[k % len(rfs)]

@@ -449,7 +449,7 @@ def _frame_pair(v: np.ndarray, known: np.ndarray) -> tuple[int, int] | None:
     return int(ids[i]), int(ids[j])
 
 
-_MAX_REFITS = 300  # per trimmed fit; the paper's runs need fewer than 30, 15 x 15 with every saccade thousands
+_MAX_REFITS = 300  # per trimmed fit, after which the placement is kept; the paper's runs need fewer than 30
 
 
 def _trimmed_fit(cp, w, inl, v, n_rf, n_motors, eps, tau=np.inf):
