@@ -26,7 +26,6 @@ import logging.handlers
 import math
 import os
 import platform
-import secrets
 import shutil
 import sys
 import tempfile
@@ -48,7 +47,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, images_digest, load_checkpoint
-from sensorimotor_jax.model_file import FileWriteError, Model, leftover_temporaries, save_model
+from sensorimotor_jax.model_file import Model, atomic_write, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
@@ -278,30 +277,9 @@ def save_results(
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
     if write:
-        write_text_atomically(out_dir / "results.json", json.dumps(payload, indent=2))
+        text = json.dumps(payload, indent=2).encode()
+        atomic_write(out_dir / "results.json", lambda f: f.write(text))
     return payload
-
-
-def write_text_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to a uniquely named temporary file beside ``path``, fsync it, rename it
-    over ``path`` (as :func:`~sensorimotor_jax.model_file.atomic_savez`): on any failure the
-    temporary file is removed and ``path`` is left as it was.
-
-    Raises:
-      FileWriteError: an ``OSError`` (same ``errno``) naming ``path``, e.g. for a full disk.
-    """
-    tmp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}-{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "x", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError):
-            raise FileWriteError(e.errno, e.strerror or str(e), str(path)) from e
-        raise
 
 
 def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:

@@ -23,8 +23,9 @@ from __future__ import annotations
 import os
 import secrets
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, BinaryIO, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +36,7 @@ from sensorimotor_jax.sensor import Sensor
 
 __all__ = [
     "FORMAT_VERSION", "Model", "save_model", "load_model", "ModelFileError", "FileWriteError", "leftover_temporaries",
+    "atomic_savez", "atomic_write",
 ]
 
 FORMAT_VERSION = 3
@@ -125,20 +127,35 @@ def _counts_member(path: Path, counts) -> dict:
             "counts_digest": np.asarray(record.digests, np.uint8), "counts_totals": np.asarray(record.totals, np.int64)}
 
 
-_TMP_SUFFIX = ".tmp"  # atomic_savez writes <name>.<pid>-<thread>-<hex>.tmp beside <name>
+_TMP_SUFFIX = ".tmp"  # atomic_write writes <name>.<pid>-<thread>-<hex>.tmp beside <name>
 
 
 def leftover_temporaries(directory: str | os.PathLike) -> list[Path]:
-    """The temporary files of :func:`atomic_savez` in ``directory``: only those of writers that were
+    """The temporary files of :func:`atomic_write` in ``directory``: only those of writers that were
     killed, when no writer is alive there (e.g. the run dir is locked)."""
     return sorted(Path(directory).glob(f"*.*-*-*{_TMP_SUFFIX}"))
 
 
 def atomic_savez(path: str | os.PathLike, arrays: dict) -> Path:
-    """``np.savez`` to a uniquely named temporary file beside ``path``, fsync it, rename it over ``path``.
+    """``np.savez`` of ``arrays`` to ``path``, atomically (:func:`atomic_write`).
+
+    Returns:
+      The path written.
+
+    Raises:
+      FileWriteError: an ``OSError`` (same ``errno``) naming ``path``, e.g. for a full disk
+        or a read-only directory.
+    """
+    return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:
+    """``write(f)`` into a uniquely named temporary file beside ``path`` (opened binary), fsync
+    it, rename it over ``path``.
 
     Writers of the same path at the same time never share a temporary file. On any failure
-    the temporary file is removed and ``path`` is left as it was.
+    the temporary file is removed and ``path`` is left as it was; a killed writer's file is
+    one of :func:`leftover_temporaries`.
 
     Returns:
       The path written.
@@ -156,7 +173,7 @@ def atomic_savez(path: str | os.PathLike, arrays: dict) -> Path:
         raise FileWriteError(e.errno, e.strerror or str(e), str(path)) from e
     try:
         with open(fd, "wb") as f:
-            np.savez(f, **arrays)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -378,7 +378,7 @@ def test_results_json_is_never_left_half_written(compose_cfg, tmp_path, monkeypa
     import errno
     import io
 
-    from sensorimotor_jax import app
+    from sensorimotor_jax import model_file
     from sensorimotor_jax.app import error_message
 
     class HalfWritten:  # writes half of what it is given, then the disk is full
@@ -402,11 +402,12 @@ def test_results_json_is_never_left_half_written(compose_cfg, tmp_path, monkeypa
     def filling(real):
         def open_(file, *args, **kwargs):
             f = real(file, *args, **kwargs)
-            return HalfWritten(f) if "results.json" in str(file) else f
+            name = os.readlink(f"/proc/self/fd/{file}") if isinstance(file, int) else str(file)  # atomic_write's fd
+            return HalfWritten(f) if "results.json" in name else f
         return open_
 
     monkeypatch.setattr(io, "open", filling(io.open))  # Path.write_text's
-    monkeypatch.setattr(app, "open", filling(builtins.open), raising=False)
+    monkeypatch.setattr(model_file, "open", filling(builtins.open), raising=False)  # atomic_write's
     cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=1000", "run.figures=false",
                        "search.n_trials=10"])
     with pytest.raises(OSError) as e:
