@@ -23,7 +23,7 @@ from pathlib import Path
 
 __all__ = ["collect_runs", "table_columns", "write_table"]
 
-ERROR_NAME = "error.json"  # what the app writes into a failed job's dir (app.ERROR_NAME)
+ERROR_NAME = "error.json"  # what the app writes into a failed multirun job's dir
 SWEEP_START_NAME = "multirun.yaml"  # Hydra writes it into the sweep dir when the sweep starts
 
 _MISSING = object()

@@ -46,6 +46,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from sensorimotor_jax import distributed, program_cache
+from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, images_digest, load_checkpoint
 from sensorimotor_jax.model_file import Model, atomic_write, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
@@ -387,7 +388,6 @@ def enable_caches(cfg: DictConfig) -> None:
 
 
 _single_run_done = False
-ERROR_NAME = "error.json"  # written into a failed multirun job's dir
 _LOCKS: dict[str, RunDirLock] = {}
 
 
@@ -497,7 +497,7 @@ class RunGuard(Callback):
             sweep = Path(str(OmegaConf.select(config, "hydra.sweep.dir")))
         except Exception:
             return
-        start = sweep / "multirun.yaml"  # Hydra writes it when the sweep starts
+        start = sweep / SWEEP_START_NAME
         since = start.stat().st_mtime if start.is_file() else -math.inf
         failed = sorted(p for p in sweep.glob(f"**/{ERROR_NAME}") if p.stat().st_mtime >= since)  # not older sweeps'
         if not failed:
