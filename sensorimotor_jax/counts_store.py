@@ -66,6 +66,12 @@ def _digest(table: np.ndarray) -> bytes:
     return hashlib.sha256(memoryview(np.ascontiguousarray(table, table.dtype.newbyteorder("<")))).digest()
 
 
+def _saccade_record(table: np.ndarray, n0: int) -> tuple[np.ndarray, int]:
+    """What a :class:`StoreRecord` holds of one saccade's (S, S) cells: (32,) uint8 digest, and
+    its transitions (the sum of block (0, 0), RF 0 having ``n0`` states)."""
+    return np.frombuffer(_digest(table), np.uint8), int(table[:n0, :n0].sum(dtype=np.int64))
+
+
 class CountsStoreError(ValueError):
     """A counts store that is missing, of another format, or whose metadata or values do not fit."""
 
@@ -154,9 +160,7 @@ def store_record(array) -> StoreRecord:
     digests = np.zeros((array.shape[0], DIGEST_SIZE), np.uint8)
     totals = np.zeros(array.shape[0], np.int64)
     for q in range(array.shape[0]):
-        table = np.asarray(array[q])
-        digests[q] = np.frombuffer(_digest(table), np.uint8)
-        totals[q] = int(table[:n0, :n0].sum(dtype=np.int64))
+        digests[q], totals[q] = _saccade_record(np.asarray(array[q]), n0)
     return StoreRecord(run_id, digests, totals)
 
 
@@ -355,8 +359,7 @@ class StoreWriter:
                 try:
                     self.array[q0 : q0 + table.shape[0]] = table
                     for i in range(table.shape[0]):
-                        self._digests[q0 + i] = np.frombuffer(_digest(table[i]), np.uint8)
-                        self._totals[q0 + i] = int(table[i, : self._n0, : self._n0].sum(dtype=np.int64))
+                        self._digests[q0 + i], self._totals[q0 + i] = _saccade_record(table[i], self._n0)
                         self._written[q0 + i] += 1
                 except BaseException as e:  # raised by close()
                     self._error = e
