@@ -600,8 +600,7 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
 def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tuple[jax.Array, ...]:
     """K-means prototypes per layer, (A_l, N_l, d_l), computed (not just dispatched)."""
     layout = config.layout
-    if config.n_environments * (setup.hi - setup.lo + 1) ** 2 <= config.kmeans_samples:  # positions are few
-        _check_distinct_views(layout, setup.envs, setup.readout, setup.lo, setup.hi)  # check_views, on this sensor
+    check_views(config, setup.envs)  # when the positions are few
     samples = _sample(keys.samples, setup.envs, setup.readout, n_samples=config.kmeans_samples, lo=setup.lo,
                       hi=setup.hi)
     states = _fit(keys.kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
