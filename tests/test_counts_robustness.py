@@ -59,13 +59,18 @@ OVERFLOWING = [
 @pytest.mark.parametrize("weight", OVERFLOWING)
 def test_overflowing_weights_are_refused(backend, weight):
     """Used to return [[[1]]], [[[0]]], ... (int64 sum wrapped, then the int32 cast)."""
+    _weight_refused_everywhere(backend, weight, r"weight\[0\] = \d+ is past 2\^31 - 1")
+
+
+def _weight_refused_everywhere(backend, weight, match: str) -> None:
+    """``weight`` on one cell is refused by transition_counts and by Counter.update, validated or not."""
     t = len(weight)
     p, m = np.zeros((t, 1), np.int32), np.zeros(t, np.int32)
-    with pytest.raises(ValueError, match=r"weight\[0\] = \d+ is past 2\^31 - 1"):
+    with pytest.raises(ValueError, match=match):
         transition_counts(p, p, m, **ONE_CELL, backend=backend, weight=weight)
     for validate in (True, False):
         c = counter([1], 1, backend=backend)
-        with pytest.raises(ValueError, match=r"weight\[0\] = \d+ is past 2\^31 - 1"):
+        with pytest.raises(ValueError, match=match):
             c.update(c.init(), p, p, m, weight=weight, validate=validate)
 
 
@@ -506,14 +511,7 @@ def test_padding_marked_by_n_valid_counts_in_no_total(backend):
 def test_a_weight_of_minus_one_is_refused(backend, dtype):
     """-1, the negative weight closest to valid, is refused like any other (the host check was
     only tested with -2)."""
-    p, m = np.zeros((3, 1), np.int32), np.zeros(3, np.int32)
-    weight = np.array([1, -1, 1], dtype)
-    with pytest.raises(ValueError, match=r"weight\[1\] = -1 is negative"):
-        transition_counts(p, p, m, **ONE_CELL, backend=backend, weight=weight)
-    for validate in (True, False):
-        c = counter([1], 1, backend=backend)
-        with pytest.raises(ValueError, match=r"weight\[1\] = -1 is negative"):
-            c.update(c.init(), p, p, m, weight=weight, validate=validate)
+    _weight_refused_everywhere(backend, np.array([1, -1, 1], dtype), r"weight\[1\] = -1 is negative")
 
 
 @pytest.mark.parametrize("backend", JITTABLE)

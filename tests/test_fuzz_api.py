@@ -19,6 +19,7 @@ from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
 from sensorimotor_jax.visual_field import procrustes_disparity
+from tests.test_input_validation import random_sensor
 
 BACKENDS = ("numba", "scatter", "onehot")
 # Few shapes, so that the jitted kernels compile a bounded number of programs.
@@ -570,15 +571,10 @@ def _fm_layout():
 def feature_inputs(draw):
     """(counts, prototypes, sensor, saccades, valid) for a small layout, maybe corrupted."""
     from sensorimotor_jax.retina import saccade_set
-    from sensorimotor_jax.sensor import Sensor
 
     lay = _fm_layout()
     rng = np.random.default_rng(draw(st.integers(0, 2**16)))
-    r = lay.size_px
-    beta = rng.uniform(0.0, 255.0, (r, r))
-    alpha = rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))
-    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
-                 for l in range(lay.n_layers))
+    sensor = random_sensor(lay, rng)
     saccades = saccade_set(lay)
     s = lay.total_states
     counts = rng.integers(0, 4, (len(saccades), s, s)) * (rng.random((len(saccades), s, 1)) < 0.8)
@@ -606,7 +602,7 @@ def feature_inputs(draw):
         counts, valid = counts[:, :-1], False
     elif change == "saccades":
         saccades, valid = saccades + 0.5, False
-    return counts, tuple(protos), Sensor(alpha, beta, perm), saccades, valid
+    return counts, tuple(protos), sensor, saccades, valid
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -739,16 +735,12 @@ def test_structure_map_is_exact_or_refuses(data):
 @given(data=st.data())
 def test_decode_vector_is_exact_or_refuses(data):
     """The vector an RF senses on a known patch (encoded here, by loops) decodes to that patch."""
-    from sensorimotor_jax.sensor import Sensor, decode_vector
+    from sensorimotor_jax.sensor import decode_vector
 
     lay = _fm_layout()
     rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
-    r = lay.size_px
-    beta = rng.uniform(0.0, 255.0, (r, r))
-    alpha = rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))
-    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
-                 for l in range(lay.n_layers))
-    sensor = Sensor(alpha, beta, perm)
+    sensor = random_sensor(lay, rng)
+    alpha, beta, perm = sensor.alpha, sensor.beta, sensor.perm
     rf = data.draw(st.integers(0, lay.n_rf - 1))
     layer = int(lay.layer_of_rf[rf])
     k, side = lay.decimation[layer], lay.rf_size // lay.decimation[layer]
@@ -799,13 +791,8 @@ def _key(draw):
 def _random_sensor(rng):
     from sensorimotor_jax.sensor import Sensor
 
-    lay = _fm_layout()
-    r = lay.size_px
-    beta = rng.uniform(0.0, 255.0, (r, r)).astype(np.float32)
-    alpha = (rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))).astype(np.float32)
-    perm = tuple(np.stack([rng.permutation(lay.layer_dim(l)) for _ in lay.rfs_of_layer[l]]).astype(np.int32)
-                 for l in range(lay.n_layers))
-    return Sensor(alpha, beta, perm)
+    s = random_sensor(_fm_layout(), rng)
+    return Sensor(s.alpha.astype(np.float32), s.beta.astype(np.float32), s.perm)
 
 
 def _ref_tables(sensor):

@@ -12,20 +12,26 @@ from sensorimotor_jax.sensor import Sensor
 LAYOUT = RetinaLayout(grid=3, rf_size=4, decimation=(1, 2), n_states=(4, 3))
 
 
-def _world(seed=0):
-    """Random counts, prototypes and a sensor for LAYOUT (|alpha| >= 0.2: decoding is defined)."""
-    rng = np.random.default_rng(seed)
-    r = LAYOUT.size_px
+def random_sensor(layout: RetinaLayout, rng: np.random.Generator) -> Sensor:
+    """A random sensor of ``layout`` whose |alpha| >= 0.2 (decoding is defined)."""
+    r = layout.size_px
     beta = rng.uniform(0.0, 255.0, (r, r))
     alpha = rng.choice([-1.0, 1.0], (r, r)) * rng.uniform(0.2, 1.0, (r, r))
-    perm = tuple(np.stack([rng.permutation(LAYOUT.layer_dim(l)) for _ in LAYOUT.rfs_of_layer[l]]).astype(np.int32)
-                 for l in range(LAYOUT.n_layers))
+    perm = tuple(np.stack([rng.permutation(layout.layer_dim(l)) for _ in layout.rfs_of_layer[l]]).astype(np.int32)
+                 for l in range(layout.n_layers))
+    return Sensor(alpha, beta, perm)
+
+
+def _world(seed=0):
+    """Random counts, prototypes and a sensor for LAYOUT."""
+    rng = np.random.default_rng(seed)
+    sensor = random_sensor(LAYOUT, rng)
     saccades = saccade_set(LAYOUT)
     s = LAYOUT.total_states
     counts = rng.integers(0, 5, (len(saccades), s, s)).astype(np.int64)
     protos = tuple(rng.uniform(0, 255, (len(LAYOUT.rfs_of_layer[l]), LAYOUT.n_states[l], LAYOUT.layer_dim(l)))
                    for l in range(LAYOUT.n_layers))
-    return counts, protos, Sensor(alpha, beta, perm), saccades
+    return counts, protos, sensor, saccades
 
 
 # --------------------------------------------------------------------- item 5: feature_matches

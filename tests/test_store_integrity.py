@@ -377,6 +377,19 @@ def test_streamed_counts_are_refused_with_how_to_read_them(streamed, name):
 
 
 # ------------------------------------------------------------------ the class: any mutation
+def _flip_a_bit(file: Path, r: random.Random, bits: int) -> None:
+    """Flip one of the ``bits`` low bits of a random byte of ``file``."""
+    data = bytearray(file.read_bytes())
+    data[r.randrange(len(data))] ^= 1 << r.randrange(bits)
+    file.write_bytes(bytes(data))
+
+
+def _truncate(file: Path, r: random.Random) -> None:
+    """Cut ``file`` to a random shorter length."""
+    data = file.read_bytes()
+    file.write_bytes(data[: r.randrange(len(data))])
+
+
 def _mutations(r: random.Random, path: Path, streamed) -> str:
     """Apply one random mutation to the run dir of ``path``; returns its name."""
     q = len(streamed.counts)
@@ -391,8 +404,7 @@ def _mutations(r: random.Random, path: Path, streamed) -> str:
     elif kind == "swap":
         _swap(path, qa, qb)
     elif kind == "truncate":
-        data = chunk.read_bytes()
-        chunk.write_bytes(data[: r.randrange(len(data))])
+        _truncate(chunk, r)
     elif kind == "duplicate":
         shutil.copy(_chunk(path, qb), chunk)
     elif kind == "directory":
@@ -404,9 +416,7 @@ def _mutations(r: random.Random, path: Path, streamed) -> str:
     elif kind == "inflate":
         chunk.write_bytes(_bomb(r.choice([BOMB, 57600 + 4, 57600 - 4]), r.random() < 0.5))
     elif kind == "bitflip":
-        data = bytearray(chunk.read_bytes())
-        data[r.randrange(len(data))] ^= 1 << r.randrange(8)
-        chunk.write_bytes(bytes(data))
+        _flip_a_bit(chunk, r, 8)
     elif kind == "append":
         chunk.write_bytes(chunk.read_bytes() + r.randbytes(r.randrange(1, 64)))
     elif kind == "recompress":  # the same values at another zstd level: still the exact model
@@ -427,19 +437,15 @@ def _mutations(r: random.Random, path: Path, streamed) -> str:
                       {"name": "v2", "configuration": {"separator": "/"}}]
             _edit_meta(path, lambda m: _set(m, r.choice(keys), r.choice(values)))
         elif kind == "meta_bitflip":
-            data = bytearray(meta.read_bytes())
-            data[r.randrange(len(data))] ^= 1 << r.randrange(7)
-            meta.write_bytes(bytes(data))
+            _flip_a_bit(meta, r, 7)
         elif kind == "meta_truncate":
-            meta.write_bytes(meta.read_bytes()[: r.randrange(meta.stat().st_size)])
+            _truncate(meta, r)
         else:
             meta.unlink()
     elif kind == "model_bitflip":
-        data = bytearray(path.read_bytes())
-        data[r.randrange(len(data))] ^= 1 << r.randrange(8)
-        path.write_bytes(bytes(data))
+        _flip_a_bit(path, r, 8)
     elif kind == "model_truncate":
-        path.write_bytes(path.read_bytes()[: r.randrange(path.stat().st_size)])
+        _truncate(path, r)
     elif kind == "model_member":
         with np.load(path) as z:
             name = r.choice(["counts_store", "counts_run_id", "counts_digest", "counts_totals"])
