@@ -47,7 +47,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
-from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, images_digest, load_checkpoint
+from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, load_checkpoint
 from sensorimotor_jax.model_file import Model, atomic_write, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
@@ -56,7 +56,7 @@ from sensorimotor_jax.pipeline import (
     check_config,
     check_options,
     check_views,
-    explored_images,
+    explored_environments,
     run,
     warmup,
 )
@@ -315,9 +315,9 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
     # The images too: the same science may explore other images (a generator's files or code changed).
-    images = explored_images(config, jax.random.key(seed))
+    images = explored_environments(config, jax.random.key(seed))
     check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
-    fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images_digest(images)}
+    fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images.digest()}
     del images
     if write:
         _remove_temporary_files(out_dir)

@@ -12,22 +12,28 @@ it returns its image's top-left corner, which the stages that need an array use.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import inspect
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Int, PRNGKeyArray, UInt8, UInt32
 
 from sensorimotor_jax._checks import is_integer
+from sensorimotor_jax.program_cache import stage
 
 __all__ = [
     "squares_environment",
     "noise_environment",
     "make_environments",
+    "takes_index",
     "TEXTURES",
     "FIELD_SIDE",
     "NoiseField",
+    "NoiseFields",
     "field_pixels",
-    "field_seeds",
+    "field_view_pixels",
 ]
 
 TEXTURES = ("none", "stripes", "checker")
@@ -120,7 +126,8 @@ def noise_environment(key: PRNGKeyArray, *, size: int = 256) -> UInt8[Array, "h 
 
 
 def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h w"]:
-    """Stack ``n`` environments ``make_one(key_i)`` drawn from independent keys.
+    """Stack ``n`` environments ``make_one(key_i)`` drawn from the keys ``jax.random.split(key, n)``
+    (``make_one(key_i, index=i)`` when the generator takes an ``index``: see :func:`takes_index`).
 
     Args:
       key: PRNG key.
@@ -132,7 +139,19 @@ def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h 
     """
     if n < 1:
         raise ValueError(f"need at least one environment; got n={n}.")
-    return jax.vmap(make_one)(jax.random.split(key, n))
+    keys = jax.random.split(key, n)
+    if takes_index(make_one):
+        return jax.vmap(lambda k, i: make_one(k, index=i))(keys, jnp.arange(n, dtype=jnp.int32))
+    return jax.vmap(make_one)(keys)
+
+
+def takes_index(make_one) -> bool:
+    """Whether a generator takes an ``index`` keyword: it is then called with the environment's
+    index (a traced int32) beside its key, so that it can e.g. pick the index-th of its images."""
+    try:
+        return "index" in inspect.signature(make_one).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 FIELD_SIDE = MAX_SIDE  # a field's side: (row, col) pack into one 32-bit word
@@ -148,7 +167,7 @@ def field_pixels(seed: UInt32[Array, "2 ..."], rows: Int[Array, "..."], cols: In
     (``tests/test_environment_field.py`` tests pixel pairs at every offset a retina spans).
 
     Args:
-      seed: (2,) uint32 key of the field, from :func:`field_seeds` (or (2, ...) keys whose
+      seed: (2,) uint32 key of the field (or (2, ...) keys whose
         trailing axes broadcast with ``rows``: one field per element).
       rows, cols: int arrays of one shape (or broadcastable), in [0, FIELD_SIDE).
 
@@ -162,10 +181,18 @@ def field_pixels(seed: UInt32[Array, "2 ..."], rows: Int[Array, "..."], cols: In
     return ((x ^ (x >> 14)) >> 24).astype(jnp.uint8)
 
 
-def field_seeds(key: PRNGKeyArray, n: int) -> UInt32[Array, "n 2"]:
+def _field_seeds(key: PRNGKeyArray, n: int) -> UInt32[Array, "n 2"]:
     """(n, 2) uint32 keys of ``n`` fields, one per key of ``jax.random.split(key, n)``, as
     :func:`make_environments` splits it: field ``i``'s corner is environment ``i``."""
     return jax.vmap(_field_seed)(jax.random.split(key, n))
+
+
+def field_view_pixels(seed: UInt32[Array, "2"], position: Int[Array, "t 2"], rows: Int[Array, "a d"],
+                      cols: Int[Array, "a d"]) -> UInt8[Array, "a t d"]:
+    """(A, T, d) pixels of the field ``seed`` at ``position + (rows, cols)``, computed
+    (:func:`field_pixels`): the ``pixels`` of :class:`NoiseFields`."""
+    return field_pixels(seed[:, None, None, None], position[None, :, None, 0] + rows[:, None, :],
+                        position[None, :, None, 1] + cols[:, None, :])
 
 
 def _field_seed(key: PRNGKeyArray) -> UInt32[Array, "2"]:
@@ -180,9 +207,8 @@ class NoiseField:
     ``size x size`` corner, a (size, size) uint8 image of white noise like
     :func:`noise_environment`'s: K-means samples, fixations, the search and the figures
     use it. The exploration instead draws its retina positions over the whole field
-    (:func:`~sensorimotor_jax.exploration.explore` with ``field_seeds``), so that views
-    rarely repeat: with n saccades per field, about n / 8.6e9 of them start where an
-    earlier one did (:func:`~sensorimotor_jax.exploration.expected_repeat_fraction`).
+    (its :meth:`environments` are :class:`NoiseFields`), so that views rarely repeat: with
+    n saccades per field, about n / 8.6e9 of them start where an earlier one did (:func:`~sensorimotor_jax.exploration.expected_repeat_fraction`).
 
     size: side in pixels of the corner that the array stages use.
     """
@@ -195,3 +221,69 @@ class NoiseField:
     def __call__(self, key: PRNGKeyArray) -> UInt8[Array, "h w"]:
         px = jnp.arange(self.size, dtype=jnp.int32)
         return field_pixels(_field_seed(key), px[:, None], px[None, :])
+
+    name = "noise_field"
+
+    def environments(self, key: PRNGKeyArray, n: int | None) -> NoiseFields:
+        """The fields of the keys ``jax.random.split(key, n)`` (see the world protocol,
+        :mod:`sensorimotor_jax.worlds`)."""
+        if n is None:
+            raise ValueError("noise fields need their number of environments (n_environments).")
+        seeds = np.asarray(_staged_seeds(key, n=int(n)))
+        corners = np.asarray(_staged_corners(key, make_one=self, n=int(n)))
+        return NoiseFields(seeds, corners)
+
+    def search_image(self, key: PRNGKeyArray) -> np.ndarray:
+        """The top-left corner of the field of ``key``."""
+        return np.asarray(_staged_corner(key, make_one=self))
+
+    def sizes(self, n: int):
+        """Each field's corner, and the field's side (:class:`~sensorimotor_jax.worlds.Sizes`)."""
+        from sensorimotor_jax.worlds import Sizes
+
+        return Sizes(np.full((int(n), 2), self.size, np.int64), np.full((int(n), 2), FIELD_SIDE, np.int64),
+                     tuple(f"noise field {e}" for e in range(int(n))))
+
+
+class NoiseFields:
+    """The environments of :class:`NoiseField`: fields explored over their whole 65536 x 65536
+    side, their pixels computed (:func:`field_view_pixels`); ``image(e)`` is field ``e``'s
+    top-left corner, which K-means, the fixations and the figures sample.
+
+    seeds: (E, 2) uint32 field keys; corners: (E, size, size) uint8 their corners.
+    """
+
+    state_maps = False  # 4.3e9 positions per field
+    uniform_views = False  # a uniform view of white noise has probability 256^(1 - R^2); NOTES.md v12
+    pixels = staticmethod(field_view_pixels)
+
+    def __init__(self, seeds: np.ndarray, corners: np.ndarray):
+        self._seeds, self._corners = np.asarray(seeds, np.uint32), np.asarray(corners, np.uint8)
+        self.n = len(self._seeds)
+        self.shapes = np.tile(np.asarray(self._corners.shape[1:], np.int64), (self.n, 1))
+        self.extents = np.full((self.n, 2), FIELD_SIDE, np.int64)
+        self.names = tuple(f"noise field {e}" for e in range(self.n))
+
+    def __repr__(self) -> str:
+        return f"NoiseFields({self.n} fields)"
+
+    def image(self, e: int) -> np.ndarray:
+        return self._corners[e]
+
+    def world(self, e: int) -> jax.Array:
+        return jnp.asarray(self._seeds[e])
+
+    def digest(self) -> str:
+        h = hashlib.sha256(b"noise fields")
+        h.update(self._seeds.tobytes())
+        h.update(f"{self._corners.shape}".encode())
+        return h.hexdigest()
+
+
+def _one(key, *, make_one):
+    return make_one(key)
+
+
+_staged_seeds = stage(_field_seeds, static_argnames=("n",))
+_staged_corners = stage(make_environments, static_argnames=("make_one", "n"))
+_staged_corner = stage(_one, static_argnames=("make_one",))

@@ -30,11 +30,11 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax._checks import check_array, check_key, is_integer
 from sensorimotor_jax.distributed import place
-from sensorimotor_jax.environment import FIELD_SIDE
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import RetinaLayout
-from sensorimotor_jax.sensor import Readout, sense, sense_field
+from sensorimotor_jax.sensor import Readout, encode, sense
+from sensorimotor_jax.worlds import Environments, ImageStack, image_pixels
 
 log = logging.getLogger(__name__)
 
@@ -42,13 +42,13 @@ __all__ = [
     "Transitions",
     "quantise",
     "position_range",
+    "position_bounds",
     "sample_positions",
     "uniform_view_map",
     "sample_sensory_vectors",
     "state_map",
     "use_state_map",
     "explore_chunk",
-    "explore_field_chunk",
     "expected_repeat_fraction",
     "saccade_histogram",
     "histogram_transitions",
@@ -128,9 +128,33 @@ def position_range(env_size: int, layout: RetinaLayout, margin: int) -> tuple[in
     return lo, hi
 
 
-def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi: int) -> Int[Array, "n 2"]:
-    """(n, 2) int32 positions drawn uniformly and independently from [lo, hi]^2."""
-    return jax.random.randint(key, (n, 2), lo, hi + 1).astype(jnp.int32)
+def position_bounds(shapes, layout: RetinaLayout, margin: int, names=None) -> np.ndarray:
+    """(E, 2) int64 inclusive upper bounds (row, col) of the retina's top-left coordinate in
+    images of ``shapes`` (E, 2), the lower bound being ``margin`` (see :func:`position_range`).
+
+    Raises:
+      ValueError: naming the first image (``names[e]``, else its index) too small for the
+        retina plus a saccade, and the size it needs.
+    """
+    shapes = np.asarray(shapes, np.int64).reshape(-1, 2)
+    hi = shapes - layout.size_px - margin
+    small = np.flatnonzero((hi < margin).any(axis=1))
+    if len(small):
+        e = int(small[0])
+        what = names[e] if names is not None else f"environment {e}"
+        need = layout.size_px + 2 * margin
+        raise ValueError(
+            f"{what} ({shapes[e, 0]}x{shapes[e, 1]} px) is too small for a {layout.size_px}px retina plus saccades "
+            f"of up to {margin}px each way: an image needs at least {need}x{need} px"
+            f"{f' ({len(small)} of the {len(shapes)} images are smaller)' if len(small) > 1 else ''}.")
+    return hi
+
+
+def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi) -> Int[Array, "n 2"]:
+    """(n, 2) int32 positions drawn uniformly and independently from [lo, hi]^2 (``hi`` an int),
+    or from [lo, hi[0]] x [lo, hi[1]] (``hi`` a pair, or an (n, 2) array: one range per draw)."""
+    high = hi + 1 if is_integer(hi) else jnp.asarray(hi, jnp.int32) + 1
+    return jax.random.randint(key, (n, 2), lo, high).astype(jnp.int32)
 
 
 @functools.partial(stage, static_argnames="size")
@@ -169,18 +193,58 @@ def sample_sensory_vectors(
     return sense(readout, envs, env_index, sample_positions(k_pos, n_samples, lo, hi))
 
 
-@functools.partial(stage, static_argnames=("layout", "n", "lo", "hi"))
+@functools.partial(stage, static_argnames=("n", "lo"))
+def _view_draws(key: PRNGKeyArray, high: Int[Array, "e 2"], *, n: int, lo: int):
+    """(n,) environment indices and (n, 2) positions, drawn as :func:`sample_sensory_vectors` draws them."""
+    k_env, k_pos = jax.random.split(key)
+    env_index = jax.random.randint(k_env, (n,), 0, high.shape[0])
+    return env_index, sample_positions(k_pos, n, lo, high[env_index])
+
+
+_encode = stage(encode)
+
+
+def sample_views(
+    key: PRNGKeyArray, environments: Environments, readout: Readout, *, n_samples: int, lo: int, hi: np.ndarray,
+) -> tuple[Float[Array, "rf n d"], ...]:
+    """:func:`sample_sensory_vectors` over any :class:`~sensorimotor_jax.worlds.Environments`:
+    the same draws and vectors for the same images, the pixels gathered on the host one
+    image at a time (the images need not fit in memory together, nor share a size).
+
+    Args:
+      key: PRNG key.
+      environments: the environments (their ``image(e)`` are sampled).
+      readout: sensor tables.
+      n_samples: number of views.
+      lo: the positions' lower bound; hi: (E, 2) their upper bounds per image (:func:`position_bounds`).
+
+    Returns:
+      Per layer, (A_l, n_samples, d_l) float32.
+    """
+    env_index, pos = (np.asarray(x) for x in _view_draws(key, jnp.asarray(hi, jnp.int32), n=n_samples, lo=lo))
+    rows = [np.asarray(r) for r in readout.rows]
+    cols = [np.asarray(c) for c in readout.cols]
+    pixels = [np.empty((r.shape[0], n_samples, r.shape[1]), np.uint8) for r in rows]
+    for e in np.unique(env_index):
+        sel = np.flatnonzero(env_index == e)
+        image = np.asarray(environments.image(int(e)))
+        pr, pc = pos[sel, 0][None, :, None], pos[sel, 1][None, :, None]
+        for out, r, c in zip(pixels, rows, cols):
+            out[:, sel, :] = image[pr + r[:, None, :], pc + c[:, None, :]]
+    return _encode(readout, tuple(pixels))
+
+
+@functools.partial(stage, static_argnames=("layout", "n", "lo"))
 def fixation_states(
     key: PRNGKeyArray,
-    envs: UInt8[Array, "e h w"],
-    env_index: Int[Array, ""],
+    image: UInt8[Array, "h w"],
     readout: Readout,
     centroids: tuple[Float[Array, "rf k d"], ...],
+    hi: Int[Array, "2"],
     *,
     layout: RetinaLayout,
     n: int,
     lo: int,
-    hi: int,
 ) -> Int[Array, "n rf"]:
     """The states of every RF at ``n`` random fixations of one environment (no saccade).
 
@@ -189,26 +253,36 @@ def fixation_states(
 
     Args:
       key: PRNG key.
-      envs: (E, H, W) environments.
-      env_index: () int, the environment looked at.
+      image: (H, W) the environment looked at.
       readout, centroids, layout: the sensor tables, prototypes and retina (static).
+      hi: (2,) int, the positions' inclusive upper bounds (row, col).
       n: fixations (static).
-      lo, hi: inclusive position range (static).
+      lo: the positions' lower bound (static).
 
     Returns:
       (n, A) int32 states.
     """
     pos = sample_positions(key, n, lo, hi)
-    return quantise(sense(readout, envs, jnp.full((n,), env_index, jnp.int32), pos), centroids, layout)
+    return quantise(_sense_image(readout, image, pos), centroids, layout)
+
+
+def _sense_image(readout: Readout, image, position) -> tuple[Float[Array, "rf t d"], ...]:
+    return encode(readout, tuple(image_pixels(image, position, r, c) for r, c in zip(readout.rows, readout.cols)))
 
 
 def _map_shape(envs: Array, layout: RetinaLayout) -> tuple[int, int]:
     return envs.shape[1] - layout.size_px + 1, envs.shape[2] - layout.size_px + 1
 
 
-def use_state_map(n_saccades: int, env_size: int, layout: RetinaLayout) -> bool:
-    """Whether a :func:`state_map` costs fewer views than sensing every saccade's two views."""
-    return 2 * n_saccades >= (env_size - layout.size_px + 1) ** 2
+def use_state_map(n_saccades: int, env_size, layout: RetinaLayout) -> bool:
+    """Whether a :func:`state_map` costs fewer views than sensing every saccade's two views.
+
+    ``env_size``: the environments' side, or their (E, 2) (H, W) sizes (the map spans the largest).
+    """
+    if is_integer(env_size):
+        return 2 * n_saccades >= (env_size - layout.size_px + 1) ** 2
+    h, w = np.asarray(env_size, np.int64).reshape(-1, 2).max(axis=0)
+    return 2 * n_saccades >= (h - layout.size_px + 1) * (w - layout.size_px + 1)
 
 
 @functools.partial(stage, static_argnames=("layout", "block"))
@@ -256,42 +330,46 @@ def state_map(
     return states.reshape(n_blocks * block, -1)[:n].reshape(ph, pw, -1)
 
 
-@functools.partial(stage, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
+@functools.partial(stage, static_argnames=("pixels", "layout", "chunk_size", "lo", "mesh"))
 def explore_chunk(
     key: PRNGKeyArray,
-    envs: UInt8[Array, "e h w"],
-    env_index: Int[Array, ""],
-    uniform_map: Array,
+    world: Any,
+    uniform_map: Array | None,
     readout: Readout,
     centroids: tuple[Float[Array, "rf k d"], ...],
     shifts_px: Int[Array, "q 2"],
     start: Int[Array, ""],
     n_valid: Int[Array, ""],
+    hi: Int[Array, "2"],
     *,
     layout: RetinaLayout,
     chunk_size: int,
     lo: int,
-    hi: int,
+    pixels: Callable = image_pixels,
     mesh: jax.sharding.Mesh | None = None,
 ) -> Transitions:
-    """One chunk of random saccades in environment ``env_index``.
+    """One chunk of random saccades in one environment.
 
-    Pre-saccadic positions are independent uniform draws over [lo, hi]^2 (not a random
-    walk), saccades are uniform over the Q saccades, and the post-saccadic position is
-    the pre-saccadic one plus ``shifts_px[q]``.
+    Pre-saccadic positions are independent uniform draws over [lo, hi[0]] x [lo, hi[1]]
+    (not a random walk), saccades are uniform over the Q saccades, and the post-saccadic
+    position is the pre-saccadic one plus ``shifts_px[q]``.
 
     Args:
       key: PRNG key of the environment's exploration.
-      envs: (E, H, W) environments.
-      env_index: () int, the environment explored.
-      uniform_map: (H - R + 1, W - R + 1) bool, from :func:`uniform_view_map` of that environment.
+      world: what ``pixels`` reads: the (H, W) image (or a field's key; see
+        :class:`~sensorimotor_jax.worlds.Environments`).
+      uniform_map: (H - R + 1, W - R + 1) bool, from :func:`uniform_view_map` of the image;
+        None: uniform views are not counted (``n_uniform`` 0).
       readout: sensor tables.
       centroids: per layer, (A_l, N_l, d_l) prototypes.
       shifts_px: (Q, 2) int32 sensor displacement of each saccade in pixels.
       start: () int, index of the chunk's first saccade within the environment.
       n_valid: () int, saccades of the chunk that count; the others get motor = Q
         (which the counting kernels ignore) and are left out of ``n_uniform``.
-      layout, chunk_size, lo, hi: static.
+      hi: (2,) int, the positions' inclusive upper bounds (row, col).
+      layout, chunk_size, lo: static.
+      pixels: static, ``(world, position, rows, cols) -> (A, T, d)`` pixels
+        (:func:`~sensorimotor_jax.worlds.image_pixels` for an image).
       mesh: optional 1-D device mesh; the chunk's saccades are split over its devices
         (chunk_size must be a multiple of the number of devices).
 
@@ -300,56 +378,20 @@ def explore_chunk(
     """
     check_key(key)  # shapes and dtypes only: the values are traced
     check_array("shifts_px", shifts_px, (None, 2), kinds="iu")
-    check_array("envs", envs, (None, None, None), kinds="iuf")
     n_motors = shifts_px.shape[0]
     pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors, mesh)
     post_pos = pos + shifts_px[motor]
 
     def states(p):
-        return quantise(sense(readout, envs, jnp.full(p.shape[:1], env_index, jnp.int32), p), centroids, layout)
+        return quantise(encode(readout, tuple(pixels(world, p, r, c) for r, c in zip(readout.rows, readout.cols))),
+                        centroids, layout)
 
     pre, post = (_tiled(states, p, mesh is None) for p in (pos, post_pos))
-    uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
+    if uniform_map is None:
+        uniform = jnp.zeros_like(motor)
+    else:
+        uniform = uniform_map[pos[:, 0], pos[:, 1]].astype(jnp.int32) + uniform_map[post_pos[:, 0], post_pos[:, 1]]
     return _transitions(pre, post, motor, uniform, n_valid, n_motors)
-
-
-@functools.partial(stage, static_argnames=("layout", "chunk_size", "lo", "hi", "mesh"))
-def explore_field_chunk(
-    key: PRNGKeyArray,
-    seeds: Array,
-    env_index: Int[Array, ""],
-    readout: Readout,
-    centroids: tuple[Float[Array, "rf k d"], ...],
-    shifts_px: Int[Array, "q 2"],
-    start: Int[Array, ""],
-    n_valid: Int[Array, ""],
-    *,
-    layout: RetinaLayout,
-    chunk_size: int,
-    lo: int,
-    hi: int,
-    mesh: jax.sharding.Mesh | None = None,
-) -> Transitions:
-    """:func:`explore_chunk` in the :class:`~sensorimotor_jax.environment.NoiseField` field
-    ``env_index``: the same saccades for the same arguments, the pixels computed from their
-    coordinates (:func:`~sensorimotor_jax.sensor.sense_field`) instead of read.
-
-    Args:
-      seeds: (E, 2) uint32 field keys; the others as :func:`explore_chunk`, less the
-        uniform map.
-
-    Returns:
-      :class:`Transitions` with T = chunk_size and ``n_uniform`` 0: uniform views are not
-      counted in a field (a uniform view of white noise has probability 256^(1 - R^2), and
-      checking every view would cost a quarter of the chunk; NOTES.md v12).
-    """
-    pos, motor = _draws(key, start, chunk_size, lo, hi, shifts_px.shape[0], mesh)
-
-    def states(p):
-        return quantise(sense_field(readout, seeds, jnp.full(p.shape[:1], env_index, jnp.int32), p), centroids, layout)
-
-    pre, post = (_tiled(states, p, mesh is None) for p in (pos, pos + shifts_px[motor]))
-    return _transitions(pre, post, motor, jnp.zeros_like(motor), n_valid, shifts_px.shape[0])
 
 
 _TILE = 2048  # views sensed and quantised at a time in a chunk: their vectors stay in cache (NOTES.md v12)
@@ -375,11 +417,12 @@ def _transitions(pre, post, motor, uniform, n_valid, n_motors: int) -> Transitio
     return Transitions(pre, post, jnp.where(valid, motor, n_motors), jnp.sum(jnp.where(valid, uniform, 0)))
 
 
-def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int, mesh=None):
-    """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions and (T,) int32 motors,
-    split over ``mesh``'s devices when one is given."""
+def _draws(key, start, chunk_size: int, lo: int, hi, n_motors: int, mesh=None):
+    """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions in [lo, hi[0]] x [lo, hi[1]]
+    and (T,) int32 motors, split over ``mesh``'s devices when one is given."""
     keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
-    low, high = jnp.array([lo, lo, 0]), jnp.array([hi + 1, hi + 1, n_motors])
+    hi = jnp.asarray(hi, jnp.int32)
+    low, high = jnp.array([lo, lo, 0]), jnp.concatenate([hi + 1, jnp.array([n_motors], jnp.int32)])
     draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
     pos, motor = draws[:, :2], draws[:, 2]
     if mesh is not None:
@@ -388,16 +431,16 @@ def _draws(key, start, chunk_size: int, lo: int, hi: int, n_motors: int, mesh=No
     return pos, motor
 
 
-@functools.partial(stage, static_argnames=("chunk_size", "lo", "hi"), donate_argnames="hist")
+@functools.partial(stage, static_argnames=("chunk_size", "lo"), donate_argnames="hist")
 def saccade_histogram(
     key: PRNGKeyArray,
     hist: Int[Array, "q ph pw"],
     start: Int[Array, ""],
     n_valid: Int[Array, ""],
+    hi: Int[Array, "2"],
     *,
     chunk_size: int,
     lo: int,
-    hi: int,
 ) -> Int[Array, "q ph pw"]:
     """Add one chunk's saccades to a tally of (saccade, pre-saccadic position) pairs.
 
@@ -408,7 +451,8 @@ def saccade_histogram(
       hist: (Q, H - R + 1, W - R + 1) int32 tally so far (consumed).
       start: () int, index of the chunk's first saccade within the environment.
       n_valid: () int, saccades of the chunk that count.
-      chunk_size, lo, hi: static, as in :func:`explore_chunk`.
+      hi: (2,) int, as in :func:`explore_chunk`.
+      chunk_size, lo: static, as in :func:`explore_chunk`.
 
     Returns:
       The tally plus this chunk's pairs.
@@ -473,13 +517,14 @@ class Progress(NamedTuple):
 
 class Schedule(NamedTuple):
     """The exploration's chunks: ``n_saccades`` per environment in chunks of ``chunk_size``
-    (the last one masked), pre-saccadic positions in [lo, hi]^2."""
+    (the last one masked), pre-saccadic positions of environment ``e`` in
+    [lo, hi[e, 0]] x [lo, hi[e, 1]] (``hi`` an (E, 2) int array)."""
 
     n_environments: int
     n_saccades: int
     chunk_size: int
     lo: int
-    hi: int
+    hi: np.ndarray
 
     @property
     def n_chunks(self) -> int:
@@ -495,44 +540,47 @@ class Schedule(NamedTuple):
             yield divmod(flat, self.n_chunks)
 
 
-def schedule(n_environments: int, n_saccades: int, chunk_size: int, env_size: int, layout: RetinaLayout,
-             margin: int, multiple: int = 1) -> Schedule:
-    """The checked :class:`Schedule` of an exploration.
+def schedule(n_saccades: int, chunk_size: int, extents, layout: RetinaLayout, margin: int, multiple: int = 1,
+             names=None) -> Schedule:
+    """The checked :class:`Schedule` of an exploration of environments whose positions range
+    over ``extents`` ((E, 2) (H, W), e.g. ``Environments.extents``).
 
     A ``chunk_size`` past ``n_saccades`` becomes ``n_saccades``, rounded up to a
     ``multiple`` (the mesh's devices): one chunk either way, so the same saccades and
     counts, but programs of the size the memory estimate assumes.
 
     Raises:
-      ValueError: for sizes below 1, or an environment too small for the retina.
+      ValueError: for sizes below 1, or an environment too small for the retina (named by
+        ``names``).
     """
     if n_saccades < 1:
         raise ValueError(f"exploration.n_saccades must be >= 1; got {n_saccades}.")
     if chunk_size < 1:
         raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
-    lo, hi = position_range(env_size, layout, margin)
+    hi = position_bounds(extents, layout, margin, names)
     chunk_size = min(int(chunk_size), -(-int(n_saccades) // int(multiple)) * int(multiple))
-    return Schedule(int(n_environments), int(n_saccades), chunk_size, lo, hi)
+    return Schedule(len(hi), int(n_saccades), chunk_size, int(margin), hi)
 
 
 class _EnvironmentData:
-    """Per environment, its exploration key, uniform-view map (None for a field) and
-    (optionally) state map, dispatched (not waited for) the first time it is asked for;
-    two are kept at a time."""
+    """Per environment, its exploration key, world, uniform-view map (None where uniform views
+    are not counted) and (optionally) state map, dispatched (not waited for) the first time
+    it is asked for; two are kept at a time."""
 
-    def __init__(self, key, envs, readout, centroids, layout, block: int, with_state_map: bool, place,
-                 field: bool = False):
-        self._args = key, envs, readout, centroids, layout, block, with_state_map, place, field
+    def __init__(self, key, envs: Environments, readout, centroids, layout, block: int, with_state_map: bool, place):
+        self._args = key, envs, readout, centroids, layout, block, with_state_map, place
         self._cache: dict[int, tuple] = {}
 
     def __call__(self, e: int) -> tuple:
-        key, envs, readout, centroids, layout, block, with_map, place, field = self._args
+        key, envs, readout, centroids, layout, block, with_map, place = self._args
         if e not in self._cache:
             if len(self._cache) > 1:
                 self._cache.pop(min(self._cache))
-            smap = state_map(envs, jnp.int32(e), readout, centroids, layout=layout, block=block) if with_map else None
-            uniform = None if field else uniform_view_map(envs[e], size=layout.size_px)
-            self._cache[e] = place((jax.random.fold_in(key, e), uniform, smap))
+            world = place(envs.world(e))
+            smap = state_map(world[None], jnp.int32(0), readout, centroids, layout=layout, block=block) \
+                if with_map else None
+            uniform = uniform_view_map(world, size=layout.size_px) if envs.uniform_views else None
+            self._cache[e] = (place(jax.random.fold_in(key, e)), world, place(uniform), smap)
         return self._cache[e]
 
 
@@ -555,16 +603,14 @@ def _report_points(plan: Schedule, every: int | None):
 
 
 def explore_sensed(
-    key: PRNGKeyArray, envs, readout: Readout, centroids, shifts_px: np.ndarray, layout: RetinaLayout, sink,
-    progress: Progress, plan: Schedule, *, progress_every: int | None = None, field_seeds=None,
+    key: PRNGKeyArray, envs: Environments, readout: Readout, centroids, shifts_px: np.ndarray, layout: RetinaLayout,
+    sink, progress: Progress, plan: Schedule, *, progress_every: int | None = None,
 ) -> Iterator[Progress]:
-    """The driver that senses every view: each chunk is one :func:`explore_chunk` (or
-    :func:`explore_field_chunk` with ``field_seeds``), counted into ``sink`` while the next
-    one computes.
+    """The driver that senses every view: each chunk is one :func:`explore_chunk`, counted
+    into ``sink`` while the next one computes.
 
     Args:
-      key: PRNG key of the exploration; envs, readout, centroids, layout, field_seeds: as
-        :func:`explore`.
+      key: PRNG key of the exploration; envs, readout, centroids, layout: as :func:`explore`.
       shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
       sink: a :class:`~sensorimotor_jax.counts.Counter` (or anything with its ``update``);
         on a mesh, ``sink.mesh`` splits each chunk's saccades over its devices.
@@ -578,19 +624,17 @@ def explore_sensed(
     """
     mesh = getattr(sink, "mesh", None)
     place = _replicate_on(mesh)
-    envs, readout, centroids, shifts = place((envs, readout, centroids, jnp.asarray(shifts_px, jnp.int32)))
-    field = field_seeds is not None
-    if field:
-        field_seeds = place(jnp.asarray(field_seeds, jnp.uint32))
-    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, False, place, field)
+    readout, centroids, shifts = place((readout, centroids, jnp.asarray(shifts_px, jnp.int32)))
+    data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, False, place)
     report = _report_points(plan, progress_every)
+    his = place(jnp.asarray(plan.hi, jnp.int32))
 
     def launch(e, c):
-        env_key, uniform, _ = data(e)
-        where = (field_seeds, jnp.int32(e)) if field else (envs, jnp.int32(e), uniform)
-        return (explore_field_chunk if field else explore_chunk)(
-            env_key, *where, readout, centroids, shifts, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)),
-            layout=layout, chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi, mesh=mesh)
+        env_key, world, uniform, _ = data(e)
+        return explore_chunk(
+            env_key, world, uniform, readout, centroids, shifts, jnp.int32(c * plan.chunk_size),
+            jnp.int32(plan.n_valid(c)), his[e], pixels=envs.pixels, layout=layout, chunk_size=plan.chunk_size,
+            lo=plan.lo, mesh=mesh)
 
     tasks = plan.chunks((progress.env, progress.chunk))
     task = next(tasks, None)
@@ -619,18 +663,19 @@ def explore_mapped(
     reports as :func:`explore_sensed`, and the same counts.
     """
     place = _replicate_on(getattr(sink, "mesh", None))
-    envs, readout, centroids = place((envs, readout, centroids))
+    readout, centroids = place((readout, centroids))
     data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, True, place)
     report = _report_points(plan, progress_every)
     shifts_px = np.asarray(shifts_px)
+    his = jnp.asarray(plan.hi, jnp.int32)
     state, n_uniform, n_views = progress.counts, progress.n_uniform, progress.n_views
     hist = None
     for e, c in plan.chunks((progress.env, progress.chunk)):
-        env_key, uniform, smap = data(e)
+        env_key, _, uniform, smap = data(e)
         if hist is None:
             hist = jnp.zeros((len(shifts_px), *uniform.shape), jnp.int32)
-        hist = saccade_histogram(env_key, hist, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)),
-                                 chunk_size=plan.chunk_size, lo=plan.lo, hi=plan.hi)
+        hist = saccade_histogram(env_key, hist, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)), his[e],
+                                 chunk_size=plan.chunk_size, lo=plan.lo)
         n_views += 2 * plan.n_valid(c)
         if not report(c):
             continue
@@ -653,7 +698,7 @@ def _next_chunk(plan: Schedule, e: int, c: int) -> tuple[int, int]:
 
 def explore(
     key: PRNGKeyArray,
-    envs: UInt8[Array, "e h w"],
+    envs: Environments | UInt8[Array, "e h w"],
     readout: Readout,
     centroids: tuple[Float[Array, "rf k d"], ...],
     shifts_px: np.ndarray,
@@ -666,7 +711,6 @@ def explore(
     margin: int,
     progress_every: int | None = None,
     states: bool | None = None,
-    field_seeds: Array | None = None,
 ) -> Iterator[Progress]:
     """Explore every environment for ``n_saccades`` saccades and count the transitions.
 
@@ -676,7 +720,8 @@ def explore(
 
     Args:
       key: PRNG key of the exploration.
-      envs: (E, H, W) environments, explored one after the other.
+      envs: the :class:`~sensorimotor_jax.worlds.Environments`, explored one after the other
+        (or an (E, H, W) image array: an :class:`~sensorimotor_jax.worlds.ImageStack` of it).
       readout, centroids, layout: the sensor tables, prototypes and retina.
       shifts_px: (Q, 2) int sensor displacement of each saccade in pixels.
       sink: the :class:`~sensorimotor_jax.counts.Counter` to count with.
@@ -689,11 +734,8 @@ def explore(
       progress_every: chunks between reports within an environment (None or < 1: only
         at the end of each environment).
       states: look the states up in a :func:`state_map` of each environment instead of
-        sensing every view; None: when that is cheaper (:func:`use_state_map`).
-      field_seeds: (E, 2) uint32 keys of :class:`~sensorimotor_jax.environment.NoiseField`
-        fields (:func:`~sensorimotor_jax.environment.field_seeds`): explore those instead,
-        positions over their whole ``FIELD_SIDE`` side (``envs`` is then only their
-        corners, for the caller's other stages); never with a state map.
+        sensing every view; None: when that is cheaper (:func:`use_state_map`) and the
+        environments allow it (``envs.state_maps``).
 
     Returns:
       The driver, an iterator that yields a :class:`Progress` whenever every chunk up to
@@ -702,11 +744,13 @@ def explore(
 
     Raises:
       ValueError: for sizes below 1 or an environment too small for the retina, a bad key,
-        environments that are not an (E, H, W) real array, or saccades that are not a (Q, 2)
-        integer array of displacements within ``margin`` (at once, not on the first ``next``).
+        environments that are not an (E, H, W) real array or an ``Environments``, saccades that
+        are not a (Q, 2) integer array of displacements within ``margin``, or a state map
+        asked of environments without one (at once, not on the first ``next``).
     """
     check_key(key)
-    check_array("envs", envs, (None, None, None), kinds="iuf")
+    if not isinstance(envs, Environments):
+        envs = ImageStack(check_array("envs", envs, (None, None, None), kinds="iubf"))
     for name, v in (("n_saccades", n_saccades), ("chunk_size", chunk_size), ("margin", margin)):
         if not is_integer(v):
             raise ValueError(f"{name} must be an integer; got {v!r}.")
@@ -717,25 +761,20 @@ def explore(
                          f"{np.abs(shifts.astype(np.float64)).max(initial=0):.0f} px.")
     mesh = getattr(sink, "mesh", None)
     multiple = 1 if mesh is None else mesh.devices.size
-    if field_seeds is None:
-        plan = schedule(envs.shape[0], n_saccades, chunk_size, envs.shape[1], layout, margin, multiple)
-    else:
-        if getattr(field_seeds, "shape", None) != (envs.shape[0], 2):
-            raise ValueError(f"field_seeds must have shape (E, 2) = ({envs.shape[0]}, 2), one key per environment; "
-                             f"got {getattr(field_seeds, 'shape', type(field_seeds).__name__)}.")
-        if states:
-            raise ValueError(f"a field has {(FIELD_SIDE - layout.size_px + 1) ** 2:.3g} retina positions: it cannot "
-                             f"have a state map; use run.state_map=auto or false.")
-        plan, states = schedule(envs.shape[0], n_saccades, chunk_size, FIELD_SIDE, layout, margin, multiple), False
+    plan = schedule(n_saccades, chunk_size, envs.extents, layout, margin, multiple, envs.names)
+    if states and not envs.state_maps:
+        n_pos = float(np.prod(envs.extents[0] - layout.size_px + 1))
+        raise ValueError(f"these environments ({type(envs).__name__}) have {n_pos:.3g} retina positions each: they "
+                         f"cannot have a state map; use run.state_map=auto or false.")
     if progress is None:
         progress = Progress(0, 0, sink.init(), 0, 0)
     if states is None:
-        states = use_state_map(n_saccades, envs.shape[1], layout)
+        states = envs.state_maps and use_state_map(n_saccades, envs.extents, layout)
     if states:
         return explore_mapped(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
                               progress_every=progress_every)
     return explore_sensed(key, envs, readout, centroids, shifts_px, layout, sink, progress, plan,
-                          progress_every=progress_every, field_seeds=field_seeds)
+                          progress_every=progress_every)
 
 
 def expected_repeat_fraction(n_saccades: int, n_positions: int) -> float:

@@ -29,14 +29,14 @@ from sensorimotor_jax import _checks, visual_field
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.counts import BACKENDS, Counter, counter, device_mesh
 from sensorimotor_jax.counts_store import check_store_destination
-from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_seeds, make_environments, squares_environment
+from sensorimotor_jax.environment import squares_environment
 from sensorimotor_jax.exploration import (
     Progress,
     expected_repeat_fraction,
     explore,
     fixation_states,
-    position_range,
-    sample_sensory_vectors,
+    position_bounds,
+    sample_views,
 )
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
@@ -49,12 +49,14 @@ from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
 from sensorimotor_jax.streaming import Spool, SpoolState, StreamedCounts, choose_slab_size, count_slabs, slab_memory
+from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_world
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
     "check_distinct_samples", "check_views", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
+    "explored_environments",
 ]
 
 
@@ -63,10 +65,16 @@ class ExperimentConfig:
     """Everything a run needs besides its key.
 
     layout: the retina.
-    environment: ``key -> (H, W) uint8`` generator (e.g. a partial of
-      :func:`~sensorimotor_jax.environment.squares_environment`).
+    environment: the world explored (:mod:`sensorimotor_jax.worlds`): a generator
+      ``key -> (H, W) uint8`` (e.g. a partial of
+      :func:`~sensorimotor_jax.environment.squares_environment`), images (an (E, H, W) array
+      or a list of 2-D arrays of any sizes: uint8, uint16, bool or float in [0, 1]; made an
+      :class:`~sensorimotor_jax.worlds.ImageStack`), a folder's
+      (:func:`~sensorimotor_jax.images.load_images`), or any world object.
     saccades: ``"layer1"`` (the paper's 8) or ``"all"`` (Q = A - 1).
-    n_environments: environments explored, one after the other.
+    n_environments: environments explored, one after the other; for images, a seeded
+      sample of that many without replacement. None (the default): every image of an
+      image world, 10 of a generator.
     n_saccades: saccades per environment.
     chunk_size: saccades per jitted exploration chunk.
     kmeans_samples: sensory vectors collected for K-means (shared by all RFs).
@@ -81,9 +89,9 @@ class ExperimentConfig:
     """
 
     layout: RetinaLayout = RetinaLayout()
-    environment: Callable[[Any], Any] = squares_environment
+    environment: Callable[[Any], Any] | World | Any = squares_environment
     saccades: str = "layer1"
-    n_environments: int = 10
+    n_environments: int | None = None
     n_saccades: int = 100_000
     chunk_size: int = 20_000
     kmeans_samples: int = 25_000
@@ -94,6 +102,10 @@ class ExperimentConfig:
     n_fixations: int = 10_000
 
     def __post_init__(self):
+        if not callable(self.environment) or isinstance(self.environment, np.ndarray | jax.Array):
+            object.__setattr__(self, "environment", as_world(self.environment))  # images: checked here
+        if self.n_environments is None:
+            object.__setattr__(self, "n_environments", int(getattr(self.environment, "n", DEFAULT_N_ENVIRONMENTS)))
         for name in _INT_FIELDS:  # 1e5 from a config file is an integer; 2.5 is refused by check_config
             value = getattr(self, name)
             if isinstance(value, float) and value.is_integer():
@@ -114,7 +126,8 @@ class RunResult(NamedTuple):
     metrics: scalar metrics (see README).
     timings: seconds per stage (they do not overlap), and ``warmup_<job>`` for the
       programs a :func:`warmup` prepared meanwhile.
-    envs: (E, H, W) uint8 explored environments (for noise fields, their top-left corners).
+    envs: the :class:`~sensorimotor_jax.worlds.Environments` explored (``envs.image(e)``: an
+      environment's image; for noise fields, its top-left corner).
     options: the :class:`RunOptions` it ran under.
     statistics: :func:`~sensorimotor_jax.block_statistics` of the counts ((Q, A, A) fields).
     coupling_graph: the (q, a, b) found coupled (Benjamini-Yekutieli at 0.01), as [q, a, b] lists.
@@ -146,6 +159,8 @@ def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
     """(Q, 2) sensor displacement in pixels: content moves by +d RFs, the sensor by -d."""
     return (-np.asarray(saccades) * layout.rf_size).astype(np.int32)
 
+
+DEFAULT_N_ENVIRONMENTS = 10  # of a generator (an image world's default is all its images)
 
 # The Hydra key of each integer field, for messages.
 _INT_FIELDS = {
@@ -192,9 +207,11 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
       K-means samples, the search trials and their per-saccade record.
     """
     lay = config.layout
+    world = as_world(config.environment)
     if env_shape is None:
-        env_shape = tuple(jax.eval_shape(config.environment, jax.random.key(0)).shape)
+        env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
     h, w = (int(n) for n in env_shape[:2])
+    in_memory = getattr(world, "in_memory", True)  # a lazy folder holds one image at a time
     q = len(saccade_set(lay, config.saccades))
     s = lay.total_states
     dims = sum(len(rfs) * lay.layer_dim(l) for l, rfs in enumerate(lay.rfs_of_layer))
@@ -205,12 +222,12 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     rows = table_rows(config, options)  # below Q: the blocks the analyses read are kept too
     trials, k = int(config.search_trials), int(config.search_max_saccades)
     return {
-        "exploration.n_environments": 2 * int(config.n_environments) * h * w,
+        "exploration.n_environments": (2 * int(config.n_environments) if in_memory else 4) * h * w,
         "env.generator.n_squares": _generator_memory(config.environment, int(config.n_environments), h, w),
         "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
             slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
         "exploration.chunk_size": 2 * chunk * view,
-        "exploration.state_map": 0 if isinstance(config.environment, NoiseField) else
+        "exploration.state_map": 0 if not getattr(world, "state_maps", True) else
             8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
         "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
         "exploration.n_fixations": 2 * int(config.n_fixations) * view,
@@ -223,7 +240,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
 
 def _generator_memory(environment, n_environments: int, h: int, w: int) -> int:
     """Bytes the squares generator's arrays take for ``n_environments`` images at once (0
-    for other generators): (n_squares, H) masks and, with a texture, (n_squares, H, W)
+    for other worlds): (n_squares, H) masks and, with a texture, (n_squares, H, W)
     coverage (XLA's memory analysis: about 9 and 1 bytes per cell)."""
     keywords = {}
     while isinstance(environment, functools.partial):  # partials of partials too
@@ -270,16 +287,21 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
             f"kmeans.n_samples = {config.kmeans_samples} is fewer than the {max(config.layout.n_states)} states "
             f"of the largest RF: K-means needs at least as many samples as states."
         )
-    shape = jax.eval_shape(config.environment, jax.random.key(0)).shape
-    if len(shape) != 2 or shape[0] != shape[1]:
-        raise ValueError(f"the environment must be a square (H, W) image; the generator gives shape {shape}.")
+    world = as_world(config.environment)
+    n_total = getattr(world, "n", None)
+    if n_total is not None and config.n_environments > n_total:
+        raise ValueError(f"exploration.n_environments = {config.n_environments}, but the world has {n_total} images: "
+                         f"use at most {n_total} (each image is one environment; null takes them all).")
+    sizes = world.sizes(config.n_environments)
     saccades = saccade_set(config.layout, config.saccades)
-    lo, hi = position_range(shape[0], config.layout, int(np.abs(saccade_shifts_px(config.layout, saccades)).max()))
-    _check_sizes(config, int(shape[0]), (hi - lo + 1) ** 2)
-    if isinstance(config.environment, NoiseField) and options is not None and options.state_map:
-        raise ValueError("a noise field (env=noise_field) has 4.3e9 retina positions per environment, too many for a "
-                         "state map: use run.state_map=auto or false.")
-    need = estimate_memory(config, tuple(shape), options)
+    margin = int(np.abs(saccade_shifts_px(config.layout, saccades)).max())
+    position_bounds(sizes.extents, config.layout, margin, sizes.names)
+    _check_sizes(config, sizes, position_bounds(sizes.images, config.layout, margin, sizes.names) - margin + 1)
+    if not getattr(world, "state_maps", True) and options is not None and options.state_map:
+        n_pos = float(np.prod(sizes.extents[0] - config.layout.size_px + 1))
+        raise ValueError(f"the {getattr(world, 'name', 'world')} environments have {n_pos:.3g} retina positions each, "
+                         f"too many for a state map: use run.state_map=auto or false.")
+    need = estimate_memory(config, tuple(int(v) for v in sizes.images.max(axis=0)), options)
     budget = memory_budget()
     if sum(need.values()) > budget:
         key, top = max(need.items(), key=lambda kv: kv[1])
@@ -293,29 +315,34 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
 MAX_ENVIRONMENT_PIXELS = 2**31 - 1
 
 
-def _check_sizes(config: ExperimentConfig, side: int, n_positions: int) -> None:
-    """The bounds that do not depend on the memory: the environments' pixels, the search's
-    saccades, and the states an RF can take in the views K-means samples from."""
+def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) -> None:
+    """The bounds that do not depend on the memory: an image's pixels, the search's saccades,
+    and the states an RF can take in the views K-means samples from (``positions``: (K, 2)
+    the rows and columns of retina positions in each image)."""
     lay, n_env = config.layout, int(config.n_environments)
-    if n_env * side * side > MAX_ENVIRONMENT_PIXELS:
+    h, w = (int(v) for v in sizes.images.max(axis=0))
+    if h * w > MAX_ENVIRONMENT_PIXELS:
         raise ValueError(
-            f"{n_env} environments of {side}x{side} px hold {n_env * side * side:.3g} pixels, past the "
-            f"{MAX_ENVIRONMENT_PIXELS} that int32 indices address: lower exploration.n_environments or "
-            f"env.generator.size."
+            f"an image of {h}x{w} px holds {h * w:.3g} pixels, past the {MAX_ENVIRONMENT_PIXELS} that int32 "
+            f"indices address: use smaller images (env.generator.size)."
         )
-    n_search = (side - lay.size_px + 1) ** 2
+    n_search = int(np.prod(sizes.images - lay.size_px + 1, axis=1).min())
     if config.search_max_saccades > n_search:
+        side = "x".join(str(int(v)) for v in sizes.images[np.argmin(np.prod(sizes.images, axis=1))])
         raise ValueError(
             f"search.max_saccades = {config.search_max_saccades} is past the {n_search} retina positions of a "
-            f"{side}x{side} px environment: a trial's path is deterministic, so by then it has visited every "
+            f"{side} px environment: a trial's path is deterministic, so by then it has visited every "
             f"position it ever will, and more saccades change nothing; use at most {n_search}."
         )
+    per_image = np.prod(positions, axis=1)
+    n_views = int(np.sort(per_image)[:n_env].sum())  # the fewest a sample of n_env images can have
+    n_positions = int(per_image.min())
     for layer, k in enumerate(lay.n_states):
         d = lay.layer_dim(layer)
-        distinct = min(n_env * n_positions, 256 ** min(d, 8))  # (environment, position) pairs; 8-bit patterns
+        distinct = min(n_views, 256 ** min(d, 8))  # (environment, position) pairs; 8-bit patterns
         if k > distinct:
             why = (f"the {n_env} environments allow only {n_env} x {n_positions} retina positions"
-                   if distinct == n_env * n_positions else f"{d} pixels of 8 bits show at most {distinct} patterns")
+                   if distinct == n_views else f"{d} pixels of 8 bits show at most {distinct} patterns")
             raise ValueError(
                 f"retina.n_states[{layer}] = {k}, but an RF of layer {layer} can see at most {distinct} distinct "
                 f"sensory vectors ({why}): lower retina.n_states[{layer}], or use more or larger environments "
@@ -353,36 +380,38 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
                 )
 
 
-def _check_distinct_views(layout: RetinaLayout, envs, readout, lo: int, hi: int) -> None:
+def _check_distinct_views(layout: RetinaLayout, envs: Environments, readout, lo: int, his: np.ndarray) -> None:
     """Refuse, before K-means samples, an RF that sees fewer distinct pixel patterns at
-    every retina position in [lo, hi]^2 of every environment than it has states (so would
-    any sample of them; the sensor maps distinct patterns to distinct vectors).
+    every retina position of every environment (``[lo, his[e, 0]] x [lo, his[e, 1]]``) than it
+    has states (so would any sample of them; the sensor maps distinct patterns to distinct
+    vectors).
 
     Costs (E, P, d) bytes per RF: for runs whose positions are few (see :func:`run`).
 
     Raises:
       ValueError: naming the first such RF (paper numbering) and what to change.
     """
-    envs = np.asarray(envs)
-    r = np.arange(lo, hi + 1)
-    pos = np.stack(np.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)
+    grids = [np.stack(np.meshgrid(np.arange(lo, hr + 1), np.arange(lo, hc + 1), indexing="ij"), -1).reshape(-1, 2)
+             for hr, hc in his]
     for layer, (rows, cols) in enumerate(zip(readout.rows, readout.cols)):
         k = layout.n_states[layer]
         rows, cols = np.asarray(rows), np.asarray(cols)
         for i in range(rows.shape[0]):
-            pix = np.ascontiguousarray(envs[:, pos[:, :1] + rows[i], pos[:, 1:] + cols[i]]).reshape(-1, rows.shape[1])
+            pix = np.concatenate([np.asarray(envs.image(e))[pos[:, :1] + rows[i], pos[:, 1:] + cols[i]]
+                                  for e, pos in enumerate(grids)]).reshape(-1, rows.shape[1])
+            pix = np.ascontiguousarray(pix)
             n = len(np.unique(pix.view(np.dtype((np.void, pix.shape[1])))))
             if n < k:
                 rf = layout.rfs_of_layer[layer][i]
                 raise ValueError(
                     f"RF {layout.paper_number(rf)} (layer {layer}) sees only {n} distinct sensory vectors at the "
-                    f"{len(pos)} retina positions of each of the {envs.shape[0]} environments, fewer than its {k} "
+                    f"{len(grids[0])} retina positions of each of the {envs.n} environments, fewer than its {k} "
                     f"states: lower retina.n_states[{layer}], or use a larger or richer environment "
                     f"(env.generator.size)."
                 )
 
 
-def check_views(config: ExperimentConfig, envs) -> None:
+def check_views(config: ExperimentConfig, envs: Environments | np.ndarray) -> None:
     """Refuse a run whose RFs cannot see as many distinct views as they have states, when
     that can be known before K-means: when the environments' retina positions are no more
     than ``config.kmeans_samples`` (otherwise the samples are checked, by
@@ -391,35 +420,30 @@ def check_views(config: ExperimentConfig, envs) -> None:
 
     Args:
       config: the run.
-      envs: (E, H, W) the environments it explores (:func:`explored_images`).
+      envs: the :class:`~sensorimotor_jax.worlds.Environments` it explores
+        (:func:`explored_environments`), or their (E, H, W) images.
 
     Raises:
       ValueError: naming the first such RF (paper numbering) and what to change.
     """
-    layout, envs = config.layout, np.asarray(envs)
+    layout = config.layout
+    if not isinstance(envs, Environments):
+        envs = ImageStack(np.asarray(envs))
     margin = int(np.abs(saccade_shifts_px(layout, saccade_set(layout, config.saccades))).max())
-    lo, hi = position_range(envs.shape[1], layout, margin)
-    if envs.shape[0] * (hi - lo + 1) ** 2 > config.kmeans_samples:
+    his = position_bounds(envs.shapes, layout, margin, envs.names)
+    if int(np.prod(his - margin + 1, axis=1).sum()) > config.kmeans_samples:
         return
     # Which pixels each RF reads; their order (the sensor's permutation) does not change the count.
     readout = _readout_tables(_init_sensor(jax.random.key(0), layout=layout), layout=layout)
-    _check_distinct_views(layout, envs, readout, lo, hi)
-
-
-def _one_environment(key, *, make_one):
-    return make_one(key)
+    _check_distinct_views(layout, envs, readout, margin, his)
 
 
 # The driver decides where jit goes: one program per stage instead of op-by-op dispatch.
 _init_sensor = stage(init_sensor, static_argnames=("layout",))
 _readout_tables = stage(readout_tables, static_argnames=("layout",))
-_make_environments = stage(make_environments, static_argnames=("make_one", "n"))
-_field_seeds = stage(field_seeds, static_argnames=("n",))
-_sample = stage(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))
 _fit = stage(fit_prototypes, static_argnames=("layout", "max_iter"))
 _mutual_information = stage(normalized_mutual_information, static_argnames=("n_states",))
 _block_statistics = stage(block_statistics, static_argnames=("n_states",))
-_search_environment = stage(_one_environment, static_argnames=("make_one",))
 _run_search = run_search  # staged where it is defined
 
 
@@ -557,21 +581,25 @@ def _stage_keys(key: jax.Array) -> _Keys:
 class _Setup(NamedTuple):
     sensor: Sensor
     readout: Any
-    envs: jax.Array  # (E, H, W); a field's top-left corner
+    envs: Environments
     saccades: np.ndarray
     shifts: np.ndarray
-    margin: int
-    lo: int  # the positions in envs
-    hi: int
-    field_seeds: jax.Array | None  # (E, 2) uint32 for NoiseField environments
-    n_positions: int  # pre-saccadic positions the exploration draws from, per environment
+    margin: int  # also the positions' lower bound
+    his: np.ndarray  # (E, 2) the positions' upper bounds in each image (the array stages)
+    n_positions: np.ndarray  # (E,) pre-saccadic positions the exploration draws from
+
+
+def explored_environments(config: ExperimentConfig, key: jax.Array) -> Environments:
+    """The :class:`~sensorimotor_jax.worlds.Environments` that ``run(config, key)`` explores,
+    e.g. to fingerprint a checkpoint by their ``digest()``."""
+    return as_world(config.environment).environments(_stage_keys(key).envs, config.n_environments)
 
 
 def explored_images(config: ExperimentConfig, key: jax.Array) -> np.ndarray:
-    """(E, H, W) uint8: the environments that ``run(config, key)`` explores (for noise fields,
-    their top-left corners), e.g. to fingerprint a checkpoint by its images."""
-    return np.asarray(_make_environments(_stage_keys(key).envs, make_one=config.environment,
-                                         n=config.n_environments))
+    """(E, H, W) uint8: the images of the environments that ``run(config, key)`` explores
+    (for noise fields, their top-left corners), when they share one size."""
+    envs = explored_environments(config, key)
+    return np.stack([envs.image(e) for e in range(envs.n)])
 
 
 def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
@@ -582,29 +610,29 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
     margin = int(np.abs(shifts).max())
     sensor = _init_sensor(keys.sensor, layout=layout)
     readout = _readout_tables(sensor, layout=layout)
-    envs = _make_environments(keys.envs, make_one=config.environment, n=config.n_environments)
-    envs.block_until_ready()
-    lo, hi = position_range(envs.shape[1], layout, margin)
-    if (hi - lo + 1) ** 2 < 2_000:
+    world = as_world(config.environment)
+    envs = world.environments(keys.envs, config.n_environments)
+    his = position_bounds(envs.shapes, layout, margin, envs.names)
+    fewest = int(np.prod(his - margin + 1, axis=1).min())
+    if fewest < 2_000:
         log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
-                    "consider a larger env.generator.size", (hi - lo + 1) ** 2)
-    seeds, side = None, envs.shape[1]
-    if isinstance(config.environment, NoiseField):
-        seeds, side = _field_seeds(keys.envs, n=config.n_environments), FIELD_SIDE
-    explore_lo, explore_hi = position_range(side, layout, margin)
-    log.info("retina %s; %d saccades; %d %s of %s", layout.describe(), len(saccades), config.n_environments,
-             "environments" if seeds is None else "noise fields", (side, side))
-    return _Setup(sensor, readout, envs, saccades, shifts, margin, lo, hi, seeds, (explore_hi - explore_lo + 1) ** 2)
+                    "consider a larger env.generator.size", fewest)
+    n_positions = np.prod(position_bounds(envs.extents, layout, margin, envs.names) - margin + 1, axis=1)
+    sizes = sorted({tuple(int(v) for v in x) for x in envs.extents})
+    log.info("retina %s; %d saccades; %d %s environments of %s", layout.describe(), len(saccades), envs.n,
+             getattr(world, "name", "the"), sizes[0] if len(sizes) == 1 else f"{len(sizes)} sizes")
+    return _Setup(sensor, readout, envs, saccades, shifts, margin, his, n_positions)
 
 
 def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tuple[jax.Array, ...]:
     """K-means prototypes per layer, (A_l, N_l, d_l), computed (not just dispatched)."""
     layout = config.layout
     check_views(config, setup.envs)  # when the positions are few
-    samples = _sample(keys.samples, setup.envs, setup.readout, n_samples=config.kmeans_samples, lo=setup.lo,
-                      hi=setup.hi)
+    samples = sample_views(keys.samples, setup.envs, setup.readout, n_samples=config.kmeans_samples, lo=setup.margin,
+                           hi=setup.his)
     states = _fit(keys.kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol)
-    check_distinct_samples(samples, layout, (setup.hi - setup.lo + 1) ** 2)  # on the host while K-means computes
+    n_positions = int(np.prod(setup.his - setup.margin + 1, axis=1).min())
+    check_distinct_samples(samples, layout, n_positions)  # on the host while K-means computes
     jax.block_until_ready(states)
     log.info("k-means done (inertia per layer: %s)", [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
     return tuple(s.centroids for s in states)
@@ -621,7 +649,7 @@ def _explore(config, options, keys, setup, centroids, host_centroids, counts: Co
         resume = resume._replace(counts=counts.restore(resume.counts))
     drive = explore(keys.explore, setup.envs, setup.readout, centroids, setup.shifts, config.layout, counts, resume,
                     n_saccades=config.n_saccades, chunk_size=config.chunk_size, margin=setup.margin,
-                    progress_every=progress_every, states=options.state_map, field_seeds=setup.field_seeds)
+                    progress_every=progress_every, states=options.state_map)
     n_chunks = -(-config.n_saccades // config.chunk_size)
     done = resume.env * n_chunks + resume.chunk
     progress = resume
@@ -724,10 +752,13 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centro
     stay = counter(layout.rf_n_states, 1)
     state = stay.init()
     motor = np.zeros(config.n_fixations, np.int32)
+    shape = tuple(int(v) for v in setup.envs.shapes.max(axis=0))  # one program for every image
     for e in range(config.n_environments):
-        states = np.asarray(fixation_states(jax.random.fold_in(key, e), setup.envs, jnp.int32(e), setup.readout,
-                                            centroids, layout=layout, n=config.n_fixations, lo=setup.lo,
-                                            hi=setup.hi))
+        image = np.zeros(shape, np.uint8)
+        image[: setup.envs.shapes[e, 0], : setup.envs.shapes[e, 1]] = setup.envs.image(e)
+        states = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(image), setup.readout,
+                                            centroids, jnp.asarray(setup.his[e], jnp.int32), layout=layout,
+                                            n=config.n_fixations, lo=setup.margin))
         state = stay.update(state, states, states, motor, validate=False)
     return stay.total(state)[0]
 
@@ -765,10 +796,12 @@ def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, s
 
 def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi, counts) -> SearchTrials:
     layout = config.layout
-    search_env = _search_environment(keys.search_env, make_one=config.environment)
+    search_env = np.asarray(as_world(config.environment).search_image(keys.search_env))
+    hi = position_bounds(search_env.shape, layout, setup.margin, ["the search image"])[0]
     policy = search_policy(mi, counts, layout, setup.saccades)
-    trials = _run_search(keys.search, search_env, setup.readout, centroids, jnp.asarray(setup.shifts), policy,
-                         layout=layout, n_trials=config.search_trials, lo=setup.lo, hi=setup.hi,
+    trials = _run_search(keys.search, jnp.asarray(search_env), setup.readout, centroids, jnp.asarray(setup.shifts),
+                         policy, layout=layout, n_trials=config.search_trials, lo=setup.margin,
+                         hi=int(hi[0]) if hi[0] == hi[1] else (int(hi[0]), int(hi[1])),
                          max_saccades=config.search_max_saccades)
     return jax.tree.map(np.asarray, trials)
 
@@ -922,8 +955,9 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
         **{k: v for k, v in matches.summary.items() if k != "per_layer_pair"},
         **groups.summary,
         **map_metrics,
-        "uniform_view_fraction": n_uniform / max(n_views, 1) if setup.field_seeds is None else None,  # not counted
-        "view_repeat_fraction_expected": expected_repeat_fraction(config.n_saccades, setup.n_positions),
+        "uniform_view_fraction": n_uniform / max(n_views, 1) if setup.envs.uniform_views else None,  # not counted
+        "view_repeat_fraction_expected": float(np.mean([expected_repeat_fraction(config.n_saccades, int(p))
+                                                        for p in setup.n_positions])),
         "n_transitions": n_transitions,
         "n_saccades_total": int(config.n_saccades * config.n_environments),
     }
@@ -932,5 +966,5 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
     if warm is not None:
         timings.update({f"warmup_{name}": t for name, t in warm.join().items()})
     return RunResult(config, setup.saccades, setup.sensor, host_centroids(), counts, mi, trials, metrics, timings,
-                     np.asarray(setup.envs), options, stats, coupling_graph,
+                     setup.envs, options, stats, coupling_graph,
                      {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps})

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt8
 
-from sensorimotor_jax._checks import check_array, check_key
+from sensorimotor_jax._checks import check_array, check_key, is_integer
 from sensorimotor_jax.exploration import quantise, sample_positions
 from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.kmeans import nearest_prototype
@@ -152,7 +152,8 @@ def run_search(
       readout, centroids: sensor tables and prototypes.
       shifts_px: (Q, 2) sensor displacement of each saccade in pixels.
       policy: from :func:`search_policy`.
-      layout, n_trials, lo, hi: static; [lo, hi] is the start position range.
+      layout, n_trials, lo, hi: static; [lo, hi]^2 is the start position range (hi an int), or
+        [lo, hi[0]] x [lo, hi[1]] (hi a pair).
       max_saccades: static K >= 1, the most saccades per trial.
 
     Returns:
@@ -169,11 +170,13 @@ def run_search(
         raise ValueError(f"max_saccades must be an integer >= 1 (1 is the paper's one saccade); got {max_saccades!r}.")
     max_saccades = int(max_saccades)
     h, w = env.shape
-    if not 0 <= lo <= hi <= min(h, w) - layout.size_px:
-        raise ValueError(f"start range [lo, hi] = [{lo}, {hi}] must lie in [0, {min(h, w) - layout.size_px}] for a "
-                         f"{layout.size_px}px retina on a {h}x{w} environment; use exploration.position_range.")
+    hi_rc = (hi, hi) if is_integer(hi) else tuple(int(v) for v in hi)
+    if not (0 <= lo <= hi_rc[0] <= h - layout.size_px and lo <= hi_rc[1] <= w - layout.size_px):
+        raise ValueError(f"start range [lo, hi] = [{lo}, {hi}] must lie in [0, {h - layout.size_px}] x "
+                         f"[0, {w - layout.size_px}] for a {layout.size_px}px retina on a {h}x{w} environment; use "
+                         f"exploration.position_bounds.")
     k_pos, k_rf = jax.random.split(key)
-    pos = start = sample_positions(k_pos, n_trials, lo, hi)
+    pos = start = sample_positions(k_pos, n_trials, lo, hi if is_integer(hi) else hi_rc)
     which = jax.random.randint(k_rf, (n_trials,), 0, policy.candidates.shape[0])
     target_rf = policy.candidates[which]
     envs = env[None]

@@ -17,7 +17,6 @@ import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from sensorimotor_jax._checks import check_array, check_key, is_integer, is_real
-from sensorimotor_jax.environment import FIELD_SIDE, field_pixels
 from sensorimotor_jax.retina import RetinaLayout
 
 __all__ = [
@@ -26,7 +25,6 @@ __all__ = [
     "init_sensor",
     "readout_tables",
     "sense",
-    "sense_field",
     "encode",
     "sense_views",
     "decode_vector",
@@ -169,38 +167,6 @@ def encode(readout: Readout, pixels: tuple[Array, ...]) -> tuple[Float[Array, "r
     """
     return tuple(a[:, None, :] * x.astype(jnp.float32) + b[:, None, :]
                  for x, a, b in zip(pixels, readout.alpha, readout.beta))
-
-
-def sense_field(
-    readout: Readout,
-    seeds: Array,
-    env_index: Int[Array, " t"],
-    position: Int[Array, "t 2"],
-) -> tuple[Float[Array, "rf t d"], ...]:
-    """:func:`sense` in :class:`~sensorimotor_jax.environment.NoiseField` fields: the
-    sampled pixels are computed from their coordinates (no image is read).
-
-    Args:
-      readout: from :func:`readout_tables`.
-      seeds: (E, 2) uint32 field keys (:func:`~sensorimotor_jax.environment.field_seeds`).
-      env_index: (T,) int, which field each view is in.
-      position: (T, 2) int, the retina's top-left pixel (row, col) in that field.
-
-    Returns:
-      Per layer, (A_l, T, d_l) float32 sensory vectors.
-
-    Raises:
-      ValueError: as :func:`sense`, for fields of side ``FIELD_SIDE``.
-    """
-    if getattr(seeds, "ndim", None) != 2 or seeds.shape[1] != 2 or seeds.dtype != jnp.uint32:
-        raise ValueError(f"seeds must be a uint32 array of shape (E, 2); got {getattr(seeds, 'dtype', '')} "
-                         f"{getattr(seeds, 'shape', type(seeds).__name__)}.")
-    _check_views(readout, jax.ShapeDtypeStruct((seeds.shape[0], FIELD_SIDE, FIELD_SIDE), jnp.uint8), env_index,
-                 position)
-    seed = seeds[env_index].T[:, None, :, None]  # (2, 1, T, 1)
-    return encode(readout, tuple(field_pixels(seed, position[None, :, None, 0] + rows[:, None, :],
-                                              position[None, :, None, 1] + cols[:, None, :])
-                                 for rows, cols in zip(readout.rows, readout.cols)))
 
 
 def _check_views(readout: Readout, envs, env_index, position) -> None:
