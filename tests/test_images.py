@@ -182,8 +182,7 @@ def test_16_bit_files(tmp_path, rng, name):
     np.testing.assert_array_equal(ImageFolder(tmp_path)[0], ref_u8_from_u16(x))
 
 
-def test_16_bit_rgb_tiff_is_refused_or_read_by_the_rules(tmp_path, rng):
-    # 16-bit RGB has no Pillow mode; a float TIFF (mode F) takes the float rule.
+def test_float_tiff_takes_the_float_rule(tmp_path, rng):
     x = rng.random((6, 9)).astype(np.float32)
     _save(tmp_path / "f.tif", x)
     np.testing.assert_array_equal(ImageFolder(tmp_path)[0], ref_u8_from_float(x))
@@ -245,7 +244,7 @@ def test_unreadable_file_is_refused_naming_it(tmp_path, rng):
     with pytest.raises(ValueError, match=r"b\.png.*not a readable image"):
         folder[1]
     with pytest.raises(ValueError, match=r"b\.png"):
-        folder.shapes
+        _ = folder.shapes
 
 
 def test_a_12_megapixel_photo_reads(tmp_path):
