@@ -53,7 +53,7 @@ def to_gray8(image, *, name: str = "image") -> np.ndarray:
         raise ValueError(f"{name} is empty (shape {x.shape}); images need at least one pixel.")
     if x.dtype == np.uint8:
         return x
-    if x.dtype == np.uint16:
+    if x.dtype.kind == "u" and x.dtype.itemsize == 2:  # uint16, either byte order
         return ((x.astype(np.uint32) + 128) // 257).astype(np.uint8)  # round(x / 257): no ties (257 is odd)
     if x.dtype == np.bool_:
         return np.where(x, np.uint8(255), np.uint8(0))
@@ -82,7 +82,8 @@ def rgb_to_gray(image) -> np.ndarray:
     x = np.asarray(image)
     if x.ndim != 3 or x.shape[-1] not in (3, 4):
         raise ValueError(f"rgb_to_gray takes an (H, W, 3) RGB or (H, W, 4) RGBA image; got shape {x.shape}.")
-    if x.dtype not in (np.uint8, np.uint16) and x.dtype.kind != "f":
+    integer = x.dtype.kind == "u" and x.dtype.itemsize in (1, 2)
+    if not integer and x.dtype.kind != "f":
         raise ValueError(f"rgb_to_gray takes uint8, uint16 or float colour; got dtype {x.dtype}.")
     rgb = x[..., :3].astype(np.float64)
     y = _LUMA[0] * rgb[..., 0] + _LUMA[1] * rgb[..., 1] + _LUMA[2] * rgb[..., 2]
@@ -90,7 +91,7 @@ def rgb_to_gray(image) -> np.ndarray:
         # Y is a convex combination: keep it within its channels despite float rounding (white stays 1.0).
         with np.errstate(invalid="ignore"):
             return np.clip(y, rgb.min(axis=-1), rgb.max(axis=-1))
-    return np.clip(np.rint(y), 0, np.iinfo(x.dtype).max).astype(x.dtype)
+    return np.clip(np.rint(y), 0, np.iinfo(x.dtype).max).astype(np.uint8 if x.dtype.itemsize == 1 else np.uint16)
 
 
 # ----------------------------------------------------------------------------------------------- files
@@ -133,8 +134,8 @@ def _decode(file: Path) -> tuple[np.ndarray, str]:
                 im = im.convert("RGBA" if mode == "PA" or "transparency" in im.info else "RGB")
             elif mode in ("CMYK", "YCbCr"):
                 im = im.convert("RGB")
-            elif mode == "La":
-                im = im.convert("LA")
+            elif mode in ("La", "RGBa"):  # premultiplied alpha
+                im = im.convert(mode.upper())
             return np.asarray(im), mode
     except Image.DecompressionBombError as e:
         raise ValueError(f"{file}: {e} (Pillow's guard against decompression bombs; raise "
@@ -182,7 +183,8 @@ class ImageFolder(collections.abc.Sequence):
 
     Args:
       path: a folder; its image files (suffixes :data:`IMAGE_SUFFIXES`, any case) directly in it are
-        taken, sorted by name. Other files and subfolders are ignored.
+        taken, sorted by name. Other files, hidden files (".name", e.g. macOS's "._a.png") and subfolders
+        are ignored.
       files: the file names (in ``path``) to take, in this order, instead of all (see :meth:`select`).
 
     Attributes:
@@ -197,7 +199,8 @@ class ImageFolder(collections.abc.Sequence):
         if not path.is_dir():
             raise ValueError(f"image folder {path} is not a folder; give the folder that holds the images.")
         if files is None:
-            files = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
+            files = sorted((p for p in path.iterdir()
+                            if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and p.is_file()),
                            key=lambda p: p.name)
             if not files:
                 raise ValueError(f"image folder {path} holds no image file; the files read are those ending in "

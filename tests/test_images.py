@@ -71,6 +71,12 @@ def test_uint16_rule(rng):
                                   ref_u8_from_u16(np.arange(65536)[None]))  # every value
 
 
+def test_uint16_of_either_byte_order(rng):
+    x = _u16_spanning(rng, (3, 5))
+    np.testing.assert_array_equal(to_gray8(x.astype(">u2")), ref_u8_from_u16(x))
+    np.testing.assert_array_equal(rgb_to_gray(np.stack([x, x, x], -1).astype(">u2")), x)
+
+
 def test_bool_rule(rng):
     x = rng.random((5, 8)) < 0.5
     np.testing.assert_array_equal(to_gray8(x), np.where(x, 255, 0).astype(np.uint8))
@@ -247,6 +253,15 @@ def test_unreadable_file_is_refused_naming_it(tmp_path, rng):
         _ = folder.shapes
 
 
+def test_decompression_bomb_is_a_value_error_naming_the_file(tmp_path, monkeypatch):
+    _save(tmp_path / "bomb.png", np.zeros((40, 40), np.uint8))
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 100)  # 1600 > 2 x 100 pixels: Pillow refuses
+    folder = ImageFolder(tmp_path)
+    for read in (lambda: folder[0], lambda: folder.shapes):
+        with pytest.raises(ValueError, match=r"bomb\.png.*MAX_IMAGE_PIXELS"):
+            read()
+
+
 def test_a_12_megapixel_photo_reads(tmp_path):
     x = np.tile(np.arange(256, dtype=np.uint8), (3000, 16))  # 3000 x 4096
     Image.fromarray(np.stack([x, x, x], -1)).save(tmp_path / "big.jpg", quality=50)
@@ -275,6 +290,7 @@ def test_folder_order_filtering_and_indexing(tmp_path, rng):
     for n, x in xs.items():
         _save(tmp_path / n, x)
     (tmp_path / "notes.txt").write_text("not an image")
+    (tmp_path / "._a.PNG").write_bytes(b"\x00\x05\x16\x07")  # macOS AppleDouble: hidden, not an image
     (tmp_path / "x.npy").write_bytes(b"")
     (tmp_path / "sub.png").mkdir()  # a folder named like an image
     _save(tmp_path / "sub.png" / "inner.png", xs["a.PNG"])
