@@ -99,8 +99,7 @@ def rgb_to_gray(image) -> np.ndarray:
 # What a file's mode becomes, for the log: one line per kind per ImageFolder.
 _KINDS = {
     "1": "bilevel (1-bit) -> 0 / 255",
-    "I;16": "16-bit -> scaled to 8 bits (round(x / 257))",
-    "I": "32-bit integer (values in 0..65535) -> scaled to 8 bits (round(x / 257))",
+    "I;16": "16-bit -> scaled to 8 bits (round(x / 257))",  # also mode I (a 16-bit PGM, 32-bit TIFF in 0..65535)
     "F": "float -> 8 bits (round(x * 255))",
     "RGB": "RGB -> gray (BT.601 luma)",
     "RGBA": "RGBA -> gray (BT.601 luma, alpha dropped)",
@@ -116,7 +115,7 @@ def _kind(mode: str) -> str | None:
     """The conversion kind of a Pillow mode: None for 8-bit gray (read as is), "?" for a mode not read."""
     if mode == "L":
         return None
-    if mode in ("I;16", "I;16B", "I;16L", "I;16N"):
+    if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
         return "I;16"
     return {"RGBa": "RGBA", "PA": "P", "La": "LA"}.get(mode, mode if mode in _KINDS else "?")
 
@@ -151,12 +150,10 @@ def _to_gray8_file(x: np.ndarray, mode: str, file: Path) -> np.ndarray:
         raise ValueError(f"{file} has Pillow mode {mode!r}, which is not read; save it as 8- or 16-bit gray, "
                          "RGB or RGBA.")
     if kind == "I;16":
-        x = x.astype(np.uint16)  # native byte order (I;16B is big-endian)
-    elif kind == "I":
-        if x.size and (x.min() < 0 or x.max() > 65535):
+        if mode == "I" and (x.min() < 0 or x.max() > 65535):
             raise ValueError(f"{file} is a 32-bit integer image with values in [{x.min()}, {x.max()}], outside "
                              "0..65535; save it as 8- or 16-bit.")
-        x = x.astype(np.uint16)
+        x = x.astype(np.uint16)  # native byte order (I;16B is big-endian)
     elif kind == "LA":
         x = x[..., 0]
     elif kind is not None and x.ndim == 3:  # RGB, RGBA, palette, CMYK, RGBX, YCbCr

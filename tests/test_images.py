@@ -273,6 +273,7 @@ def test_conversions_are_logged_once_per_kind(tmp_path, rng, caplog):
     for i in range(3):
         _save(tmp_path / f"rgb{i}.png", rng.integers(0, 256, size=(4, 4, 3), dtype=np.uint8))
     _save(tmp_path / "u16.png", _u16_spanning(rng, (4, 4)))
+    _save(tmp_path / "u16.pgm", _u16_spanning(rng, (4, 4)))  # mode I: the same kind
     _save(tmp_path / "z.png", rng.integers(0, 256, size=(4, 4), dtype=np.uint8))
     folder = ImageFolder(tmp_path)
     with caplog.at_level(logging.INFO, logger="sensorimotor_jax.images"):
@@ -280,8 +281,8 @@ def test_conversions_are_logged_once_per_kind(tmp_path, rng, caplog):
             list(folder)
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 2, lines
-    assert "3 of 5" in lines[0] and "RGB" in lines[0] and "luma" in lines[0] and "rgb0.png" in lines[0]
-    assert "1 of 5" in lines[1] and "16-bit" in lines[1] and "u16.png" in lines[1]
+    assert "3 of 6" in lines[0] and "RGB" in lines[0] and "luma" in lines[0] and "rgb0.png" in lines[0]
+    assert "2 of 6" in lines[1] and "16-bit" in lines[1] and "u16.pgm" in lines[1]
 
 
 # --------------------------------------------------------------------------------------- ImageFolder
