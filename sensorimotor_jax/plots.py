@@ -30,8 +30,8 @@ from sensorimotor_jax.sensor import Sensor, decode_vector
 from sensorimotor_jax.streaming import StreamedCounts
 
 __all__ = [
-    "plot_fig3", "plot_fig4", "plot_mi_comparison", "plot_sweep", "plot_visual_field_maps", "default_fig3_blocks",
-    "default_key_states",
+    "plot_fig3", "plot_fig4", "plot_mi_comparison", "plot_sweep", "plot_seed_summary", "plot_visual_field_maps",
+    "default_fig3_blocks", "default_key_states",
 ]
 
 DPI = 120
@@ -654,6 +654,81 @@ def plot_sweep(
         ax.grid(True, alpha=0.3)
         if drawn and (len(names) > 1 or k == 0):
             ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_seed_summary(
+    summary: Sequence[Mapping],
+    path: str | os.PathLike,
+    *,
+    group_keys: Sequence[str],
+    metrics: str | Sequence[str],
+    title: str | None = None,
+    n_cols: int | None = None,
+) -> Path:
+    """Mean and interval over seeds per group, one panel per metric (rows of
+    :func:`~sensorimotor_jax.aggregate.summarize_over_seeds`).
+
+    The groups are on the horizontal axis, labelled by their ``group_keys`` values
+    (``key=value``, one per line, and ``n=`` the group's ``n_seeds``); each is a point at
+    ``<metric>_mean`` with an error bar from ``<metric>_ci_low`` to ``<metric>_ci_high``
+    (a point only where the interval is NaN, nothing where the mean is).
+
+    Args:
+      summary: one dict per group.
+      path: PNG file to write.
+      group_keys: the keys that label a group (may be empty: the groups are then numbered).
+      metrics: metric or metrics, one panel each.
+      title: figure title.
+      n_cols: panels per row (default: one row up to 3 metrics, else a near-square grid).
+
+    Returns:
+      ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+      ValueError: if there is no group, no metric, or no group has a finite mean of any of ``metrics``.
+    """
+    groups = [dict(s) for s in summary]
+    names = [metrics] if isinstance(metrics, str) else list(metrics)
+    if not groups:
+        raise ValueError("plot_seed_summary needs at least one group.")
+    if not names:
+        raise ValueError("plot_seed_summary needs at least one metric.")
+    if not any(_numeric(g.get(f"{m}_mean")) is not None for g in groups for m in names):
+        raise ValueError(f"no group has a finite mean of any of {names}; columns seen: "
+                         f"{sorted({k for g in groups for k in g})}.")
+    labels = ["\n".join([*(f"{k}={g.get(k)}" for k in group_keys), f"n={g.get('n_seeds')}"]) if group_keys
+              else f"{i}\nn={g.get('n_seeds')}" for i, g in enumerate(groups)]
+    n = len(names)
+    if n_cols is not None:
+        n_cols = max(1, min(int(n_cols), n))
+        n_rows = -(-n // n_cols)
+    else:
+        n_rows, n_cols = (1, n) if n <= 3 else _grid_shape(n)
+    width = max(4.2, 0.55 * len(groups) + 1.5)
+    fig = Figure(figsize=(width * n_cols, 3.4 * n_rows + 0.25 * len(group_keys) + (0.3 if title else 0)), dpi=DPI,
+                 layout="constrained")
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
+    xs = np.arange(len(groups), dtype=float)
+    for k, ax in enumerate(axes.ravel()):
+        if k >= n:
+            ax.set_axis_off()
+            continue
+        name = names[k]
+        mean, low, high = (np.array([_numeric(g.get(f"{name}_{stat}")) for g in groups], dtype=float)
+                           for stat in ("mean", "ci_low", "ci_high"))
+        has_ci = np.isfinite(low) & np.isfinite(high) & np.isfinite(mean)
+        yerr = np.clip(np.where(has_ci, [mean - low, high - mean], 0.0), 0.0, None)  # a bootstrap may miss the mean
+        ax.errorbar(xs[has_ci], mean[has_ci], yerr=yerr[:, has_ci], fmt="o", color="C0", capsize=4, ms=5, lw=1.2)
+        alone = np.isfinite(mean) & ~has_ci
+        if alone.any():
+            ax.plot(xs[alone], mean[alone], "o", color="C0", mfc="none", ms=5)
+        ax.set_xticks(xs, labels, fontsize=7, rotation=30 if len(groups) > 4 else 0)
+        ax.set_xlim(-0.5, len(groups) - 0.5)
+        ax.set_title(name, fontsize=9)
+        ax.grid(True, axis="y", alpha=0.3)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
