@@ -97,6 +97,7 @@ def main(argv=None) -> int:
                     plot_sweep(rows, sweep / "summary.png", x=args.x, series=series, group=args.group)]
     stem = "summary_seeds" if args.x is not None else "summary"
     group_keys = [k for k in overrides if k != args.seed_key]
+    varying = [k for k in group_keys if len({repr(s.get(k)) for s in summary}) > 1]  # the plot's labels
     left_out = [(job.relative_to(sweep) if job.is_relative_to(sweep) else job, reason) for job, reason in skipped]
     md = seed_table_md(summary, overrides, seed_key=args.seed_key, confidence=args.confidence, left_out=left_out)
     written.append(write_table(summary, sweep / f"{stem}.csv"))
@@ -104,7 +105,7 @@ def main(argv=None) -> int:
     written.append(sweep / f"{stem}.md")
     main_metrics = [m for m in MAIN_METRICS if any(math.isfinite(s.get(f"{m}_mean", math.nan)) for s in summary)]
     if main_metrics:
-        written.append(plot_seed_summary(summary, sweep / "summary_seeds.png", group_keys=group_keys,
+        written.append(plot_seed_summary(summary, sweep / "summary_seeds.png", group_keys=varying or group_keys,
                                          metrics=main_metrics, title=f"mean over seeds, {100 * args.confidence:g}% "
                                                                      f"interval"))
     else:
