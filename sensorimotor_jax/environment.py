@@ -223,6 +223,7 @@ class NoiseField:
         return field_pixels(_field_seed(key), px[:, None], px[None, :])
 
     name = "noise_field"
+    state_maps = False  # what its environments allow (NoiseFields)
 
     def environments(self, key: PRNGKeyArray, n: int | None) -> NoiseFields:
         """The fields of the keys ``jax.random.split(key, n)`` (see the world protocol,

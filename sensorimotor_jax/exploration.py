@@ -153,7 +153,7 @@ def position_bounds(shapes, layout: RetinaLayout, margin: int, names=None) -> np
 def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi) -> Int[Array, "n 2"]:
     """(n, 2) int32 positions drawn uniformly and independently from [lo, hi]^2 (``hi`` an int),
     or from [lo, hi[0]] x [lo, hi[1]] (``hi`` a pair, or an (n, 2) array: one range per draw)."""
-    high = hi + 1 if is_integer(hi) else jnp.asarray(hi, jnp.int32) + 1
+    high = hi + 1 if is_integer(hi) else jnp.broadcast_to(jnp.asarray(hi, jnp.int32) + 1, (n, 2))
     return jax.random.randint(key, (n, 2), lo, high).astype(jnp.int32)
 
 
@@ -421,7 +421,7 @@ def _draws(key, start, chunk_size: int, lo: int, hi, n_motors: int, mesh=None):
     """Saccades start .. start + chunk_size - 1: (T, 2) int32 positions in [lo, hi[0]] x [lo, hi[1]]
     and (T,) int32 motors, split over ``mesh``'s devices when one is given."""
     keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, start + jnp.arange(chunk_size))
-    hi = jnp.asarray(hi, jnp.int32)
+    hi = jnp.broadcast_to(jnp.asarray(hi, jnp.int32), (2,))
     low, high = jnp.array([lo, lo, 0]), jnp.concatenate([hi + 1, jnp.array([n_motors], jnp.int32)])
     draws = jax.vmap(lambda k: jax.random.randint(k, (3,), low, high))(keys).astype(jnp.int32)
     pos, motor = draws[:, :2], draws[:, 2]

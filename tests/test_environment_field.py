@@ -17,18 +17,19 @@ from scipy import stats
 from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, saccade_set
 from sensorimotor_jax.counts import counter
-from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_pixels, field_seeds, make_environments
+from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, NoiseFields, field_pixels, field_view_pixels
 from sensorimotor_jax.exploration import (
     _draws,
     _tiled,
     expected_repeat_fraction,
     explore,
-    explore_field_chunk,
+    explore_chunk,
     position_range,
     run_to_end,
 )
 from sensorimotor_jax.pipeline import RunOptions, check_config, saccade_shifts_px
-from sensorimotor_jax.sensor import init_sensor, readout_tables, sense, sense_field
+from sensorimotor_jax.sensor import init_sensor, readout_tables
+from sensorimotor_jax.worlds import image_pixels
 
 LAYOUT = RetinaLayout(5, 6, (1, 2, 3), (8, 6, 4))
 
@@ -44,14 +45,24 @@ def test_field_pixels_match_a_numpy_hash():
         np.testing.assert_array_equal(got, numpy_pixels(seed, rows, cols))
 
 
-def test_noise_field_corner_is_the_field_and_seeds_follow_make_environments():
+def field_seeds(key, n: int) -> np.ndarray:
+    """(n, 2) uint32: the keys of the fields of ``NoiseField(...).environments(key, n)``."""
+    fields = NoiseField(8).environments(key, n)
+    return np.stack([np.asarray(fields.world(e)) for e in range(n)])
+
+
+def test_noise_field_corner_is_the_field_and_seeds_follow_the_environment_keys():
     key = jax.random.key(4)
-    envs = np.asarray(make_environments(key, NoiseField(40), 3))
-    seeds = np.asarray(field_seeds(key, 3))
+    fields = NoiseField(40).environments(key, 3)
+    seeds = field_seeds(key, 3)
     r = np.arange(40)
     for e in range(3):
-        np.testing.assert_array_equal(envs[e], numpy_pixels(seeds[e], r[:, None], r[None, :]))
-    assert not np.array_equal(envs[0], envs[1])
+        np.testing.assert_array_equal(fields.image(e), numpy_pixels(seeds[e], r[:, None], r[None, :]))
+        # field e is drawn from the e-th key of split(key, n), as generated environments are
+        want = np.asarray(jax.random.bits(jax.random.split(key, 3)[e], (2,), jnp.uint32))
+        np.testing.assert_array_equal(seeds[e], want)
+    assert not np.array_equal(fields.image(0), fields.image(1))
+    assert fields.extents.tolist() == [[FIELD_SIDE, FIELD_SIDE]] * 3 and not fields.state_maps
 
 
 @pytest.mark.parametrize("bad", [0, -3, FIELD_SIDE + 1, 2.5])
@@ -112,25 +123,16 @@ def _setup():
     return readout, cents
 
 
-def test_sense_field_equals_sense_on_the_materialised_corner():
+def test_field_view_pixels_equal_image_pixels_on_the_materialised_corner():
     readout, _ = _setup()
-    key = jax.random.key(2)
-    envs = make_environments(key, NoiseField(64), 2)
-    seeds = field_seeds(key, 2)
+    fields = NoiseField(64).environments(jax.random.key(2), 2)
     rng = np.random.default_rng(3)
-    env = jnp.asarray(rng.integers(0, 2, 300), jnp.int32)
     pos = jnp.asarray(rng.integers(0, 64 - LAYOUT.size_px + 1, (300, 2)), jnp.int32)
-    for got, want in zip(sense_field(readout, seeds, env, pos), sense(readout, envs, env, pos), strict=True):
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-
-
-def test_sense_field_refuses_positions_off_the_field_and_bad_seeds():
-    readout, _ = _setup()
-    seeds = field_seeds(jax.random.key(0), 1)
-    with pytest.raises(ValueError, match="outside the 65536x65536"):
-        sense_field(readout, seeds, jnp.zeros(1, jnp.int32), jnp.array([[FIELD_SIDE - 5, 0]], jnp.int32))
-    with pytest.raises(ValueError, match="seeds must be a uint32"):
-        sense_field(readout, seeds.astype(jnp.int32), jnp.zeros(1, jnp.int32), jnp.zeros((1, 2), jnp.int32))
+    for e in range(2):
+        for rows, cols in zip(readout.rows, readout.cols, strict=True):
+            got = field_view_pixels(fields.world(e), pos, rows, cols)
+            want = image_pixels(jnp.asarray(fields.image(e)), pos, rows, cols)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 def test_explore_field_chunk_matches_a_numpy_oracle():
@@ -140,10 +142,11 @@ def test_explore_field_chunk_matches_a_numpy_oracle():
     lo, hi = position_range(FIELD_SIDE, LAYOUT, int(np.abs(shifts).max()))
     key, seeds = jax.random.key(5), field_seeds(jax.random.key(6), 3)
     t, start, n_valid = 5000, 7000, 4321  # > 2 tiles, the last one padded; a masked tail
-    got = explore_field_chunk(key, seeds, jnp.int32(2), readout, cents, jnp.asarray(shifts, jnp.int32),
-                              jnp.int32(start), jnp.int32(n_valid), layout=LAYOUT, chunk_size=t, lo=lo, hi=hi)
-    pos, motor = (np.asarray(x) for x in _draws(key, jnp.int32(start), t, lo, hi, len(shifts)))
-    seed = np.asarray(seeds)[2]
+    got = explore_chunk(key, jnp.asarray(seeds[2]), None, readout, cents, jnp.asarray(shifts, jnp.int32),
+                        jnp.int32(start), jnp.int32(n_valid), jnp.array([hi, hi], jnp.int32),
+                        pixels=field_view_pixels, layout=LAYOUT, chunk_size=t, lo=lo)
+    pos, motor = (np.asarray(x) for x in _draws(key, jnp.int32(start), t, lo, (hi, hi), len(shifts)))
+    seed = seeds[2]
     lay = lean.LeanLayout(LAYOUT.grid, LAYOUT.rf_size, LAYOUT.decimation, LAYOUT.n_states)
 
     tables = [tuple(np.asarray(x) for x in layer) for layer in zip(*readout, strict=True)]
@@ -174,30 +177,31 @@ def _explore_setup():
     readout, cents = _setup()
     shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
     sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
-    return readout, cents, shifts, sink, jnp.zeros((2, 64, 64), jnp.uint8)
+    return readout, cents, shifts, sink
+
+
+def _fields(key, n: int = 2) -> NoiseFields:
+    return NoiseField(64).environments(key, n)
 
 
 def test_field_exploration_counts_do_not_depend_on_the_chunk_size():
-    readout, cents, shifts, sink, envs = _explore_setup()
-    key, seeds = jax.random.key(7), field_seeds(jax.random.key(8), 2)
+    readout, cents, shifts, sink = _explore_setup()
+    key, envs = jax.random.key(7), _fields(jax.random.key(8))
     totals = []
     for chunk in (3000, 1234):
         p = run_to_end(explore(key, envs, readout, cents, shifts, LAYOUT, sink, n_saccades=6000, chunk_size=chunk,
-                               margin=int(np.abs(shifts).max()), field_seeds=seeds))
+                               margin=int(np.abs(shifts).max())))
         totals.append(sink.total(p.counts))
     np.testing.assert_array_equal(*totals)
     assert totals[0].sum() == 2 * 6000 * LAYOUT.n_rf**2
 
 
-def test_explore_refuses_a_state_map_or_wrong_seeds_for_a_field():
-    readout, cents, shifts, sink, envs = _explore_setup()
+def test_explore_refuses_a_state_map_for_a_field():
+    readout, cents, shifts, sink = _explore_setup()
     kw = dict(n_saccades=10, chunk_size=10, margin=int(np.abs(shifts).max()))
     with pytest.raises(ValueError, match="state map"):
-        explore(jax.random.key(0), envs, readout, cents, shifts, LAYOUT, sink, states=True,
-                field_seeds=field_seeds(jax.random.key(0), 2), **kw)
-    with pytest.raises(ValueError, match=r"\(E, 2\) = \(2, 2\)"):
-        explore(jax.random.key(0), envs, readout, cents, shifts, LAYOUT, sink, field_seeds=field_seeds(
-            jax.random.key(0), 3), **kw)
+        explore(jax.random.key(0), _fields(jax.random.key(0)), readout, cents, shifts, LAYOUT, sink, states=True,
+                **kw)
 
 
 @pytest.mark.parametrize("n, p", [(1, 10), (50, 10), (1000, 5000), (3000, 400), (10, 1)])
@@ -231,7 +235,7 @@ def test_a_field_run_end_to_end():
     shifts = saccade_shifts_px(LAYOUT, saccade_set(LAYOUT, "layer1"))
     lo, hi = position_range(FIELD_SIDE, LAYOUT, int(np.abs(shifts).max()))
     assert m["view_repeat_fraction_expected"] == pytest.approx(3000 / (2 * (hi - lo + 1) ** 2), rel=1e-3)
-    assert result.envs.shape == (2, 64, 64)
+    assert result.envs.n == 2 and result.envs.shapes.tolist() == [[64, 64]] * 2
     for name in ("structure_recovery", "structure_recovery_significance", "structure_recovery_miller_madow"):
         assert 0.0 <= m[f"{name}_cross_resolution"] <= 1.0 and 0.0 <= m[f"{name}_same_resolution"] <= 1.0
 
@@ -242,9 +246,9 @@ def test_check_config_refuses_a_state_map_for_a_field():
 
 
 def test_a_field_exploration_resumes_from_any_report_to_the_same_counts():
-    readout, cents, shifts, sink, envs = _explore_setup()
-    key, seeds = jax.random.key(9), field_seeds(jax.random.key(10), 2)
-    kw = dict(n_saccades=3000, chunk_size=1000, margin=int(np.abs(shifts).max()), field_seeds=seeds)
+    readout, cents, shifts, sink = _explore_setup()
+    key, envs = jax.random.key(9), _fields(jax.random.key(10))
+    kw = dict(n_saccades=3000, chunk_size=1000, margin=int(np.abs(shifts).max()))
     # the totals at each report, as the pipeline reads them (a report's state is consumed by the next update)
     reports = [p._replace(counts=sink.total(p.counts)) for p in
                explore(key, envs, readout, cents, shifts, LAYOUT, sink, progress_every=1, **kw)]

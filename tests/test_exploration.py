@@ -202,6 +202,6 @@ def test_the_schedule_rounds_a_long_chunk_to_the_devices():
 
     for chunk, multiple, expected in ((10**12, 1, 450), (10**12, 4, 452), (452, 4, 452), (200, 4, 200),
                                       (450, 1, 450), (7, 1, 7)):
-        plan = schedule(2, 450, chunk, 45, LAYOUT, 6, multiple)
+        plan = schedule(450, chunk, [[45, 45]] * 2, LAYOUT, 6, multiple)
         assert plan.chunk_size == expected, (chunk, multiple, plan)
         assert plan.n_chunks == -(-450 // chunk)  # the same chunks, so the same saccades

@@ -283,13 +283,13 @@ def test_stay_counts_are_the_joint_states_of_the_fixations(tiny_result):
     np.testing.assert_array_equal(stay, stay.T)
     readout = readout_tables(r.sensor, layout=layout)
     margin = int(np.abs(saccade_shifts_px(layout, r.saccades)).max())
-    lo, hi = position_range(r.envs.shape[1], layout, margin)
+    lo, hi = position_range(int(r.envs.shapes[0, 0]), layout, margin)
     key = jax.random.fold_in(jax.random.key(0), _STAY_STREAM)
     expected = np.zeros((s, s), np.int64)
     for e in range(config.n_environments):
-        st = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(r.envs), jnp.int32(e), readout,
-                                        tuple(jnp.asarray(p) for p in r.prototypes), layout=layout,
-                                        n=config.n_fixations, lo=lo, hi=hi)) + off[None, :]
+        st = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(r.envs.image(e)), readout,
+                                        tuple(jnp.asarray(p) for p in r.prototypes), jnp.array([hi, hi]),
+                                        layout=layout, n=config.n_fixations, lo=lo)) + off[None, :]
         np.add.at(expected, (np.repeat(st, st.shape[1], axis=1).ravel(), np.tile(st, (1, st.shape[1])).ravel()), 1)
     np.testing.assert_array_equal(stay, expected)
     for a in range(layout.n_rf):
