@@ -242,8 +242,7 @@ class NoiseField:
         """Each field's corner, and the field's side (:class:`~sensorimotor_jax.worlds.Sizes`)."""
         from sensorimotor_jax.worlds import Sizes
 
-        return Sizes(np.full((int(n), 2), self.size, np.int64), np.full((int(n), 2), FIELD_SIDE, np.int64),
-                     tuple(f"noise field {e}" for e in range(int(n))))
+        return Sizes(np.full((1, 2), self.size, np.int64), np.full((1, 2), FIELD_SIDE, np.int64), ("a noise field",))
 
 
 class NoiseFields:

@@ -378,6 +378,8 @@ def explore_chunk(
     """
     check_key(key)  # shapes and dtypes only: the values are traced
     check_array("shifts_px", shifts_px, (None, 2), kinds="iu")
+    if pixels is image_pixels:
+        check_array("world", world, (None, None), kinds="iuf")
     n_motors = shifts_px.shape[0]
     pos, motor = _draws(key, start, chunk_size, lo, hi, n_motors, mesh)
     post_pos = pos + shifts_px[motor]

@@ -335,7 +335,8 @@ def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) 
             f"position it ever will, and more saccades change nothing; use at most {n_search}."
         )
     per_image = np.prod(positions, axis=1)
-    n_views = int(np.sort(per_image)[:n_env].sum())  # the fewest a sample of n_env images can have
+    # the fewest views a sample of n_env images can have (one row: n_env of that size)
+    n_views = int(np.sort(per_image)[:n_env].sum()) + max(n_env - len(per_image), 0) * int(per_image.min())
     n_positions = int(per_image.min())
     for layer, k in enumerate(lay.n_states):
         d = lay.layer_dim(layer)

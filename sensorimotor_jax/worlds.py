@@ -92,7 +92,8 @@ class Sizes(NamedTuple):
 
     images: (K, 2) int64 (H, W) of the images the array stages sample.
     extents: (K, 2) int64 (H, W) the exploration's positions range over.
-    names: K names for messages. K is ``n``, or every image a sample of ``n`` may take.
+    names: K names for messages. K is every image a sample of ``n`` may take, or 1 when all
+      ``n`` have the same sizes.
     """
 
     images: np.ndarray
@@ -274,7 +275,7 @@ class Generated:
         return np.asarray(_search_environment(key, make_one=self.make_one, index=int(index)))
 
     def sizes(self, n: int) -> Sizes:
-        """The generator's image shape, traced (no image is made), for each of ``n``.
+        """The generator's image shape, traced (no image is made): one row for all ``n``.
 
         Raises:
           ValueError: when the generator does not give an (H, W) image.
@@ -283,8 +284,8 @@ class Generated:
                                      jax.random.key(0)).shape)
         if len(shape) != 2:
             raise ValueError(f"the environment generator must give an (H, W) image; it gives shape {shape}.")
-        shapes = np.tile(np.asarray(shape, np.int64), (int(n), 1))
-        return Sizes(shapes, shapes, tuple(f"environment {e}" for e in range(int(n))))
+        shapes = np.asarray([shape], np.int64)  # one row: every environment's
+        return Sizes(shapes, shapes, ("the environment",))
 
 
 def as_world(environment) -> World:

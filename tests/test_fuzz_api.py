@@ -374,8 +374,9 @@ def test_information_is_exact_or_refuses(table, which):
     ref = (ref_nmi if which == "nmi" else ref_predictive)(counts.astype(np.float64), n_states)
     assert np.isfinite(out).all()
     # float32 against float64: ~1e-7 per operation. These tables stay below 2^24 per cell and a
-    # ratio of 1000 between cells; more skewed tables lose more digits in float32.
-    np.testing.assert_allclose(out, ref, atol=2e-6 if which == "nmi" else 1e-6, rtol=0)
+    # ratio of 1000 between cells; more skewed tables lose more digits in float32 (an independent
+    # 5 x 5 table of cells 0..95 gave 2.02e-6 for its exact 0).
+    np.testing.assert_allclose(out, ref, atol=4e-6 if which == "nmi" else 1e-6, rtol=0)
 
 
 def _whole_counts(x) -> bool:
@@ -1146,6 +1147,7 @@ def test_explore_chunk_is_exact_or_refuses(data):
     key, valid = _key(data.draw)
     n_valid = data.draw(st.integers(0, chunk))
     change = data.draw(st.sampled_from(["none"] * 3 + ["shifts", "envs", "centroids"]))
+    world = envs[1]
     # A jitted chunk: an object array fails at the jit boundary (JAX's TypeError, before any of
     # its code runs) and NaN is a traced value, so only dtypes and shapes are fuzzed here.
     if change == "shifts":
@@ -1153,17 +1155,16 @@ def test_explore_chunk_is_exact_or_refuses(data):
         valid &= ok
         shifts = shifts if shifts.dtype != object else shifts.astype(np.float32)
     elif change == "envs":
-        bad, ok = _corrupt(data.draw, envs, kinds="iuf")
+        bad, ok = _corrupt(data.draw, np.asarray(envs[1]), kinds="iuf")
         if bad.dtype.kind != "f" or np.isfinite(bad).all():  # NaN: a traced value, left to the eager API
-            envs = bad if bad.dtype != object else bad.astype(np.complex64)
-            valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
+            world = bad if bad.dtype != object else bad.astype(np.complex64)
+            valid &= ok or (world.dtype.kind in "iu" and world.ndim == 2)
     elif change == "centroids":
         cents, valid = (cents[0], cents[1][..., :-1]), False
     event(change if not valid else "valid")
-    umap = uniform_view_map(np.asarray(envs[0], np.uint8) if np.asarray(envs).ndim == 3 else envs[0, 0],
-                            size=lay.size_px) if valid else np.zeros((13, 13), bool)
-    call = lambda: explore_chunk(key, envs, jnp.int32(1), umap, ro, cents, shifts, jnp.int32(0),  # noqa: E731
-                                 jnp.int32(n_valid), layout=lay, chunk_size=chunk, lo=lo, hi=hi)
+    umap = uniform_view_map(np.asarray(envs[1], np.uint8), size=lay.size_px) if valid else np.zeros((13, 13), bool)
+    call = lambda: explore_chunk(key, world, umap, ro, cents, shifts, jnp.int32(0), jnp.int32(n_valid),  # noqa: E731
+                                 jnp.array([hi, hi], jnp.int32), layout=lay, chunk_size=chunk, lo=lo)
     if not valid:
         with pytest.raises(ValueError):
             call()

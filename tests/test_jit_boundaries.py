@@ -23,7 +23,7 @@ STAGED = {
     "sensorimotor_jax.exploration.explore_chunk", "sensorimotor_jax.exploration.saccade_histogram",
     "sensorimotor_jax.search.run_search", "sensorimotor_jax.pipeline._run_search", "sensorimotor_jax.pipeline._fit",
 }
-HIST_STATICS = ("chunk_size", "lo", "hi")
+HIST_STATICS = ("chunk_size", "lo")
 LAYOUT = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
 
 
@@ -91,8 +91,8 @@ def test_the_staged_saccade_histogram_consumes_its_tally_on_every_path(histogram
     shape = (3, 18, 21)
     base = np.random.default_rng(7).integers(0, 5, shape).astype(np.int32)
     expected = base + _reference_tally(env_key, envs, shifts, lo, hi, start, n_valid, chunk)
-    args = (env_key, None, jnp.int32(start), jnp.int32(n_valid))
-    statics = dict(chunk_size=chunk, lo=lo, hi=hi)
+    args = (env_key, None, jnp.int32(start), jnp.int32(n_valid), jnp.array([hi, hi], jnp.int32))
+    statics = dict(chunk_size=chunk, lo=lo)
 
     def fresh():  # as a new process builds it
         return program_cache.stage(exploration.saccade_histogram.__wrapped__, static_argnames=HIST_STATICS,

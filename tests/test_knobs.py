@@ -18,6 +18,7 @@ from sensorimotor_jax.app import _int, experiment_config, run_options, run_seed
 from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, check_config, estimate_memory, memory_budget
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
+from sensorimotor_jax.worlds import ImageStack
 
 TINY = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
 
@@ -62,7 +63,6 @@ def _largest_rf_size(cfg) -> int:
 HARD = {
     "seed": lambda cfg, i: 2**63 - 1,  # app.run_seed: what jax.random.key takes
     "exploration.n_saccades": lambda cfg, i: pipeline.MAX_SACCADES_PER_ENVIRONMENT,
-    "exploration.n_environments": lambda cfg, i: pipeline.MAX_ENVIRONMENT_PIXELS // _side(cfg) ** 2,
     "kmeans.max_iter": lambda cfg, i: pipeline.MAX_KMEANS_ITER,
     "search.max_saccades": lambda cfg, i: (_side(cfg) - int(cfg.retina.grid) * int(cfg.retina.rf_size) + 1) ** 2,
     "run.devices": lambda cfg, i: jax.device_count(),
@@ -80,7 +80,8 @@ HARD = {
 # "One past" a knob whose legal values are spaced: rf_size must be a multiple of every decimation.
 STEP = {"retina.rf_size": lambda cfg: math.lcm(*(int(d) for d in cfg.retina.decimation))}
 # No bound but the memory estimate: the largest legal value is the largest whose estimate fits.
-MEMORY = {"kmeans.n_samples": "kmeans_samples", "exploration.n_fixations": "n_fixations",
+MEMORY = {"exploration.n_environments": "n_environments",
+          "kmeans.n_samples": "kmeans_samples", "exploration.n_fixations": "n_fixations",
           "search.n_trials": "search_trials"}
 # Any value runs: a chunk past n_saccades is built at n_saccades (exploration.schedule).
 CLAMPED = {"exploration.chunk_size"}
@@ -297,7 +298,7 @@ def test_an_rf_that_sees_too_few_vectors_is_refused_before_kmeans_samples(monkey
     def no_sampling(*a, **kw):
         raise AssertionError("K-means sampled before the check")
 
-    monkeypatch.setattr(pipeline, "_sample", no_sampling)
+    monkeypatch.setattr(pipeline, "sample_views", no_sampling)
     with pytest.raises(ValueError, match=r"RF \d+ \(layer 0\) sees only 1 distinct sensory vectors at the 9 retina"):
         pipeline.run(config, jax.random.key(0), progress_bar=False)
 
@@ -313,12 +314,13 @@ def test_the_distinct_view_check_counts_like_numpy(rng):
         fewest.append(min(len({envs[e, y + rows[i], x + cols[i]].tobytes() for e in range(2)
                                for y in range(lo, hi + 1) for x in range(lo, hi + 1)})
                           for i in range(len(rows))))
-    pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(fewest)), envs, readout, lo, hi)
+    stack, his = ImageStack(envs), np.array([[hi, hi]] * 2)
+    pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(fewest)), stack, readout, lo, his)
     for layer in range(3):
         states = list(fewest)
         states[layer] += 1
         with pytest.raises(ValueError, match=rf"\(layer {layer}\) sees only {fewest[layer]} distinct"):
-            pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), envs, readout, lo, hi)
+            pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), stack, readout, lo, his)
 
 
 def test_the_app_refuses_too_few_views_before_it_starts_the_warmup(compose_cfg, tmp_path, monkeypatch):
