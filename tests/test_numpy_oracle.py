@@ -137,7 +137,8 @@ def test_saccade_set_and_order_match_the_oracle():
 
 
 def test_environments_match(per_view, oracle):
-    np.testing.assert_array_equal(per_view.envs, oracle["envs"])
+    envs = per_view.envs
+    np.testing.assert_array_equal(np.stack([envs.image(e) for e in range(envs.n)]), oracle["envs"])
 
 
 def test_prototypes_are_a_kmeans_solution_of_the_oracle_views(per_view, oracle):
