@@ -208,7 +208,8 @@ class NoiseField:
     :func:`noise_environment`'s: K-means samples, fixations, the search and the figures
     use it. The exploration instead draws its retina positions over the whole field
     (its :meth:`environments` are :class:`NoiseFields`), so that views rarely repeat: with
-    n saccades per field, about n / 8.6e9 of them start where an earlier one did (:func:`~sensorimotor_jax.exploration.expected_repeat_fraction`).
+    n saccades per field, about n / 8.6e9 of them start where an earlier one did
+    (:func:`~sensorimotor_jax.exploration.expected_repeat_fraction`).
 
     size: side in pixels of the corner that the array stages use.
     """

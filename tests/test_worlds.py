@@ -1,0 +1,229 @@
+"""The environment seam: image worlds given as arrays, lists and folders, and what every stage asks of them."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from sensorimotor_jax import program_cache
+from sensorimotor_jax.counts import counter
+from sensorimotor_jax.environment import squares_environment
+from sensorimotor_jax.exploration import (
+    _draws,
+    explore,
+    position_bounds,
+    run_to_end,
+    sample_sensory_vectors,
+    sample_views,
+)
+from sensorimotor_jax.images import load_images
+from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, check_config, explored_environments, run
+from sensorimotor_jax.retina import RetinaLayout, saccade_set
+from sensorimotor_jax.sensor import init_sensor, readout_tables
+from sensorimotor_jax.worlds import Environments, ImageStack, as_world, sample_indices
+
+LAYOUT = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))  # a 30 px retina
+
+
+def _squares(n: int, size: int = 64, seed: int = 0) -> np.ndarray:
+    keys = jax.random.split(jax.random.key(seed), n)
+    return np.stack([np.asarray(squares_environment(k, size=size, n_squares=size // 2, min_side=2, max_side=9))
+                     for k in keys])
+
+
+def _config(environment, **kw) -> ExperimentConfig:
+    sizes = dict(n_saccades=1500, chunk_size=700, kmeans_samples=600, search_trials=40, n_fixations=300)
+    return ExperimentConfig(layout=LAYOUT, environment=environment, **{**sizes, **kw})
+
+
+def _arrays(result) -> dict:
+    return {"counts": np.asarray(result.counts), "stay": result.grounding["stay_counts"],
+            **{f"proto{i}": np.asarray(p) for i, p in enumerate(result.prototypes)},
+            "reached": np.asarray(result.search.reached)}
+
+
+def _assert_same(a, b):
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_an_array_world_is_the_generated_world_of_the_same_images():
+    """A generator and the (E, H, W) array of its images give the same run (search aside: its image differs)."""
+    make_one = functools.partial(squares_environment, size=64, n_squares=32, min_side=2, max_side=9)
+    generated = run(_config(make_one, n_environments=3), jax.random.key(1), progress_bar=False)
+    images = np.stack([generated.envs.image(e) for e in range(3)])
+    given = run(_config(images), jax.random.key(1), progress_bar=False)
+    assert given.config.n_environments == 3  # None: every image
+    for k in ("counts", "stay", "proto0", "proto1", "proto2"):
+        np.testing.assert_array_equal(_arrays(generated)[k], _arrays(given)[k], err_msg=k)
+
+
+def test_float_images_in_0_1_give_the_states_of_the_uint8_images_they_scale_to():
+    images = _squares(2)
+    as_uint8 = run(_config(images), jax.random.key(2), progress_bar=False)
+    as_float = run(_config(images.astype(np.float32) / 255), jax.random.key(2), progress_bar=False)
+    as_list = run(_config([im.astype(np.float64) / 255 for im in images]), jax.random.key(2), progress_bar=False)
+    _assert_same(_arrays(as_uint8), _arrays(as_float))
+    _assert_same(_arrays(as_uint8), _arrays(as_list))
+
+
+@pytest.mark.parametrize("bad, match", [
+    (lambda ims: ims.astype(np.float32) * 2.0, r"\[0, 1\]"),
+    (lambda ims: np.where(ims > 0, np.nan, 0.0), "NaN"),
+    (lambda ims: np.repeat(ims[..., None], 3, axis=-1), "colour"),
+    (lambda ims: ims.astype(np.int64), "int64"),
+    (lambda ims: ims[0], r"one \(H, W\) image"),
+    (lambda ims: [], "at least one image"),
+    (lambda ims: "images", "got str"),
+])
+def test_bad_image_arrays_are_refused_with_what_was_wrong(bad, match):
+    with pytest.raises(ValueError, match=match):
+        ExperimentConfig(layout=LAYOUT, environment=bad(_squares(2)))
+
+
+def test_an_image_too_small_for_the_retina_is_named_with_the_size_it_needs():
+    images = [_squares(1)[0], np.zeros((40, 200), np.uint8)]  # 40 rows < 30 + 2 * 6
+    with pytest.raises(ValueError, match=r"image 1 \(40x200 px\) is too small .* at least 42x42 px"):
+        check_config(_config(images))
+
+
+def test_images_of_different_sizes_run_and_positions_range_over_each_image():
+    images = [_squares(1, 64)[0], np.asarray(_squares(1, 96, seed=3)[0][:50, :])]  # 64x64 and 50x96
+    result = run(_config(images), jax.random.key(3), progress_bar=False)
+    assert result.envs.shapes.tolist() == [[64, 64], [50, 96]]
+    assert np.asarray(result.counts).sum() == 2 * 1500 * LAYOUT.n_rf ** 2
+    margin = int(np.abs(np.asarray(saccade_set(LAYOUT, "layer1"))).max()) * LAYOUT.rf_size
+    np.testing.assert_array_equal(position_bounds(result.envs.shapes, LAYOUT, margin),
+                                  [[64 - 30 - margin] * 2, [50 - 30 - margin, 96 - 30 - margin]])
+
+
+def test_the_draws_cover_each_axis_of_a_rectangular_range_and_stay_inside():
+    pos, _ = _draws(jax.random.key(4), jnp.int32(0), 20_000, 3, (9, 40), 8)
+    pos = np.asarray(pos)
+    assert pos[:, 0].min() == 3 and pos[:, 0].max() == 9 and pos[:, 1].min() == 3 and pos[:, 1].max() == 40
+
+
+def _explore_counts(envs, states: bool) -> np.ndarray:
+    readout = readout_tables(init_sensor(jax.random.key(0), LAYOUT), LAYOUT)
+    cents = tuple(jax.random.uniform(jax.random.fold_in(jax.random.key(5), layer),
+                                     (len(rfs), LAYOUT.n_states[layer], LAYOUT.layer_dim(layer)), maxval=255.0)
+                  for layer, rfs in enumerate(LAYOUT.rfs_of_layer))
+    shifts = -np.asarray(saccade_set(LAYOUT, "layer1")) * LAYOUT.rf_size
+    sink = counter(LAYOUT.rf_n_states, len(shifts), backend="scatter")
+    p = run_to_end(explore(jax.random.key(6), envs, readout, cents, shifts, LAYOUT, sink, n_saccades=3000,
+                           chunk_size=1000, margin=int(np.abs(shifts).max()), states=states))
+    return np.asarray(sink.total(p.counts)), p.n_uniform
+
+
+def test_state_maps_of_padded_images_count_as_sensing_every_view():
+    """Images of different sizes share one padded shape on the device; the map and the sensed path agree."""
+    images = [_squares(1, 64)[0], np.asarray(_squares(1, 90, seed=7)[0][:47, :]), np.zeros((44, 60), np.uint8)]
+    envs = ImageStack(images)
+    sensed, sensed_uniform = _explore_counts(envs, states=False)
+    mapped, mapped_uniform = _explore_counts(envs, states=True)
+    np.testing.assert_array_equal(sensed, mapped)
+    assert sensed_uniform == mapped_uniform > 0  # the black image is uniform everywhere
+
+
+def test_sample_views_draws_what_sample_sensory_vectors_draws():
+    images = _squares(3)
+    readout = readout_tables(init_sensor(jax.random.key(0), LAYOUT), LAYOUT)
+    staged = jax.jit(sample_sensory_vectors, static_argnames=("n_samples", "lo", "hi"))  # as run() staged it
+    want = staged(jax.random.key(8), jnp.asarray(images), readout, n_samples=900, lo=6, hi=25)
+    got = sample_views(jax.random.key(8), ImageStack(images), readout, n_samples=900, lo=6,
+                       hi=np.full((3, 2), 25))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+def test_a_smaller_n_environments_takes_a_seeded_sorted_sample_without_replacement():
+    images = _squares(5)
+    world = ImageStack(images)
+    picked = world.environments(jax.random.key(9), 3)
+    idx = sample_indices(jax.random.key(9), 5, 3)
+    assert len(set(idx.tolist())) == 3 and list(idx) == sorted(idx)
+    for i, e in enumerate(idx):
+        np.testing.assert_array_equal(picked.image(i), images[e])
+    assert world.environments(jax.random.key(9), None) is world
+    with pytest.raises(ValueError, match="at most 5"):
+        world.environments(jax.random.key(9), 6)
+    with pytest.raises(ValueError, match="at most 5"):
+        check_config(_config(images, n_environments=6))
+
+
+def test_a_generator_that_takes_an_index_gets_each_environment_s_index():
+    images = jnp.asarray(_squares(4))
+
+    def nth(key, index):
+        return images[index]
+
+    envs = explored_environments(_config(nth, n_environments=4), jax.random.key(0))
+    for e in range(4):
+        np.testing.assert_array_equal(envs.image(e), np.asarray(images[e]))
+
+
+def test_every_kind_of_environment_is_an_environments():
+    from sensorimotor_jax.environment import NoiseField
+
+    for world in (as_world(_squares(2)), NoiseField(64), as_world(functools.partial(squares_environment, size=64))):
+        envs = world.environments(jax.random.key(0), 2)
+        assert isinstance(envs, Environments) and envs.n == 2 and envs.image(0).dtype == np.uint8
+
+
+def _write_folder(path, images):
+    path.mkdir(exist_ok=True)
+    for old in path.glob("*.png"):
+        old.unlink()
+    for i, im in enumerate(images):
+        Image.fromarray(im).save(path / f"img{i}.png")
+
+
+def test_swapping_a_folder_s_files_under_the_same_caches_gives_the_new_folder_s_results(tmp_path):
+    folder = tmp_path / "world"
+    a, b = _squares(2, seed=10), _squares(2, seed=11)
+    fresh_b = _arrays(run(_config(b), jax.random.key(0), progress_bar=False))
+    program_cache.enable(tmp_path / "programs")
+    try:
+        _write_folder(folder, a)
+        run(_config(load_images(folder)), jax.random.key(0), progress_bar=False)
+        _write_folder(folder, b)
+        again = run(_config(load_images(folder)), jax.random.key(0), progress_bar=False)
+        b_one_pixel = b.copy()
+        b_one_pixel[1, 40, 40] ^= 0xFF
+        _write_folder(folder, b_one_pixel)
+        changed = run(_config(load_images(folder)), jax.random.key(0), progress_bar=False)
+    finally:
+        program_cache.enable(None)
+    _assert_same(_arrays(again), fresh_b)
+    fresh_changed = _arrays(run(_config(b_one_pixel), jax.random.key(0), progress_bar=False))
+    _assert_same(_arrays(changed), fresh_changed)
+
+
+def test_the_digest_of_the_explored_environments_follows_their_pixels(tmp_path):
+    folder = tmp_path / "world"
+    images = _squares(2)
+    _write_folder(folder, images)
+    before = explored_environments(_config(load_images(folder)), jax.random.key(0)).digest()
+    images[0, 5, 5] ^= 1
+    _write_folder(folder, images)
+    after = explored_environments(_config(load_images(folder)), jax.random.key(0)).digest()
+    assert before != after
+    in_memory = [explored_environments(_config(im), jax.random.key(0)).digest() for im in (images, images.copy())]
+    assert in_memory[0] == in_memory[1] != explored_environments(_config(images[::-1].copy()),
+                                                                 jax.random.key(0)).digest()
+
+
+def test_a_folder_world_streams_its_images_and_matches_the_same_images_in_memory(tmp_path):
+    folder = tmp_path / "world"
+    images = _squares(3)
+    _write_folder(folder, images)
+    from_files = run(_config(load_images(folder)), jax.random.key(4), progress_bar=False,
+                     options=RunOptions(state_map=False))
+    in_memory = run(_config(images), jax.random.key(4), progress_bar=False, options=RunOptions(state_map=False))
+    _assert_same(_arrays(from_files), _arrays(in_memory))
+    assert from_files.envs.names == ("img0.png", "img1.png", "img2.png")
