@@ -22,6 +22,7 @@ from sensorimotor_jax.kmeans import fit_prototypes
 from sensorimotor_jax.pipeline import saccade_shifts_px
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
+from sensorimotor_jax.worlds import image_pixels
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -175,24 +176,30 @@ class Context:
         return -(-self.sizes.explore_saccades // self.sizes.chunk_size)
 
     @functools.cached_property
+    def images(self):
+        """Each environment's (H, W) image on the device (what :func:`explore` passes as its world)."""
+        return [jax.block_until_ready(self.envs()[e]) for e in range(self.sizes.n_environments)]
+
+    @functools.cached_property
     def uniform_maps(self):
-        return [jax.block_until_ready(uniform_view_map(self.envs()[e], self.layout.size_px))
-                for e in range(self.sizes.n_environments)]
+        return [jax.block_until_ready(uniform_view_map(image, self.layout.size_px)) for image in self.images]
 
     def explore(self, i: int):
         """Chunk i of the exploration (environment i mod E), as :func:`explore` calls it."""
         lo, hi = self.range
         e = i % self.sizes.n_environments
-        return call_explore_chunk(jax.random.fold_in(self.k_explore, e), self.envs(), e, self.uniform_maps[e],
+        return call_explore_chunk(jax.random.fold_in(self.k_explore, e), self.images[e], self.uniform_maps[e],
                                   self.readout, self.centroids(), self.shifts, (i // self.sizes.n_environments)
                                   * self.sizes.chunk_size, self.sizes.chunk_size, layout=self.layout,
                                   chunk_size=self.sizes.chunk_size, lo=lo, hi=hi)
 
 
-def call_explore_chunk(key, envs, env_index, uniform_map, readout, centroids, shifts, start, n_valid, *, layout,
-                       chunk_size, lo, hi):
-    """:func:`explore_chunk` on plain Python and NumPy arguments (cast as it needs them)."""
-    return explore_chunk(key=key, envs=envs, env_index=jnp.int32(env_index), uniform_map=uniform_map,
-                         readout=readout, centroids=centroids, shifts_px=jnp.asarray(shifts, jnp.int32),
-                         start=jnp.int32(start), n_valid=jnp.int32(n_valid), layout=layout, chunk_size=chunk_size,
-                         lo=lo, hi=hi)
+def call_explore_chunk(key, world, uniform_map, readout, centroids, shifts, start, n_valid, *, layout, chunk_size,
+                       lo, hi, pixels=image_pixels):
+    """:func:`explore_chunk` on plain Python and NumPy arguments (cast as it needs them): ``world``
+    one (H, W) image (or a field's (2,) uint32 seed, with ``pixels=field_view_pixels`` and no
+    ``uniform_map``), ``hi`` an int (both axes) or a (row, col) pair."""
+    return explore_chunk(key=key, world=world, uniform_map=uniform_map, readout=readout, centroids=centroids,
+                         shifts_px=jnp.asarray(shifts, jnp.int32), start=jnp.int32(start), n_valid=jnp.int32(n_valid),
+                         hi=jnp.broadcast_to(jnp.asarray(hi, jnp.int32), (2,)), layout=layout, chunk_size=chunk_size,
+                         lo=lo, pixels=pixels)

@@ -111,10 +111,11 @@ def exploration_section(key, layout, envs, readout, centroids, chunk, repeats):
     from sensorimotor_jax.sensor import sense
 
     shifts = jnp.asarray(saccade_shifts_px(layout, saccade_set(layout)), jnp.int32)
-    umap = uniform_view_map(envs[0], layout.size_px)
+    image = envs[0]
+    umap = uniform_view_map(image, layout.size_px)
     lo, hi = 12, envs.shape[1] - layout.size_px - 12
     rows = {}
-    f, s, _ = _t(lambda: call_explore_chunk(key, envs, 0, umap, readout, centroids, shifts, 0, chunk, layout=layout,
+    f, s, _ = _t(lambda: call_explore_chunk(key, image, umap, readout, centroids, shifts, 0, chunk, layout=layout,
                                             chunk_size=chunk, lo=lo, hi=hi), repeats)
     rows["explore_chunk"] = (f, s)
 
@@ -252,7 +253,7 @@ def main(argv=None) -> dict:
     pre, post, motor = [], [], []
     for i in range(t_counts // 20_000):
         e = i % 10
-        tr = call_explore_chunk(jax.random.fold_in(key, 100 + e), envs, e, uniform_view_map(envs[e], 84), readout,
+        tr = call_explore_chunk(jax.random.fold_in(key, 100 + e), envs[e], uniform_view_map(envs[e], 84), readout,
                                 centroids, shifts, (i // 10) * 20_000, 20_000, layout=layout, chunk_size=20_000,
                                 lo=12, hi=160)
         pre.append(np.asarray(tr.pre))

@@ -1,5 +1,5 @@
 """Tiles against no tiles, in one process: :func:`explore_chunk` (a 256² noise and a squares
-image) and :func:`explore_field_chunk`, with 2048-view tiles and untiled (the path before
+image, and a noise field's seed with ``pixels=field_view_pixels``), with 2048-view tiles and untiled (the path before
 NOTES v12), paper retina, chunks of 2e4 saccades, alternated pairs; the states must be
 identical. Steady state only (each program is compiled before the pairs).
 
@@ -19,7 +19,8 @@ import numpy as np
 import sensorimotor_jax.exploration as ex
 from sensorimotor_jax.environment import (
     FIELD_SIDE,
-    field_seeds,
+    NoiseField,
+    field_view_pixels,
     make_environments,
     noise_environment,
     squares_environment,
@@ -27,6 +28,7 @@ from sensorimotor_jax.environment import (
 from sensorimotor_jax.pipeline import saccade_shifts_px
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
+from sensorimotor_jax.worlds import image_pixels
 
 T = 20_000
 UNTILED = 10**9
@@ -45,19 +47,20 @@ def _programs(layout: RetinaLayout) -> dict:
     for name, make in (("noise", functools.partial(noise_environment, size=256)), ("squares", squares_environment)):
         envs = make_environments(key, make, 2)
         uniform = ex.uniform_view_map(envs[0], size=layout.size_px)
-        cases[name] = (ex.explore_chunk.__wrapped__, (key, envs, jnp.int32(0), uniform, readout, cents, shifts),
-                       *ex.position_range(256, layout, margin))
-    cases["field"] = (ex.explore_field_chunk.__wrapped__, (key, field_seeds(key, 2), jnp.int32(0), readout, cents,
-                                                           shifts), *ex.position_range(FIELD_SIDE, layout, margin))
+        cases[name] = ((envs[0], uniform), image_pixels, *ex.position_range(256, layout, margin))
+    cases["field"] = ((NoiseField().environments(key, 2).world(0), None), field_view_pixels,
+                      *ex.position_range(FIELD_SIDE, layout, margin))
     programs, default = {}, ex._TILE
     try:
-        for name, (fun, args, lo, hi) in cases.items():
+        for name, ((world, uniform), pixels, lo, hi) in cases.items():
             outs = []
             for tile in (default, UNTILED):
                 ex._TILE = tile  # read when the program is traced, on its first call below
 
-                def chunk(start, fun=fun, args=args, lo=lo, hi=hi):
-                    return fun(*args, start, jnp.int32(T), layout=layout, chunk_size=T, lo=lo, hi=hi)
+                def chunk(start, world=world, uniform=uniform, pixels=pixels, lo=lo, hi=hi):
+                    return ex.explore_chunk.__wrapped__(key, world, uniform, readout, cents, shifts, start,
+                                                        jnp.int32(T), jnp.full((2,), hi, jnp.int32), layout=layout,
+                                                        chunk_size=T, lo=lo, pixels=pixels)
 
                 f = jax.jit(chunk)
                 outs.append(jax.block_until_ready(f(jnp.int32(0))))

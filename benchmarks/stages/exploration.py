@@ -2,8 +2,8 @@
 NumPy chunk that gathers only the sampled pixels, both with our prototypes; the gather+encode
 and the nearest-prototype steps alone; one environment's :func:`state_map`; :func:`explore`
 itself as the pipeline calls it (state maps, tallied saccades, weighted counts); and in
-noise fields, :func:`explore_field_chunk` vs the lean NumPy field chunk and :func:`explore`
-with its counting."""
+noise fields, :func:`explore_chunk` on a field's seed (``pixels=field_view_pixels``) vs the
+lean NumPy field chunk and :func:`explore` on :class:`NoiseFields` with its counting."""
 
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ from benchmarks import lean_numpy_pipeline as lean
 from benchmarks.context import Context
 from benchmarks.timing import StageTimer, from_loop, scaled, timed
 from sensorimotor_jax.counts import counter
-from sensorimotor_jax.environment import FIELD_SIDE, field_seeds
+from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_view_pixels
 from sensorimotor_jax.exploration import (
     _draws,
     explore,
-    explore_field_chunk,
+    explore_chunk,
     position_range,
     quantise,
     run_to_end,
@@ -132,17 +132,19 @@ def _bench_field(ctx: Context, timer: StageTimer) -> None:
     """Noise fields (env=noise_field): chunks alternated with the lean NumPy field chunk, then
     :func:`explore` on two fields as the pipeline runs it, its counting included."""
     s = ctx.sizes
-    seeds = field_seeds(jax.random.fold_in(ctx.k_explore, 20_000), 2)
-    seeds_np = np.asarray(seeds)
+    fields = NoiseField().environments(jax.random.fold_in(ctx.k_explore, 20_000), 2)
+    seeds = [fields.world(e) for e in range(fields.n)]
+    seeds_np = np.stack([np.asarray(seed) for seed in seeds])
     lo, hi = position_range(FIELD_SIDE, ctx.layout, ctx.margin)
+    his = jnp.full((2,), hi, jnp.int32)
     tables = [tuple(np.asarray(x) for x in layer) for layer in zip(*ctx.readout, strict=True)]
     centroids_np = [np.asarray(c) for c in ctx.centroids()]
     shifts = jnp.asarray(ctx.shifts, jnp.int32)
 
     def ours(i):
-        return explore_field_chunk(ctx.k_explore, seeds, jnp.int32(i % 2), ctx.readout, ctx.centroids(), shifts,
-                                   jnp.int32(i * s.chunk_size), jnp.int32(s.chunk_size), layout=ctx.layout,
-                                   chunk_size=s.chunk_size, lo=lo, hi=hi)
+        return explore_chunk(ctx.k_explore, seeds[i % 2], None, ctx.readout, ctx.centroids(), shifts,
+                             jnp.int32(i * s.chunk_size), jnp.int32(s.chunk_size), his, layout=ctx.layout,
+                             chunk_size=s.chunk_size, lo=lo, pixels=field_view_pixels)
 
     def lean_states(seed, pos):
         return np.concatenate([lean.quantise(lean.sense_field(tables, seed, pos[b: b + lean.SENSE_BLOCK]),
@@ -162,7 +164,7 @@ def _bench_field(ctx: Context, timer: StageTimer) -> None:
         btimes.append(bdt)
         agree.append(np.mean(np.asarray(t.pre) == pre) / 2 + np.mean(np.asarray(t.post) == post) / 2)
     per = 1e6 / s.chunk_size
-    timer.row(f"explore_field_chunk (a noise field: pixels hashed, encode, quantise), per 1e6 saccades "
+    timer.row(f"explore_chunk in a noise field (pixels hashed, encode, quantise), per 1e6 saccades "
               f"({ctx.n_chunks} chunks of {s.chunk_size})", scaled(from_loop(times[0], times[1:]), per),
               scaled(from_loop(btimes[0], btimes[1:]), per),
               baseline="lean NumPy: the same hash of the sampled pixels, blocks of 4096 views",
@@ -174,10 +176,8 @@ def _bench_field(ctx: Context, timer: StageTimer) -> None:
     for _ in range(2):
         t0 = time.perf_counter()
         sink = counter(ctx.layout.rf_n_states, len(ctx.saccades))
-        corners = jnp.zeros((2, 1, 1), jnp.uint8)  # a field's exploration reads only their number
-        progress = run_to_end(explore(ctx.k_explore, corners, ctx.readout, ctx.centroids(), ctx.shifts, ctx.layout,
-                                      sink, n_saccades=n_per_env, chunk_size=s.chunk_size, margin=ctx.margin,
-                                      field_seeds=seeds))
+        progress = run_to_end(explore(ctx.k_explore, fields, ctx.readout, ctx.centroids(), ctx.shifts, ctx.layout,
+                                      sink, n_saccades=n_per_env, chunk_size=s.chunk_size, margin=ctx.margin))
         sink.total(progress.counts)
         passes.append(time.perf_counter() - t0)
     timer.row(f"explore() on 2 noise fields x {n_per_env} saccades, counting included, per 1e6 saccades",
