@@ -140,7 +140,8 @@ def test_the_library_refuses_non_integer_sizes():
     ("chunk_size", 10**12, "exploration.chunk_size"),
     ("kmeans_samples", 10**10, "kmeans.n_samples"),
     ("search_trials", 10**11, "search.n_trials"),
-    ("n_environments", 10**7, "exploration.n_environments"),
+    # the squares of 1e7 images generated at once weigh more than the images: either knob lowers it
+    ("n_environments", 10**7, "exploration.n_environments|env.generator.n_squares"),
 ])
 def test_runs_too_large_for_the_memory_are_refused_naming_the_knob(field, value, knob):
     config = ExperimentConfig(n_saccades=10**9, **{field: value})
@@ -163,9 +164,9 @@ def test_the_memory_estimate_bounds_what_xla_allocates():
         q = len(saccade_set(layout, "layer1"))
         ph = 256 - layout.size_px + 1
         m = exploration.explore_chunk.lower(
-            jax.random.key(0), envs, jnp.int32(0), jnp.zeros((ph, ph), bool), readout, cents,
-            jnp.zeros((q, 2), jnp.int32), jnp.int32(0), jnp.int32(chunk),
-            layout=layout, chunk_size=chunk, lo=layout.size_px, hi=ph - layout.size_px,
+            jax.random.key(0), jax.ShapeDtypeStruct((256, 256), jnp.uint8), jnp.zeros((ph, ph), bool), readout,
+            cents, jnp.zeros((q, 2), jnp.int32), jnp.int32(0), jnp.int32(chunk),
+            jnp.full((2,), ph - layout.size_px, jnp.int32), layout=layout, chunk_size=chunk, lo=layout.size_px,
         ).compile().memory_analysis()
         s = exploration.state_map.lower(envs, jnp.int32(0), readout, cents, layout=layout,
                                         block=chunk).compile().memory_analysis()
