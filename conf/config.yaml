@@ -11,7 +11,9 @@ seed: 0
 saccades: layer1
 
 exploration:
-  n_environments: 10
+  # The env's n_environments when it has one (null: every image of an image world, e.g.
+  # env=folder), else 10.
+  n_environments: ${oc.select:env.n_environments,10}
   n_saccades: 100000     # per environment
   chunk_size: 20000      # saccades per jitted chunk (one chunk of views in memory)
   n_fixations: 10000     # per environment: RF states counted against each other at the same instant

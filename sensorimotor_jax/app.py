@@ -44,6 +44,7 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
 
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
@@ -80,6 +81,8 @@ def _instantiate(node):
     """``hydra.utils.instantiate``, re-raising a target's ValueError as itself (one clear line)."""
     try:
         return instantiate(node)
+    except MissingMandatoryValue as e:
+        raise ValueError(f"{e.full_key} must be set (it is ???).") from None
     except InstantiationException as e:
         cause = e.__cause__
         if isinstance(cause, ValueError):
@@ -160,12 +163,27 @@ def run_seed(cfg: DictConfig) -> int:
     return _int(cfg, "seed", -(2**63), 2**63 - 1)
 
 
+def _check_env_keys_set(cfg: DictConfig) -> None:
+    """Refuse an ``env`` key left ``???`` (e.g. env=folder's ``path``): a ValueError saying how to set it."""
+    env = OmegaConf.select(cfg, "env", default=None)
+    if not isinstance(env, DictConfig):
+        return
+    for k in env:
+        if OmegaConf.is_missing(env, k):
+            name = OmegaConf.select(cfg, "env.name", default=None)
+            value = "DIR" if str(k).endswith("path") else "VALUE"
+            raise ValueError(f"env={name} needs env.{k}={value}, e.g. python -m sensorimotor_jax env={name} "
+                             f"env.{k}={value}.")
+
+
 def experiment_config(cfg: DictConfig) -> ExperimentConfig:
     """The library's :class:`ExperimentConfig`, instantiated from the config's ``science`` node.
 
     Raises:
-      ValueError: naming the key, for a value of the wrong type (2.5 saccades, "abc").
+      ValueError: naming the key, for a value of the wrong type (2.5 saccades, "abc"), or an
+        ``env`` key that must be given (env=folder's ``env.path``).
     """
+    _check_env_keys_set(cfg)
     _check_generator(cfg)
     config = _instantiate(cfg.science)
     check_config(config)
@@ -228,6 +246,19 @@ def science_fingerprint(cfg: DictConfig) -> dict:
     return {"science": OmegaConf.to_container(cfg.science, resolve=True), "seed": run_seed(cfg)}
 
 
+def world_record(result: RunResult, cfg: DictConfig) -> dict:
+    """results.json's ``world``: its name, ``env.path`` and ``env.search_path`` (absolute; None
+    where the env has none), ``n_images`` (the world's images; None for a generator) and
+    ``images`` (the names of the environments explored, e.g. file names)."""
+    def path(key):
+        value = OmegaConf.select(cfg, key, default=None)
+        return None if value is None else os.path.abspath(os.path.expanduser(str(value)))
+
+    n = getattr(result.config.environment, "n", None)
+    return {"name": str(cfg.env.name), "path": path("env.path"), "search_path": path("env.search_path"),
+            "n_images": None if n is None else int(n), "images": [str(name) for name in result.envs.names]}
+
+
 def save_results(
     result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True, t_start: float | None = None,
     write: bool = True,
@@ -237,6 +268,7 @@ def save_results(
     ``t_start`` (a ``time.perf_counter()`` value) adds ``timings["total"]``, up to the JSON.
     ``write=False`` (a process other than the writer) only builds the dict.
     """
+    world = world_record(result, cfg)
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
     # The model file is written (and fsynced) on a thread while the figures are drawn.
@@ -247,7 +279,8 @@ def save_results(
             from sensorimotor_jax import plots
 
             t0 = time.perf_counter()
-            plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment")
+            where = f" ({world['path']})" if world["path"] is not None else ""
+            plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment{where}")
             plots.plot_fig4(result, out_dir / "fig4.png")
             if result.grounding is not None:
                 from sensorimotor_jax.feature_plots import plot_feature_matches
@@ -264,6 +297,7 @@ def save_results(
         else result.grounding["feature_matches"].summary["per_layer_pair"],
         "timings": timings,
         "env": str(cfg.env.name),
+        "world": world,
         "seed": int(cfg.seed),
         "config": OmegaConf.to_container(cfg, resolve=True),
         "system": {
