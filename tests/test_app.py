@@ -17,6 +17,7 @@ from sensorimotor_jax.retina import RetinaLayout
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUPS = {g: sorted(p.stem for p in (Path(CONFIG_DIR) / g).glob("*.yaml")) for g in ("retina", "env")}
+IMAGE_WORLDS = ("folder", "natural", "textures")  # worlds of images, not generators: tests/test_image_worlds_app.py
 TINY = ["+experiment=tiny", "env=squares_small"]
 
 
@@ -39,7 +40,7 @@ def test_every_retina_instantiates(compose_cfg, name):
     assert isinstance(layout, RetinaLayout)
 
 
-@pytest.mark.parametrize("name", GROUPS["env"])
+@pytest.mark.parametrize("name", [g for g in GROUPS["env"] if g not in IMAGE_WORLDS])
 def test_every_env_instantiates(compose_cfg, name, key):
     cfg = compose_cfg([f"env={name}"])
     env = np.asarray(instantiate(cfg.env.generator)(key))
