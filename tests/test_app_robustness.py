@@ -497,9 +497,15 @@ def test_an_unknown_generator_key_is_named_with_the_generator(compose_cfg, overr
         experiment_config(compose_cfg(["+experiment=tiny", *overrides]))
 
 
-def test_the_generator_keys_of_every_env_are_accepted(compose_cfg):
+def test_the_generator_keys_of_every_env_are_accepted(compose_cfg, tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (64, 64), dtype=np.uint8)).save(tmp_path / "a.png")
+    needs = {"folder": [f"env.path={tmp_path}", "exploration.n_environments=1"]}  # env=folder needs a folder
     for path in sorted((ROOT / "conf" / "env").glob("*.yaml")):
-        check_config(experiment_config(compose_cfg(["+experiment=tiny", f"env={path.stem}"])))
+        overrides = ["+experiment=tiny", f"env={path.stem}", *needs.get(path.stem, [])]
+        check_config(experiment_config(compose_cfg(overrides)))
 
 
 def test_an_unknown_generator_key_is_one_error_line_from_the_cli(tmp_path):
