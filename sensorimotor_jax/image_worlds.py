@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import collections.abc
 import operator
+import os
 
 import numpy as np
 
@@ -20,7 +21,7 @@ def image_folder(path, search_path=None, name: str = "folder") -> ImageStack:
     each one environment, read as the run needs them.
 
     Args:
-      path: the folder of images explored.
+      path: the folder of images explored (``~`` expanded).
       search_path: a folder of images for the visual search (None: the explored images).
       name: the world's name, for titles and outputs.
 
@@ -30,11 +31,12 @@ def image_folder(path, search_path=None, name: str = "folder") -> ImageStack:
     """
     if path is None:
         raise ValueError("the folder world needs the path of a folder of images (path=DIR).")
+    expand = os.path.expanduser  # ~ in a Hydra override is not expanded by every shell
     try:
-        search = None if search_path is None else images.load_images(search_path)
+        search = None if search_path is None else images.load_images(expand(search_path))
     except ValueError as e:
         raise ValueError(f"the search images (search_path): {e}") from None
-    return ImageStack(images.load_images(path), search_images=search, name=name)
+    return ImageStack(images.load_images(expand(path)), search_images=search, name=name)
 
 
 class NamedImages(collections.abc.Sequence):
