@@ -1,11 +1,14 @@
 """Sequential visual search: success by saccade for several K on one learned model.
 
-    python experiments/sequential_search.py [--saccades all] [--n-environments 10] [--n-saccades 20000]
-        [--ks 1,2,3,5] [--n-trials 1000] [--extra-envs 4] [--diagnose] [--out sequential_search.npz]
+    python experiments/sequential_search.py [--env squares] [--path DIR] [--saccades all]
+        [--n-environments 10] [--n-saccades 20000] [--ks 1,2,3,5] [--n-trials 1000] [--extra-envs 4]
+        [--diagnose] [--out sequential_search.npz]
 
-Runs the pipeline once (paper retina, squares environment), then :func:`run_search` with
-``max_saccades = K`` for each K on the run's own search environment and key (K = 1 is checked
-against the run's metrics), and on ``--extra-envs`` further fresh environments. Prints
+Runs the pipeline once (paper retina; ``--env`` squares, noise, natural, textures or folder with
+``--path DIR``; an image world explores all its images unless ``--n-environments`` says fewer),
+then :func:`run_search` with ``max_saccades = K`` for each K on the run's own search environment
+and key (K = 1 is checked against the run's metrics), and on ``--extra-envs`` further search
+environments (an image world's are drawn from its images). Prints
 ``search_success_by_step`` per K and saves every trial to ``--out`` for analysis. With
 ``--diagnose``, replays the largest K's trials and reports where they fail (target ring, ties,
 border, revisits, the model's probabilities) and the success of two other rules (inhibition of
@@ -23,10 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from sensorimotor_jax import pipeline
-from sensorimotor_jax.exploration import position_range, quantise
+from sensorimotor_jax.environment import noise_environment
+from sensorimotor_jax.exploration import position_bounds, quantise
 from sensorimotor_jax.metrics import search_metrics
 from sensorimotor_jax.search import SearchPolicy, SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import readout_tables, sense
+from sensorimotor_jax.worlds import as_world
 
 
 def _views(env, readout, centroids, layout, positions) -> np.ndarray:
@@ -156,10 +161,29 @@ def report(trials: SearchTrials, diag: dict) -> None:
                   f"{np.mean(~first_fail[m]):.3f}")
 
 
+WORLDS = ("squares", "noise", "natural", "textures", "folder")
+
+
+def world(name: str, path: str | None):
+    """The ExperimentConfig.environment of ``--env`` (and ``--path`` for a folder)."""
+    from sensorimotor_jax import image_worlds, images
+
+    if name == "squares":
+        return pipeline.ExperimentConfig().environment
+    if name == "noise":
+        return noise_environment
+    if name == "folder":
+        return image_worlds.image_folder(path, name="folder")
+    return image_worlds.skimage_world(images.NATURAL_IMAGES if name == "natural" else images.TEXTURE_IMAGES, name)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", choices=WORLDS, default="squares")
+    p.add_argument("--path", default=None, help="the folder of images, for --env folder")
     p.add_argument("--saccades", default="all")
-    p.add_argument("--n-environments", type=int, default=10)
+    p.add_argument("--n-environments", type=int, default=None,
+                   help="environments explored (default: 10 generated, or every image of an image world)")
     p.add_argument("--n-saccades", type=int, default=20_000)
     p.add_argument("--ks", default="1,2,3,5")
     p.add_argument("--n-trials", type=int, default=1000)
@@ -170,8 +194,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     ks = [int(k) for k in args.ks.split(",")]
 
-    config = pipeline.ExperimentConfig(saccades=args.saccades, n_environments=args.n_environments,
-                                       n_saccades=args.n_saccades, search_trials=args.n_trials)
+    if args.env == "folder" and args.path is None:
+        p.error("--env folder needs --path DIR")
+    config = pipeline.ExperimentConfig(environment=world(args.env, args.path), saccades=args.saccades,
+                                       n_environments=args.n_environments, n_saccades=args.n_saccades,
+                                       search_trials=args.n_trials)
     key = jax.random.key(args.seed)
     t0 = time.perf_counter()
     res = pipeline.run(config, key, progress_bar=False)
@@ -186,20 +213,23 @@ def main(argv=None) -> int:
     policy = search_policy(res.mutual_information, res.counts, layout, res.saccades)
     env_keys = [keys.search_env, *jax.random.split(jax.random.fold_in(key, 1), args.extra_envs)]
     search_keys = [keys.search, *jax.random.split(jax.random.fold_in(key, 2), args.extra_envs)]
-    envs = [np.asarray(config.environment(k)) for k in env_keys]
+    search_world = as_world(config.environment)
+    envs = [np.asarray(search_world.search_image(k)) for k in env_keys]  # an image world's: some of its images
     margin = int(np.abs(np.asarray(shifts)).max())
-    lo, hi = position_range(envs[0].shape[0], layout, margin)
-    saved = {"envs": np.stack(envs), "candidates": np.asarray(policy.candidates),
+    lo = margin
+    his = [tuple(int(v) for v in position_bounds(env.shape, layout, margin)[0]) for env in envs]
+    saved = {"candidates": np.asarray(policy.candidates),
              "saccade": np.asarray(policy.saccade), "prob": np.asarray(policy.prob), "shifts": np.asarray(shifts),
-             "saccades": res.saccades, "lo": lo, "hi": hi}
+             "saccades": res.saccades, "lo": lo, "hi": np.asarray(his)}
+    saved.update({f"env{e}": env for e, env in enumerate(envs)})
     summary = {}
     for k in ks:
         t0 = time.perf_counter()
         per_env = []
-        for e, (env, k_search) in enumerate(zip(envs, search_keys, strict=True)):
+        for e, (env, k_search, hi) in enumerate(zip(envs, search_keys, his, strict=True)):
             trials = jax.tree.map(np.asarray, run_search(k_search, jnp.asarray(env), readout, centroids, shifts, policy,
-                                                         layout=layout, n_trials=args.n_trials, lo=lo, hi=hi,
-                                                         max_saccades=k))
+                                                         layout=layout, n_trials=args.n_trials, lo=lo,
+                                                         hi=hi[0] if hi[0] == hi[1] else hi, max_saccades=k))
             per_env.append(trials)
             for name, value in trials._asdict().items():
                 saved[f"k{k}_env{e}_{name}"] = value
