@@ -1,7 +1,7 @@
 """Sequential visual search: success by saccade for several K on one learned model.
 
     python experiments/sequential_search.py [--env squares] [--path DIR] [--saccades all]
-        [--n-environments 10] [--n-saccades 20000] [--ks 1,2,3,5] [--n-trials 1000] [--extra-envs 4]
+        [--n-environments N] [--n-saccades 20000] [--ks 1,2,3,5] [--n-trials 1000] [--extra-envs 4]
         [--diagnose] [--out sequential_search.npz]
 
 Runs the pipeline once (paper retina; ``--env`` squares, noise, natural, textures or folder with

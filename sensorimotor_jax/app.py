@@ -247,15 +247,17 @@ def science_fingerprint(cfg: DictConfig) -> dict:
 
 
 def world_record(result: RunResult, cfg: DictConfig) -> dict:
-    """results.json's ``world``: its name, ``env.path`` and ``env.search_path`` (absolute; None
-    where the env has none), ``n_images`` (the world's images; None for a generator) and
+    """results.json's ``world``: its name, the folders its generator reads, ``env.generator.path``
+    and ``env.generator.search_path`` (absolute; None where it reads none: an ``env.path`` that a
+    squares sweep job carries is not its world's), ``n_images`` (the world's images; None for a generator) and
     ``images`` (the names of the environments explored, e.g. file names)."""
     def path(key):
         value = OmegaConf.select(cfg, key, default=None)
         return None if value is None else os.path.abspath(os.path.expanduser(str(value)))
 
     n = getattr(result.config.environment, "n", None)
-    return {"name": str(cfg.env.name), "path": path("env.path"), "search_path": path("env.search_path"),
+    return {"name": str(cfg.env.name), "path": path("env.generator.path"),
+            "search_path": path("env.generator.search_path"),
             "n_images": None if n is None else int(n), "images": [str(name) for name in result.envs.names]}
 
 

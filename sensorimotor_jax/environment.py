@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +21,7 @@ from jaxtyping import Array, Int, PRNGKeyArray, UInt8, UInt32
 
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.program_cache import stage
+from sensorimotor_jax.worlds import Sizes, make_environments, takes_index
 
 __all__ = [
     "squares_environment",
@@ -125,35 +125,6 @@ def noise_environment(key: PRNGKeyArray, *, size: int = 256) -> UInt8[Array, "h 
     return jax.random.randint(key, (size, size), 0, 256).astype(jnp.uint8)
 
 
-def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h w"]:
-    """Stack ``n`` environments ``make_one(key_i)`` drawn from the keys ``jax.random.split(key, n)``
-    (``make_one(key_i, index=i)`` when the generator takes an ``index``: see :func:`takes_index`).
-
-    Args:
-      key: PRNG key.
-      make_one: ``key -> (H, W) uint8``, e.g. ``functools.partial(squares_environment, size=256)``.
-      n: number of environments.
-
-    Returns:
-      (n, H, W) uint8.
-    """
-    if n < 1:
-        raise ValueError(f"need at least one environment; got n={n}.")
-    keys = jax.random.split(key, n)
-    if takes_index(make_one):
-        return jax.vmap(lambda k, i: make_one(k, index=i))(keys, jnp.arange(n, dtype=jnp.int32))
-    return jax.vmap(make_one)(keys)
-
-
-def takes_index(make_one) -> bool:
-    """Whether a generator takes an ``index`` keyword: it is then called with the environment's
-    index (a traced int32) beside its key, so that it can e.g. pick the index-th of its images."""
-    try:
-        return "index" in inspect.signature(make_one).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 FIELD_SIDE = MAX_SIDE  # a field's side: (row, col) pack into one 32-bit word
 
 
@@ -241,8 +212,6 @@ class NoiseField:
 
     def sizes(self, n: int):
         """Each field's corner, and the field's side (:class:`~sensorimotor_jax.worlds.Sizes`)."""
-        from sensorimotor_jax.worlds import Sizes
-
         return Sizes(np.full((1, 2), self.size, np.int64), np.full((1, 2), FIELD_SIDE, np.int64), ("a noise field",))
 
 

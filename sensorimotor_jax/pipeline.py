@@ -102,8 +102,8 @@ class ExperimentConfig:
     n_fixations: int = 10_000
 
     def __post_init__(self):
-        if not callable(self.environment) or isinstance(self.environment, np.ndarray | jax.Array):
-            object.__setattr__(self, "environment", as_world(self.environment))  # images: checked here
+        if not callable(self.environment):  # images (checked here) or a world object
+            object.__setattr__(self, "environment", as_world(self.environment))
         if self.n_environments is None:
             object.__setattr__(self, "n_environments", int(getattr(self.environment, "n", DEFAULT_N_ENVIRONMENTS)))
         for name in _INT_FIELDS:  # 1e5 from a config file is an integer; 2.5 is refused by check_config
@@ -428,7 +428,7 @@ def check_views(config: ExperimentConfig, envs: Environments | np.ndarray) -> No
       ValueError: naming the first such RF (paper numbering) and what to change.
     """
     layout = config.layout
-    if not isinstance(envs, Environments):
+    if not hasattr(envs, "image"):  # an (E, H, W) array
         envs = ImageStack(np.asarray(envs))
     margin = int(np.abs(saccade_shifts_px(layout, saccade_set(layout, config.saccades))).max())
     his = position_bounds(envs.shapes, layout, margin, envs.names)
@@ -617,7 +617,7 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
     fewest = int(np.prod(his - margin + 1, axis=1).min())
     if fewest < 2_000:
         log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
-                    "consider a larger env.generator.size", fewest)
+                    "consider larger environments (env.generator.size, or larger images)", fewest)
     n_positions = np.prod(position_bounds(envs.extents, layout, margin, envs.names) - margin + 1, axis=1)
     sizes = sorted({tuple(int(v) for v in x) for x in envs.extents})
     log.info("retina %s; %d saccades; %d %s environments of %s", layout.describe(), len(saccades), envs.n,

@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import hashlib
+import inspect
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -35,7 +36,6 @@ import numpy as np
 from jaxtyping import Array, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.environment import make_environments, takes_index
 from sensorimotor_jax.program_cache import stage
 
 __all__ = ["Environments", "World", "Sizes", "ImageStack", "Generated", "as_world", "image_pixels", "sample_indices"]
@@ -244,6 +244,35 @@ def _in_memory(images, what: str) -> list[np.ndarray]:
     elif not isinstance(images, collections.abc.Sequence) or isinstance(images, str | bytes):
         raise ValueError(f"{what} must be (E, H, W) images or a list of 2-D images; got {type(images).__name__}.")
     return [to_gray8(im, name=f"{what}[{i}]") for i, im in enumerate(images)]
+
+
+def make_environments(key: PRNGKeyArray, make_one, n: int) -> UInt8[Array, "e h w"]:
+    """Stack ``n`` environments ``make_one(key_i)`` drawn from the keys ``jax.random.split(key, n)``
+    (``make_one(key_i, index=i)`` when the generator takes an ``index``: see :func:`takes_index`).
+
+    Args:
+      key: PRNG key.
+      make_one: ``key -> (H, W) uint8``, e.g. ``functools.partial(squares_environment, size=256)``.
+      n: number of environments.
+
+    Returns:
+      (n, H, W) uint8.
+    """
+    if n < 1:
+        raise ValueError(f"need at least one environment; got n={n}.")
+    keys = jax.random.split(key, n)
+    if takes_index(make_one):
+        return jax.vmap(lambda k, i: make_one(k, index=i))(keys, jnp.arange(n, dtype=jnp.int32))
+    return jax.vmap(make_one)(keys)
+
+
+def takes_index(make_one) -> bool:
+    """Whether a generator takes an ``index`` keyword: it is then called with the environment's
+    index (a traced int32) beside its key, so that it can e.g. pick the index-th of its images."""
+    try:
+        return "index" in inspect.signature(make_one).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _one_environment(key, *, make_one, index: int):

@@ -546,3 +546,42 @@ def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg
         app.run_from_config(cfg, run_dir)
     assert "explored_images_sha256" in str(e.value) and "delete the checkpoint" in str(e.value)
     assert not (run_dir / "results.json").exists()
+
+
+def test_a_resume_after_a_folder_s_files_changed_is_refused(tmp_path, rng, compose_cfg, monkeypatch):
+    """env=folder: one pixel of one file changes between the kill and the resume; the checkpoint's
+    counts are of the old images, so the resume is refused and the error says so."""
+    from PIL import Image
+
+    from sensorimotor_jax import app
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    images = rng.integers(0, 256, (2, 70, 90), dtype=np.uint8)
+    for i, image in enumerate(images):
+        Image.fromarray(image).save(folder / f"{i}.png")
+    cfg = compose_cfg(["+experiment=tiny", "env=folder", f"env.path={folder}", "exploration.n_environments=null",
+                       "run.figures=false", "run.checkpoint_every=1", "exploration.n_saccades=2000",
+                       "exploration.chunk_size=1000", "kmeans.n_samples=1000", "kmeans.max_iter=5",
+                       "exploration.n_fixations=100", "search.n_trials=10"])
+
+    class Stop(Exception):
+        pass
+
+    save = CheckpointWriter.save
+
+    def save_then_stop(self, *args):  # the run is killed after its first checkpoint
+        save(self, *args)
+        raise Stop
+
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(CheckpointWriter, "save", save_then_stop)
+    with pytest.raises(Stop):
+        app.run_from_config(cfg, run_dir)
+    monkeypatch.setattr(CheckpointWriter, "save", save)
+    images[1, 30, 40] ^= 0xFF
+    Image.fromarray(images[1]).save(folder / "1.png")
+    with pytest.raises(CheckpointMismatch, match="explored other images") as e:
+        app.run_from_config(cfg, run_dir)
+    assert "explored_images_sha256" in str(e.value)
+    assert not (run_dir / "results.json").exists()
