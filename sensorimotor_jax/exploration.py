@@ -161,10 +161,12 @@ def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi) -> Int[Array, "n 2"
 def uniform_view_map(env: UInt8[Array, "h w"], size: int) -> Array:
     """(H - size + 1, W - size + 1) bool: whether the size x size view at each corner is uniform."""
     x = env.astype(jnp.int32)
-    win = (size, size)
-    hi = jax.lax.reduce_window(x, jnp.iinfo(jnp.int32).min, jax.lax.max, win, (1, 1), "VALID")
-    lo = jax.lax.reduce_window(x, jnp.iinfo(jnp.int32).max, jax.lax.min, win, (1, 1), "VALID")
-    return hi == lo
+
+    def window(init, op):  # separable: the rows' extreme, then the columns' (2 size, not size^2, per pixel)
+        rows = jax.lax.reduce_window(x, init, op, (size, 1), (1, 1), "VALID")
+        return jax.lax.reduce_window(rows, init, op, (1, size), (1, 1), "VALID")
+
+    return window(jnp.iinfo(jnp.int32).min, jax.lax.max) == window(jnp.iinfo(jnp.int32).max, jax.lax.min)
 
 
 def sample_sensory_vectors(

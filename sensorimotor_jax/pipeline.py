@@ -620,8 +620,8 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
                     "consider larger environments (env.generator.size, or larger images)", fewest)
     n_positions = np.prod(position_bounds(envs.extents, layout, margin, envs.names) - margin + 1, axis=1)
     sizes = sorted({tuple(int(v) for v in x) for x in envs.extents})
-    log.info("retina %s; %d saccades; %d %s environments of %s", layout.describe(), len(saccades), envs.n,
-             getattr(world, "name", "the"), sizes[0] if len(sizes) == 1 else f"{len(sizes)} sizes")
+    log.info("retina %s; %d saccades; %d environments (%s) of %s", layout.describe(), len(saccades), envs.n,
+             getattr(world, "name", type(world).__name__), sizes[0] if len(sizes) == 1 else f"{len(sizes)} sizes")
     return _Setup(sensor, readout, envs, saccades, shifts, margin, his, n_positions)
 
 

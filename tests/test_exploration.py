@@ -205,3 +205,22 @@ def test_the_schedule_rounds_a_long_chunk_to_the_devices():
         plan = schedule(450, chunk, [[45, 45]] * 2, LAYOUT, 6, multiple)
         assert plan.chunk_size == expected, (chunk, multiple, plan)
         assert plan.n_chunks == -(-450 // chunk)  # the same chunks, so the same saccades
+
+
+@pytest.mark.parametrize("shape, size",
+                         [((300, 400), 84), ((97, 61), 7), ((50, 50), 1), ((40, 33), 33), ((64, 90), 30)])
+def test_uniform_view_map_against_every_window_in_numpy(shape, size):
+    """The separable max/min windows give what the max and min over every size x size window give."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    from sensorimotor_jax.exploration import uniform_view_map
+
+    rng = np.random.default_rng(size)
+    x = (rng.random(shape) < 0.002).astype(np.uint8) * 255
+    x[: shape[0] // 2] = 7  # a uniform half, with a few specks
+    x[rng.integers(0, shape[0], 3), rng.integers(0, shape[1], 3)] = 8
+    windows = sliding_window_view(x, (size, size))
+    want = windows.max(axis=(2, 3)) == windows.min(axis=(2, 3))
+    got = np.asarray(uniform_view_map(jnp.asarray(x), size=size))
+    np.testing.assert_array_equal(got, want)
+    assert size == 1 or 0 < want.mean() < 1 or shape == (40, 33)  # both kinds of view occur
