@@ -78,14 +78,15 @@ OmegaConf.register_new_resolver("area_scaled", _area_scaled, replace=True)
 
 
 def _instantiate(node):
-    """``hydra.utils.instantiate``, re-raising a target's ValueError as itself (one clear line)."""
+    """``hydra.utils.instantiate``, re-raising a target's ValueError, or its ImportError (a missing
+    optional dependency, e.g. scikit-image for env=natural), as a ValueError (one clear line)."""
     try:
         return instantiate(node)
     except MissingMandatoryValue as e:
         raise ValueError(f"{e.full_key} must be set (it is ???).") from None
     except InstantiationException as e:
         cause = e.__cause__
-        if isinstance(cause, ValueError):
+        if isinstance(cause, ValueError | ImportError):
             raise ValueError(str(cause)) from None
         raise
 

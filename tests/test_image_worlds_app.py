@@ -190,6 +190,22 @@ def test_natural_runs(tmp_path):
         assert np.isfinite(res["metrics"][k]), k
 
 
+def test_natural_without_scikit_image_is_one_error_line_naming_the_extra(tmp_path):
+    """A stand-in scikit-image that cannot be imported: the run stops with the extra to install, no traceback."""
+    fake = tmp_path / "no_skimage" / "skimage"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text('raise ImportError("No module named skimage (a test stand-in)")\n')
+    env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=os.pathsep.join(
+        [str(fake.parent), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    proc = subprocess.run([sys.executable, "-m", "sensorimotor_jax", "env=natural", *SMALL,
+                           f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert lines == ['error: env=natural needs scikit-image: pip install -e ".[images]"'], proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+
+
 def _bad_folder(tmp_path, rng):
     path = tmp_path / "imgs"
     _mixed_folder(path, rng)
