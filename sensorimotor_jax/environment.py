@@ -21,7 +21,7 @@ from jaxtyping import Array, Int, PRNGKeyArray, UInt8, UInt32
 
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.program_cache import stage
-from sensorimotor_jax.worlds import Sizes, make_environments, takes_index
+from sensorimotor_jax.worlds import Generated, Sizes, make_environments, takes_index
 
 __all__ = [
     "squares_environment",
@@ -203,12 +203,13 @@ class NoiseField:
         if n is None:
             raise ValueError("noise fields need their number of environments (n_environments).")
         seeds = np.asarray(_staged_seeds(key, n=int(n)))
-        corners = np.asarray(_staged_corners(key, make_one=self, n=int(n)))
+        corners = Generated(self, self.name).environments(key, int(n))  # the generator's own images
+        corners = np.stack([corners.image(e) for e in range(corners.n)])
         return NoiseFields(seeds, corners)
 
     def search_image(self, key: PRNGKeyArray) -> np.ndarray:
         """The top-left corner of the field of ``key``."""
-        return np.asarray(_staged_corner(key, make_one=self))
+        return Generated(self, self.name).search_image(key)
 
     def sizes(self, n: int):
         """Each field's corner, and the field's side (:class:`~sensorimotor_jax.worlds.Sizes`)."""
@@ -250,10 +251,4 @@ class NoiseFields:
         return h.hexdigest()
 
 
-def _one(key, *, make_one):
-    return make_one(key)
-
-
 _staged_seeds = stage(_field_seeds, static_argnames=("n",))
-_staged_corners = stage(make_environments, static_argnames=("make_one", "n"))
-_staged_corner = stage(_one, static_argnames=("make_one",))

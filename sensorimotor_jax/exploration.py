@@ -190,17 +190,19 @@ def sample_sensory_vectors(
     Returns:
       Per layer, (A_l, n_samples, d_l) float32.
     """
-    k_env, k_pos = jax.random.split(key)
-    env_index = jax.random.randint(k_env, (n_samples,), 0, envs.shape[0])
-    return sense(readout, envs, env_index, sample_positions(k_pos, n_samples, lo, hi))
+    return sense(readout, envs, *_view_draws(key, envs.shape[0], hi, n=n_samples, lo=lo))
 
 
-@functools.partial(stage, static_argnames=("n", "lo"))
-def _view_draws(key: PRNGKeyArray, high: Int[Array, "e 2"], *, n: int, lo: int):
-    """(n,) environment indices and (n, 2) positions, drawn as :func:`sample_sensory_vectors` draws them."""
+def _view_draws(key: PRNGKeyArray, n_env: int, hi, *, n: int, lo: int):
+    """(n,) environment indices uniform over ``n_env`` and (n, 2) positions in
+    [lo, hi]^2 (``hi`` an int) or in each drawn environment's [lo, hi[e, 0]] x [lo, hi[e, 1]]
+    (``hi`` an (E, 2) array)."""
     k_env, k_pos = jax.random.split(key)
-    env_index = jax.random.randint(k_env, (n,), 0, high.shape[0])
-    return env_index, sample_positions(k_pos, n, lo, high[env_index])
+    env_index = jax.random.randint(k_env, (n,), 0, n_env)
+    return env_index, sample_positions(k_pos, n, lo, hi if is_integer(hi) else hi[env_index])
+
+
+_staged_view_draws = stage(_view_draws, static_argnames=("n_env", "n", "lo"))
 
 
 _encode = stage(encode)
@@ -223,7 +225,8 @@ def sample_views(
     Returns:
       Per layer, (A_l, n_samples, d_l) float32.
     """
-    env_index, pos = (np.asarray(x) for x in _view_draws(key, jnp.asarray(hi, jnp.int32), n=n_samples, lo=lo))
+    env_index, pos = (np.asarray(x) for x in _staged_view_draws(key, environments.n, jnp.asarray(hi, jnp.int32),
+                                                                 n=n_samples, lo=lo))
     rows = [np.asarray(r) for r in readout.rows]
     cols = [np.asarray(c) for c in readout.cols]
     pixels = [np.empty((r.shape[0], n_samples, r.shape[1]), np.uint8) for r in rows]
