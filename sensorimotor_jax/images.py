@@ -189,6 +189,8 @@ class ImageFolder(collections.abc.Sequence):
     Raises ValueError if ``path`` is not a folder or holds no image file.
     """
 
+    in_memory = False  # read from disk as asked for (pipeline.estimate_memory counts one image at a time)
+
     def __init__(self, path, *, files=None):
         path = Path(path)
         if not path.exists():

@@ -174,6 +174,7 @@ class ImageStack:
             self.shapes = np.array([im.shape for im in self._images], np.int64).reshape(n, 2)
             self.names = tuple(f"image {i}" for i in range(n))
         self.extents = self.shapes
+        self.in_memory = bool(getattr(images, "in_memory", True))  # False: an ImageFolder, read as needed
         self._padded_shape = tuple(int(s) for s in self.shapes.max(axis=0))
 
     def __len__(self) -> int:

@@ -227,3 +227,17 @@ def test_a_folder_world_streams_its_images_and_matches_the_same_images_in_memory
     in_memory = run(_config(images), jax.random.key(4), progress_bar=False, options=RunOptions(state_map=False))
     _assert_same(_arrays(from_files), _arrays(in_memory))
     assert from_files.envs.names == ("img0.png", "img1.png", "img2.png")
+
+
+def test_a_folder_s_memory_estimate_does_not_grow_with_its_images(tmp_path):
+    """Images held in memory are charged each; a folder's are read one at a time, charged once."""
+    from sensorimotor_jax.pipeline import estimate_memory
+
+    need = {}
+    for n in (2, 6):
+        images = _squares(n)
+        _write_folder(tmp_path / f"f{n}", images)
+        need[n] = (estimate_memory(_config(load_images(tmp_path / f"f{n}")))["exploration.n_environments"],
+                   estimate_memory(_config(images))["exploration.n_environments"])
+    assert need[2][0] == need[6][0] == 4 * 64 * 64
+    assert (need[2][1], need[6][1]) == (2 * 2 * 64 * 64, 2 * 6 * 64 * 64)
