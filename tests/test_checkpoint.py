@@ -507,6 +507,24 @@ def pick(key, *, path):
 '''
 
 
+def _killed_after_the_first_checkpoint(app, cfg, run_dir, monkeypatch) -> None:
+    """Run the app on ``cfg`` in ``run_dir`` and kill it right after its first checkpoint."""
+
+    class Stop(Exception):
+        pass
+
+    save = CheckpointWriter.save
+
+    def save_then_stop(self, *args):
+        save(self, *args)
+        raise Stop
+
+    monkeypatch.setattr(CheckpointWriter, "save", save_then_stop)
+    with pytest.raises(Stop):
+        app.run_from_config(cfg, run_dir)
+    monkeypatch.setattr(CheckpointWriter, "save", save)
+
+
 def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg, monkeypatch):
     """The same configuration, a generator whose file now holds other images: the checkpoint's
     counts are of the old images, so the resume is refused and the error says so."""
@@ -524,20 +542,8 @@ def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg
     with open_dict(cfg):
         cfg.env.generator = {"_target_": "ckpt_world.pick", "_partial_": True, "path": str(images)}
 
-    class Stop(Exception):
-        pass
-
-    save = CheckpointWriter.save
-
-    def save_then_stop(self, *args):  # the run is killed after its first checkpoint
-        save(self, *args)
-        raise Stop
-
     run_dir = tmp_path / "run"
-    monkeypatch.setattr(CheckpointWriter, "save", save_then_stop)
-    with pytest.raises(Stop):
-        app.run_from_config(cfg, run_dir)
-    monkeypatch.setattr(CheckpointWriter, "save", save)
+    _killed_after_the_first_checkpoint(app, cfg, run_dir, monkeypatch)
     assert (run_dir / CHECKPOINT_NAME).exists()
     written = np.load(images)
     written[:, 64, 64] ^= 0xFF  # one pixel of every image
@@ -565,20 +571,8 @@ def test_a_resume_after_a_folder_s_files_changed_is_refused(tmp_path, rng, compo
                        "exploration.chunk_size=1000", "kmeans.n_samples=1000", "kmeans.max_iter=5",
                        "exploration.n_fixations=100", "search.n_trials=10"])
 
-    class Stop(Exception):
-        pass
-
-    save = CheckpointWriter.save
-
-    def save_then_stop(self, *args):  # the run is killed after its first checkpoint
-        save(self, *args)
-        raise Stop
-
     run_dir = tmp_path / "run"
-    monkeypatch.setattr(CheckpointWriter, "save", save_then_stop)
-    with pytest.raises(Stop):
-        app.run_from_config(cfg, run_dir)
-    monkeypatch.setattr(CheckpointWriter, "save", save)
+    _killed_after_the_first_checkpoint(app, cfg, run_dir, monkeypatch)
     images[1, 30, 40] ^= 0xFF
     Image.fromarray(images[1]).save(folder / "1.png")
     with pytest.raises(CheckpointMismatch, match="explored other images") as e:
