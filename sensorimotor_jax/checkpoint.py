@@ -26,7 +26,7 @@ from sensorimotor_jax.exploration import Progress
 from sensorimotor_jax.model_file import ModelFileError, _Members, atomic_savez
 from sensorimotor_jax.npz_reader import NpzError, NpzReader
 from sensorimotor_jax.retina import RetinaLayout
-from sensorimotor_jax.streaming import SpoolState
+from sensorimotor_jax.streaming import SpoolState, is_spooled
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ class CheckpointWriter:
 
 
 def _checkpoint_arrays(progress: Progress, prototypes, config: dict, n_states) -> dict:
-    if isinstance(progress.counts, SpoolState):  # a streamed run: its transitions are in the spool's files
+    if is_spooled(progress.counts):  # a streamed run: its transitions are in the spool's files
         return {**_common_arrays(progress, prototypes, config, n_states),
                 "spool_rows": np.array(progress.counts.rows, np.int64),
                 "spool_weight": np.array(progress.counts.weight, np.int64)}

@@ -32,7 +32,6 @@ and every kernel ignores padded rows (motor = Q, weight 0).
 from __future__ import annotations
 
 import functools
-import operator
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -42,20 +41,32 @@ import numpy as np
 from jaxtyping import Array, Int
 
 from sensorimotor_jax._checks import check_memory
-from sensorimotor_jax.distributed import host_array
+from sensorimotor_jax.count_checks import (
+    INT32_MAX,
+    MAX_TOTAL,
+    as_n_motors,
+    as_sizes,
+    check_structure,
+    is_int_dtype,
+    state_offsets,
+    total_weight,
+    validate_transitions,
+)
+from sensorimotor_jax.distributed import device_mesh, host_array
 
 __all__ = [
     "BACKENDS",
     "Counter",
     "CountsState",
     "counter",
+    "backend_names",
     "default_backend",
     "device_mesh",
+    "register_backend",
     "transition_counts",
     "validate_transitions",
 ]
 
-BACKENDS = ("auto", "numba", "onehot", "scatter")
 _CARRY_BITS = 30
 _CARRY_LIMIT = 1 << _CARRY_BITS
 # A cell holds high * 2^30 + low with int32 words: below 2^61. restore takes at most 2^60, which
@@ -66,156 +77,11 @@ _SCATTER_BLOCK = 2048  # saccades per scatter step (bounds the index buffer)
 _NUMBA_BLOCK = 1 << 16  # saccades per numba call (its index buffers stay small and warm)
 
 
-# --------------------------------------------------------------------- validation
-_INT32_MAX = 2**31 - 1
-_MAX_TOTAL = 2**31 - 2  # per call: transitions, or their total weight (so every cell fits in int32)
-
-
-def _offsets(n_states: Sequence[int]) -> np.ndarray:
-    return np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(np.int32)
-
-
-def _as_int(value: Any, name: str) -> int:
-    """``value`` as an int: ints and integral floats (3.0) pass, 2.7, bools and the rest raise ValueError."""
-    if not isinstance(value, (bool, np.bool_)):
-        try:
-            return operator.index(value)
-        except TypeError:
-            if isinstance(value, (float, np.floating)) and np.isfinite(value) and float(value).is_integer():
-                return int(value)
-    raise ValueError(f"{name} must be an integer; got {value!r}.")
-
-
-def _as_sizes(n_states: Any) -> tuple[int, ...]:
-    """The per-RF numbers of states as a tuple of positive ints; raise ValueError otherwise."""
-    try:
-        values = list(n_states)
-    except TypeError:
-        values = None
-    sizes = None if values is None else tuple(_as_int(n, "every entry of n_states") for n in values)
-    if not sizes or min(sizes) < 1:
-        raise ValueError(f"n_states must be a non-empty list of positive ints; got {n_states!r}.")
-    if sum(sizes) > _INT32_MAX - 1:
-        raise ValueError(f"sum(n_states) = {sum(sizes)} is past the int32 state indices (at most 2^31 - 2).")
-    return sizes
-
-
-def _as_n_motors(n_motors: Any) -> int:
-    q = _as_int(n_motors, "n_motors")
-    if q < 1:
-        raise ValueError(f"n_motors must be >= 1; got {n_motors}.")
-    return q
-
-
-def _is_int_dtype(dtype) -> bool:
-    """Signed or unsigned integers (not bool, timedelta or 4-bit types)."""
-    try:
-        return np.dtype(dtype).kind in "iu"
-    except TypeError:
-        return False
-
-
-def _check_weight(weight: Any, t: int) -> None:
-    """Shape, dtype and (for a concrete array) values of (T,) weights; raise ValueError.
-
-    Each weight must lie in [0, 2^31 - 1], so that their sum in int64 cannot overflow.
-    """
-    if not hasattr(weight, "shape") or tuple(weight.shape) != (t,):
-        shape = getattr(weight, "shape", type(weight).__name__)
-        raise ValueError(f"weight must have shape (T,) = ({t},); got {shape}.")
-    if not _is_int_dtype(weight.dtype):
-        raise ValueError(f"weight must be an integer array; got dtype {weight.dtype}.")
-    if isinstance(weight, jax.core.Tracer) or t == 0:
-        return
-    w = np.asarray(weight)
-    if int(w.min()) < 0:
-        bad = int(np.flatnonzero(w < 0)[0])
-        raise ValueError(f"weight[{bad}] = {int(w[bad])} is negative; weights count saccades.")
-    if int(w.max()) > _INT32_MAX:
-        bad = int(np.flatnonzero(w > _INT32_MAX)[0])
-        raise ValueError(f"weight[{bad}] = {int(w[bad])} is past 2^31 - 1, the most an int32 count holds; "
-                         f"split that row.")
-
-
-def _total_weight(weight) -> int:
-    """Sum of checked weights (each in [0, 2^31), T < 2^31: exact in int64)."""
-    return int(np.sum(np.asarray(weight), dtype=np.int64))
-
-
-def validate_transitions(
-    pre: Any, post: Any, motor: Any, *, n_states: Sequence[int], n_motors: int, allow_empty: bool = False,
-    weight: Any = None,
-) -> None:
-    """Check shapes, dtypes and ranges of a batch of transitions; raise ``ValueError``.
-
-    Under ``jit`` (tracers) only shapes and dtypes are checked.
-
-    Args:
-      pre, post: (T, A) integer states before and after each saccade.
-      motor: (T,) integer saccade indices.
-      n_states: A positive ints, the states of each RF.
-      n_motors: number of saccades Q (a positive int).
-      allow_empty: accept T = 0 (a no-op batch of a stream) instead of raising.
-      weight: optional (T,) integer multiplicities, each in [0, 2^31 - 1].
-
-    Raises:
-      ValueError: naming the argument and what is wrong with it.
-    """
-    n_states, n_motors = _check_structure(pre, post, motor, n_states, n_motors, allow_empty, weight)
-    if isinstance(pre, jax.core.Tracer) or isinstance(post, jax.core.Tracer) or isinstance(motor, jax.core.Tracer):
-        return  # values are unknown under tracing: the kernels drop out-of-range entries (see checked=True)
-    if pre.shape[0] == 0:
-        return
-    m = np.asarray(motor)
-    if int(m.min()) < 0 or int(m.max()) >= n_motors:
-        bad = int(np.flatnonzero((m < 0) | (m >= n_motors))[0])
-        raise ValueError(f"motor[{bad}] = {int(m[bad])} is out of range [0, {n_motors}) (n_motors = {n_motors}).")
-    limit = np.asarray(n_states)
-    for name, x in (("pre", pre), ("post", post)):
-        x = np.asarray(x)
-        bad = (x < 0) | (x >= limit[None, :])
-        if bad.any():
-            t, a = (int(v) for v in np.argwhere(bad)[0])
-            raise ValueError(
-                f"{name}[{t}, {a}] = {int(x[t, a])} is out of range: RF {a} has n_states[{a}] = "
-                f"{limit[a]} states (valid 0..{limit[a] - 1})."
-            )
-
-
-def _check_structure(pre, post, motor, n_states, n_motors, allow_empty, weight) -> tuple[tuple[int, ...], int]:
-    """Everything but the values of the states: sizes, shapes, dtypes, and the weights (O(T)).
-
-    Returns the checked ``(n_states, n_motors)``.
-    """
-    n_states = _as_sizes(n_states)
-    n_motors = _as_n_motors(n_motors)
-    n_rf = len(n_states)
-    for name, x in (("pre", pre), ("post", post)):
-        if not hasattr(x, "shape") or len(x.shape) != 2 or x.shape[1] != n_rf:
-            shape = getattr(x, "shape", type(x).__name__)
-            raise ValueError(f"{name} must have shape (T, A) with A = len(n_states) = {n_rf}; got {shape}.")
-    if not hasattr(motor, "shape") or len(motor.shape) != 1:
-        raise ValueError(f"motor must have shape (T,); got {getattr(motor, 'shape', type(motor).__name__)}.")
-    if not (pre.shape[0] == post.shape[0] == motor.shape[0]):
-        raise ValueError(
-            f"pre, post and motor must have the same length T; got {pre.shape[0]}, {post.shape[0]}, {motor.shape[0]}."
-        )
-    if pre.shape[0] == 0 and not allow_empty:
-        raise ValueError("pre, post and motor are empty (T = 0): there are no transitions to count.")
-    if pre.shape[0] > _MAX_TOTAL:
-        raise ValueError("at most 2^31 - 2 transitions per call; split the data and use Counter.update.")
-    for name, x in (("pre", pre), ("post", post), ("motor", motor)):
-        if not _is_int_dtype(x.dtype):
-            raise ValueError(f"{name} must be an integer array; got dtype {x.dtype}.")
-    if weight is not None:
-        _check_weight(weight, motor.shape[0])
-    return n_states, n_motors
-
-
+# --------------------------------------------------------------------- traced checks
 def _saturating_sum(w):
     """Sum of non-negative int32 values, saturated at 2^31 - 1 (exact below it; jittable)."""
     def add(a, b):
-        return jnp.where(a > _INT32_MAX - b, _INT32_MAX, a + b)
+        return jnp.where(a > INT32_MAX - b, INT32_MAX, a + b)
 
     return jax.lax.reduce(w, np.int32(0), add, (0,))
 
@@ -240,7 +106,7 @@ def _check_traced(pre, post, motor, weight, n_states, n_motors) -> None:
         w = _to_int32(weight)
         t = jnp.argmin(w)
         checkify.check(w[t] >= 0, "weight[{t}] = {v} is negative (or past int32).", t=t, v=w[t])
-        checkify.check(_saturating_sum(jnp.maximum(w, 0)) < _INT32_MAX,
+        checkify.check(_saturating_sum(jnp.maximum(w, 0)) < INT32_MAX,
                        "the weights sum to 2^31 - 1 or more, past int32 counts; split the data.")
 
 
@@ -263,22 +129,40 @@ def _numba_available() -> bool:
     return True
 
 
+def backend_names() -> tuple[str, ...]:
+    """What ``backend=`` takes: ``"auto"`` and every registered backend, in :data:`BACKENDS` order."""
+    return ("auto", *BACKENDS)
+
+
+def _auto(sharded: bool) -> type[Counter]:
+    """The first registered counter that prefers this platform, is available, and shards when it must."""
+    platform = "cpu" if jax.default_backend() == "cpu" else "accelerator"
+    for cls in BACKENDS.values():
+        if platform in cls.default_on and (cls.shardable or not sharded) and cls.available():
+            return cls
+    raise ValueError(f"no registered counting backend runs on {jax.default_backend()}"
+                     f"{' over a mesh' if sharded else ''}; pass backend= one of {tuple(BACKENDS)}.")
+
+
 def default_backend() -> str:
     """The kernel ``"auto"`` picks: on CPU numba when it is installed, else scatter; onehot elsewhere."""
-    if jax.default_backend() == "cpu":
-        return "numba" if _numba_available() else "scatter"
-    return "onehot"
+    return _auto(False).name
 
 
-def _resolve(backend: str, mesh=None) -> str:
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}.")
-    if mesh is not None and mesh.size > 1:
-        if backend == "numba":
-            raise ValueError("the numba backend counts on the host and cannot be sharded; use onehot or scatter.")
-        if backend == "auto":
-            return "onehot" if jax.default_backend() != "cpu" else "scatter"
-    return default_backend() if backend == "auto" else backend
+def _resolve(backend: str, mesh=None) -> type[Counter]:
+    """The counter class of ``backend`` (``"auto"`` resolved for ``mesh``); ValueError for an unknown name
+    or a backend that cannot be sharded over ``mesh``."""
+    if backend not in backend_names():
+        raise ValueError(f"backend must be one of {backend_names()}; got {backend!r}.")
+    sharded = mesh is not None and mesh.size > 1
+    if backend == "auto":
+        return _auto(sharded)
+    cls = BACKENDS[backend]
+    if sharded and not cls.shardable:
+        shardable = " or ".join(n for n, c in BACKENDS.items() if c.shardable)
+        raise ValueError(f"the {cls.name} backend {'counts on the host and ' if cls.host_only else ''}cannot be "
+                         f"sharded; use {shardable}.")
+    return cls
 
 
 def _to_int32(x):
@@ -291,11 +175,11 @@ def _to_int32(x):
     if x.dtype == np.int32:
         return x
     info = np.iinfo(x.dtype)
-    if info.min >= -(2**31) and info.max <= _INT32_MAX:
+    if info.min >= -(2**31) and info.max <= INT32_MAX:
         return x.astype(np.int32)
     if info.min == 0:
-        return xp.minimum(x, xp.asarray(_INT32_MAX, x.dtype)).astype(np.int32)
-    return xp.clip(x, -1, _INT32_MAX).astype(np.int32)
+        return xp.minimum(x, xp.asarray(INT32_MAX, x.dtype)).astype(np.int32)
+    return xp.clip(x, -1, INT32_MAX).astype(np.int32)
 
 
 def _valid_states(x, n_states):
@@ -310,11 +194,11 @@ def _scatter_add(low, pre, post, motor, weight, *, n_states, n_motors):
     An entry (t, a, b) with motor, ``pre[t, a]`` or ``post[t, b]`` out of range, or a
     negative weight, is dropped: its row part or column part of the flat index is set to
     the table size, so the sum lands past the table (below 2^31: the table has fewer
-    than 2^30 cells, see _zeros).
+    than 2^30 cells, see ScatterCounter.check_table).
     """
     s = sum(n_states)
     size = n_motors * s * s
-    off = jnp.asarray(_offsets(n_states))[None]
+    off = jnp.asarray(state_offsets(n_states))[None]
     t, a = pre.shape
     pad = (-t) % _SCATTER_BLOCK
     pre, post, motor, weight = (_to_int32(v) for v in (pre, post, motor, weight))
@@ -341,7 +225,7 @@ def _scatter_add(low, pre, post, motor, weight, *, n_states, n_motors):
 def _multi_hot(states, n_states):
     """(T, S) bf16 multi-hot rows of int32 states; an out-of-range state sets nothing."""
     t, s = states.shape[0], sum(n_states)
-    col = jnp.where(_valid_states(states, n_states), states + jnp.asarray(_offsets(n_states))[None], s)
+    col = jnp.where(_valid_states(states, n_states), states + jnp.asarray(state_offsets(n_states))[None], s)
     return jnp.zeros((t, s), jnp.bfloat16).at[jnp.arange(t)[:, None], col].set(1, mode="drop")
 
 
@@ -401,38 +285,23 @@ def _onehot_add(low, pre, post, motor, weight=None, *, n_states, n_motors, n_dig
     return low
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "backend", "mesh", "n_digits"),
+@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "local", "mesh", "n_digits"),
                    donate_argnums=0)
-def _sharded_add(low, pre, post, motor, weight, *, n_states, n_motors, backend, mesh, n_digits):
-    """low + counts, each device counting its slice of saccades, then a psum."""
+def _sharded_add(low, pre, post, motor, weight, *, n_states, n_motors, local, mesh, n_digits):
+    """low + counts, each device counting its slice of saccades with ``local`` (a counter's
+    ``_local_add``), then a psum."""
     from jax.sharding import PartitionSpec as P
 
     s = sum(n_states)
     axis = mesh.axis_names[0]
 
-    def local(p, q, m, w):
+    def one_device(p, q, m, w):
         zeros = jnp.zeros((n_motors, s, s), jnp.int32)
-        if backend == "onehot":  # chunked inside: exact whatever a device's share of rows
-            part = _onehot_add(zeros, p, q, m, w, n_states=n_states, n_motors=n_motors, n_digits=n_digits)
-        else:
-            part = _scatter_add(zeros, p, q, m, w, n_states=n_states, n_motors=n_motors)
-        return jax.lax.psum(part, axis)
+        return jax.lax.psum(local(zeros, p, q, m, w, n_states=n_states, n_motors=n_motors, n_digits=n_digits), axis)
 
-    counts = jax.shard_map(local, mesh=mesh, in_specs=(P(axis),) * 4, out_specs=P(), check_vma=False)(
+    counts = jax.shard_map(one_device, mesh=mesh, in_specs=(P(axis),) * 4, out_specs=P(), check_vma=False)(
         pre, post, motor, weight)
     return low + counts
-
-
-def device_mesh(n_devices: int | None = None):
-    """A 1-D mesh named ``"devices"`` over the first ``n_devices`` devices (None: all).
-
-    With ``jax.distributed.initialize()`` this spans every host's devices.
-    """
-    devices = jax.devices()
-    n = len(devices) if n_devices in (None, 0) else int(n_devices)
-    if not 1 <= n <= len(devices):
-        raise ValueError(f"asked for {n_devices} devices, but {len(devices)} are available: {devices}.")
-    return jax.sharding.Mesh(np.asarray(devices[:n]), ("devices",))
 
 
 def _n_digits(weight) -> int:
@@ -443,67 +312,55 @@ def _n_digits(weight) -> int:
     return min(4, max(1, -(-top.bit_length() // 8)))
 
 
-def _add_batch(low, pre, post, motor, n_states, n_motors, backend, mesh=None, weight=None):
-    """low + counts of one batch (each saccade counted ``weight[t]`` times, default 1) with the
-    chosen kernel; consumes ``low``. Weights must lie in [0, 2^31) (checked by the callers).
-
-    Never writes outside ``low``; padded rows (motor = Q, weight 0) count nothing.
-    """
+def _numba_add(low, pre, post, motor, weight, *, n_states):
+    """low + counts of one batch with the numba loop on the host (each saccade counted
+    ``weight[t]`` times, default 1); fills the NumPy ``low`` in place (a copy of any other array)."""
     t = pre.shape[0]
-    if backend == "numba":
-        # Global indices block by block into two reused buffers: one (T, A) copy of a large
-        # batch would cost more in fresh pages than the kernel spends counting it.
-        off = _offsets(n_states)
-        pre, post = np.asarray(pre), np.asarray(post)
-        motor = np.ascontiguousarray(_to_int32(np.asarray(motor)))
-        w = np.ones(t, np.int32) if weight is None else np.ascontiguousarray(np.asarray(weight, np.int32))
-        low = np.asarray(low) if isinstance(low, np.ndarray) else np.array(low)
-        step = min(t, _NUMBA_BLOCK)
-        rows, cols = np.empty((step, len(off)), np.int32), np.empty((step, len(off)), np.int32)
-        for b in range(0, t, step):
-            n = min(step, t - b)
-            np.add(pre[b : b + n], off, out=rows[:n], casting="unsafe")
-            np.add(post[b : b + n], off, out=cols[:n], casting="unsafe")
-            _numba_kernel()(rows[:n], cols[:n], motor[b : b + n], w[b : b + n], low)
-        return low
+    # Global indices block by block into two reused buffers: one (T, A) copy of a large
+    # batch would cost more in fresh pages than the kernel spends counting it.
+    off = state_offsets(n_states)
+    pre, post = np.asarray(pre), np.asarray(post)
+    motor = np.ascontiguousarray(_to_int32(np.asarray(motor)))
+    w = np.ones(t, np.int32) if weight is None else np.ascontiguousarray(np.asarray(weight, np.int32))
+    low = np.asarray(low) if isinstance(low, np.ndarray) else np.array(low)
+    step = min(t, _NUMBA_BLOCK)
+    rows, cols = np.empty((step, len(off)), np.int32), np.empty((step, len(off)), np.int32)
+    for b in range(0, t, step):
+        n = min(step, t - b)
+        np.add(pre[b : b + n], off, out=rows[:n], casting="unsafe")
+        np.add(post[b : b + n], off, out=cols[:n], casting="unsafe")
+        _numba_kernel()(rows[:n], cols[:n], motor[b : b + n], w[b : b + n], low)
+    return low
+
+
+def _device_batch(pre, post, motor, weight):
+    """A batch as the JAX kernels take it: int32 ``(pre, post, motor, w, n_digits)``, ``w`` ones
+    without ``weight``, ``n_digits`` the base-256 digits of its largest weight (1 without)."""
+    t = pre.shape[0]
     pre, post, motor = (_to_int32(v) for v in (pre, post, motor))
     w = jnp.ones(t, jnp.int32) if weight is None else _to_int32(weight)
-    n_digits = 1 if weight is None else _n_digits(w)
-    if mesh is not None and mesh.size > 1:
-        pad = (-t) % mesh.size
-        if pad:  # padded saccades get motor = n_motors and weight 0, which every kernel ignores
-            pre = jnp.pad(jnp.asarray(pre), ((0, pad), (0, 0)))
-            post = jnp.pad(jnp.asarray(post), ((0, pad), (0, 0)))
-            motor = jnp.pad(jnp.asarray(motor), (0, pad), constant_values=n_motors)
-            w = jnp.pad(jnp.asarray(w), (0, pad))
-        return _sharded_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors,
-                            backend=backend, mesh=mesh, n_digits=n_digits)
-    if backend == "onehot":
-        return _onehot_add(low, pre, post, motor, None if weight is None else w, n_states=n_states,
-                           n_motors=n_motors, n_digits=n_digits)
-    return _scatter_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors)
+    return pre, post, motor, w, 1 if weight is None else _n_digits(w)
 
 
-def _check_table_memory(shape, backend, n_tables: int = 1) -> None:
+def _sharded(local, low, pre, post, motor, w, *, n_states, n_motors, mesh, n_digits):
+    """low + counts of a batch from :func:`_device_batch` split over the devices of ``mesh``."""
+    t = pre.shape[0]
+    pad = (-t) % mesh.size
+    if pad:  # padded saccades get motor = n_motors and weight 0, which every kernel ignores
+        pre = jnp.pad(jnp.asarray(pre), ((0, pad), (0, 0)))
+        post = jnp.pad(jnp.asarray(post), ((0, pad), (0, 0)))
+        motor = jnp.pad(jnp.asarray(motor), (0, pad), constant_values=n_motors)
+        w = jnp.pad(jnp.asarray(w), (0, pad))
+    return _sharded_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors, local=local,
+                        mesh=mesh, n_digits=n_digits)
+
+
+def _check_table_memory(shape, host: bool, n_tables: int = 1) -> None:
     """ValueError giving the size when ``n_tables`` int32 tables of ``shape`` exceed the memory
-    that holds them (the host's for numba, else the default device's)."""
+    that holds them (the host's when ``host``, else the default device's)."""
     check_memory(4 * n_tables * int(np.prod(shape, dtype=object)),
                  f"{'the int32 low and high words of ' if n_tables == 2 else ''}counts of shape (Q, S, S) = {shape}",
-                 "count fewer states (n_states) or saccades (n_motors) at a time", host=backend == "numba")
-
-
-def _check_table(shape, backend) -> None:
-    _check_table_memory(shape, backend)
-    if backend == "scatter" and int(np.prod(shape, dtype=np.int64)) >= 2**30:
-        raise ValueError(
-            f"counts of shape {shape} have 2^30 cells or more, past the scatter kernel's int32 flat index "
-            f"(with room for dropped entries); use backend='numba' (CPU) or 'onehot'."
-        )
-
-
-def _zeros(shape, backend):
-    _check_table(shape, backend)
-    return np.zeros(shape, np.int32) if backend == "numba" else jnp.zeros(shape, jnp.int32)
+                 "count fewer states (n_states) or saccades (n_motors) at a time", host=host)
 
 
 def transition_counts(
@@ -552,22 +409,23 @@ def transition_counts(
         weights that are negative or past 2^31 - 1 or that sum to 2^31 - 1 or more, and
         for the numba backend under a trace.
     """
-    n_states = _as_sizes(n_states)
-    n_motors = _as_n_motors(n_motors)
+    n_states = as_sizes(n_states)
+    n_motors = as_n_motors(n_motors)
     validate_transitions(pre, post, motor, n_states=n_states, n_motors=n_motors, weight=weight)
     traced = any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight))
-    if weight is not None and not isinstance(weight, jax.core.Tracer) and _total_weight(weight) > _MAX_TOTAL:
+    if weight is not None and not isinstance(weight, jax.core.Tracer) and total_weight(weight) > MAX_TOTAL:
         raise ValueError("the weights sum to 2^31 - 1 or more, past int32 counts; split the data and use "
                          "Counter.update.")
-    backend = _resolve(backend, mesh)
-    if traced and backend == "numba":
-        raise ValueError("the numba backend counts concrete host arrays and cannot run under jit or vmap; "
+    kind = _resolve(backend, mesh)
+    if traced and not kind.jittable:
+        raise ValueError(f"the {kind.name} backend counts concrete host arrays and cannot run under jit or vmap; "
                          "use backend='scatter' or 'onehot'.")
     if traced and checked:
         _check_traced(pre, post, motor, weight, n_states, n_motors)
     s = sum(n_states)
-    out = _add_batch(_zeros((n_motors, s, s), backend), pre, post, motor, n_states, n_motors, backend, mesh,
-                     weight)
+    kind.check_table((n_motors, s, s))
+    out = kind.add(kind.zeros((n_motors, s, s)), pre, post, motor, weight, n_states=n_states, n_motors=n_motors,
+                   mesh=mesh)
     return jnp.asarray(out)
 
 
@@ -599,31 +457,66 @@ class Counter:
     (motor = Q, weight 0) counts nothing, on every kernel.
 
     Attributes:
-      name: the kernel (``"numba"``, ``"onehot"`` or ``"scatter"``).
+      name: the kernel, its key in :data:`BACKENDS` (``"numba"``, ``"onehot"``, ``"scatter"``...).
       n_states: the per-RF numbers of states (A ints).
       n_motors: the number of saccades Q.
       mesh: the device mesh every batch's saccades are split over, or None.
+
+    A new backend is a subclass that sets the class attributes below and provides
+    :meth:`add` (and :meth:`zeros` for a table that is not a JAX array), registered with
+    :func:`register_backend`; :func:`counter`, :func:`transition_counts`, the streaming and
+    the pipeline read only these attributes.
     """
 
     name = ""
     jittable = True  # update works on traced batches and states (inside jit and lax.scan)
+    host_only = False  # counts into a NumPy table on the host, in place (its memory is the host's)
+    shardable = True  # add splits a batch's saccades over the devices of a mesh
+    default_on: tuple[str, ...] = ()  # platforms ("cpu", "accelerator") where "auto" may pick it
+    needs_warmup = False  # loading its kernel is slow enough to start ahead (pipeline.warmup)
 
     def __init__(self, n_states: tuple[int, ...], n_motors: int, mesh=None):
         self.n_states, self.n_motors, self.mesh = n_states, n_motors, mesh
         s = sum(n_states)
         self.shape = (n_motors, s, s)
-        _check_table_memory(self.shape, self.name, n_tables=2)
+        _check_table_memory(self.shape, self.host_only, n_tables=2)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_states={self.n_states}, n_motors={self.n_motors}, mesh={self.mesh})"
 
     # What a kernel provides.
+    @classmethod
+    def available(cls) -> bool:
+        """Whether the kernel can run here (e.g. its package is installed); "auto" skips it otherwise."""
+        return True
+
+    @classmethod
+    def check_table(cls, shape: tuple[int, int, int]) -> None:
+        """ValueError when one int32 table of ``shape`` does not fit this kernel (its memory, its indices)."""
+        _check_table_memory(shape, cls.host_only)
+
+    @classmethod
+    def zeros(cls, shape: tuple[int, int, int]):
+        """A zero (Q, S, S) int32 table of this kernel."""
+        return jnp.zeros(shape, jnp.int32)
+
+    @classmethod
+    def add(cls, low, pre, post, motor, weight, *, n_states: tuple[int, ...], n_motors: int, mesh=None):
+        """``low`` + the batch's counts (``weight`` None: each saccade once); consumes ``low``.
+
+        The batch's shapes, dtypes and weights are checked by the callers; an entry with an
+        out-of-range motor or state must never be written outside ``low``, and a padded row
+        (motor = Q, weight 0) must count nothing.
+        """
+        raise NotImplementedError
+
     def _zeros(self):
-        return jnp.zeros(self.shape, jnp.int32)
+        return self.zeros(self.shape)
 
     def _add(self, low, pre, post, motor, weight):
         """low + the batch's counts (``weight`` may be None); consumes ``low``."""
-        raise NotImplementedError
+        return self.add(low, pre, post, motor, weight, n_states=self.n_states, n_motors=self.n_motors,
+                        mesh=self.mesh)
 
     # The interface.
     def init(self) -> CountsState:
@@ -671,13 +564,13 @@ class Counter:
             validate_transitions(pre, post, motor, n_states=self.n_states, n_motors=self.n_motors, allow_empty=True,
                                  weight=weight)
         else:
-            _check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
+            check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
         traced = any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight, *state))
         if traced and not self.jittable:
             raise ValueError(f"the {self.name} backend counts concrete host arrays and cannot run under jit or "
                              f"vmap; use counter(..., backend='scatter') or 'onehot'.")
         t = int(pre.shape[0])
-        if padded and self.name == "numba":  # the host kernel just reads fewer rows
+        if padded and self.host_only:  # the host kernel just reads fewer rows
             pre, post, motor, t = pre[:n_valid], post[:n_valid], motor[:n_valid], int(n_valid)
         if t == 0:
             return state
@@ -686,7 +579,7 @@ class Counter:
         elif isinstance(weight, jax.core.Tracer):
             total = _saturating_sum(jnp.maximum(_to_int32(weight), 0))
         else:
-            total = _total_weight(weight)
+            total = total_weight(weight)
         if not isinstance(total, jax.core.Tracer) and total >= _CARRY_LIMIT:
             raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
         state = self._carry_before(state, total, traced)
@@ -705,7 +598,7 @@ class Counter:
             if int(state.since_carry) + total < _CARRY_LIMIT:
                 return state
             xp = np if isinstance(state.low, np.ndarray) else jnp
-            if bool(xp.any(state.high > _INT32_MAX - (state.low >> _CARRY_BITS))):  # the high word would wrap
+            if bool(xp.any(state.high > INT32_MAX - (state.low >> _CARRY_BITS))):  # the high word would wrap
                 raise ValueError("a total has reached 2^61, past what the int32 high words of CountsState carry; "
                                  "totals must stay below 2^61 (restore takes at most 2^60).")
             return carry(state)
@@ -736,7 +629,7 @@ class Counter:
         total = np.asarray(total)
         if total.ndim != 3 or total.shape != self.shape:
             raise ValueError(f"total must have shape (Q, S, S) = {self.shape}; got {total.shape}.")
-        if not _is_int_dtype(total.dtype):
+        if not is_int_dtype(total.dtype):
             raise ValueError(f"total must be an integer array; got dtype {total.dtype}.")
         if total.size and (int(total.min()) < 0 or int(total.max()) > _MAX_RESTORE):
             bad = tuple(int(i) for i in np.argwhere((total < 0) | (total > _MAX_RESTORE))[0])
@@ -755,45 +648,107 @@ class Counter:
         return CountsState(low, high, state.since_carry)
 
 
+BACKENDS: dict[str, type[Counter]] = {}
+"""The counting backends by name, in the order ``"auto"`` considers them (see :func:`register_backend`)."""
+
+
+def register_backend(cls: type[Counter]) -> type[Counter]:
+    """Add a :class:`Counter` subclass to :data:`BACKENDS` under its ``name`` (a class decorator).
+
+    Raises:
+      ValueError: for a class that is not a Counter, or a name that is empty or ``"auto"``.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Counter)):
+        raise ValueError(f"a counting backend must be a Counter subclass; got {cls!r}.")
+    if not isinstance(cls.name, str) or cls.name in ("", "auto"):
+        raise ValueError(f"a counting backend needs a name other than '' and 'auto'; {cls.__name__} has {cls.name!r}.")
+    BACKENDS[cls.name] = cls
+    return cls
+
+
+@register_backend
 class NumbaCounter(Counter):
     """The compiled CPU loop, one thread per pre-saccadic RF; the table is a NumPy array
-    updated in place (so ``update`` consumes the state). Not jittable."""
+    updated in place (so ``update`` consumes the state). Not jittable, not sharded."""
 
     name = "numba"
     jittable = False
+    host_only = True
+    shardable = False
+    default_on = ("cpu",)
+    needs_warmup = True
+
+    @classmethod
+    def available(cls) -> bool:
+        return _numba_available()
+
+    @classmethod
+    def zeros(cls, shape):
+        return np.zeros(shape, np.int32)
+
+    @classmethod
+    def add(cls, low, pre, post, motor, weight, *, n_states, n_motors, mesh=None):
+        return _numba_add(low, pre, post, motor, weight, n_states=n_states)
 
     def _zeros(self):
         _numba_kernel()  # load it now, e.g. while the device computes something else
-        return np.zeros(self.shape, np.int32)
-
-    def _add(self, low, pre, post, motor, weight):
-        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "numba", None, weight)
+        return super()._zeros()
 
 
+@register_backend
 class OnehotCounter(Counter):
     """Multi-hot bf16 matrix products with float32 accumulation (the matrix units), in
     chunks of rows that keep every sum exact; jittable, and sharded over ``mesh``."""
 
     name = "onehot"
+    default_on = ("accelerator",)
 
-    def _add(self, low, pre, post, motor, weight):
-        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "onehot", self.mesh, weight)
+    @staticmethod
+    def _local_add(low, pre, post, motor, w, *, n_states, n_motors, n_digits):
+        """One device's share (chunked inside: exact whatever a device's number of rows)."""
+        return _onehot_add(low, pre, post, motor, w, n_states=n_states, n_motors=n_motors, n_digits=n_digits)
+
+    @classmethod
+    def add(cls, low, pre, post, motor, weight, *, n_states, n_motors, mesh=None):
+        pre, post, motor, w, n_digits = _device_batch(pre, post, motor, weight)
+        if mesh is not None and mesh.size > 1:
+            return _sharded(cls._local_add, low, pre, post, motor, w, n_states=n_states, n_motors=n_motors,
+                            mesh=mesh, n_digits=n_digits)
+        return _onehot_add(low, pre, post, motor, None if weight is None else w, n_states=n_states,
+                           n_motors=n_motors, n_digits=n_digits)
 
 
+@register_backend
 class ScatterCounter(Counter):
     """Plain JAX scatter-add: the portable reference; jittable, and sharded over ``mesh``."""
 
     name = "scatter"
+    default_on = ("cpu",)
+
+    @classmethod
+    def check_table(cls, shape):
+        super().check_table(shape)
+        if int(np.prod(shape, dtype=np.int64)) >= 2**30:
+            raise ValueError(
+                f"counts of shape {shape} have 2^30 cells or more, past the scatter kernel's int32 flat index "
+                f"(with room for dropped entries); use backend='numba' (CPU) or 'onehot'."
+            )
+
+    @staticmethod
+    def _local_add(low, pre, post, motor, w, *, n_states, n_motors, n_digits):
+        return _scatter_add(low, pre, post, motor, w, n_states=n_states, n_motors=n_motors)
+
+    @classmethod
+    def add(cls, low, pre, post, motor, weight, *, n_states, n_motors, mesh=None):
+        pre, post, motor, w, n_digits = _device_batch(pre, post, motor, weight)
+        if mesh is not None and mesh.size > 1:
+            return _sharded(cls._local_add, low, pre, post, motor, w, n_states=n_states, n_motors=n_motors,
+                            mesh=mesh, n_digits=n_digits)
+        return _scatter_add(jnp.asarray(low), pre, post, motor, w, n_states=n_states, n_motors=n_motors)
 
     def _zeros(self):
-        _check_table(self.shape, "scatter")
+        self.check_table(self.shape)
         return super()._zeros()
-
-    def _add(self, low, pre, post, motor, weight):
-        return _add_batch(low, pre, post, motor, self.n_states, self.n_motors, "scatter", self.mesh, weight)
-
-
-_COUNTERS = {c.name: c for c in (NumbaCounter, OnehotCounter, ScatterCounter)}
 
 
 def counter(
@@ -812,9 +767,9 @@ def counter(
     Raises:
       ValueError: for bad sizes, an unknown backend, or numba on a mesh.
     """
-    n_states = _as_sizes(n_states)
-    n_motors = _as_n_motors(n_motors)
-    name = _resolve(backend, mesh)
+    n_states = as_sizes(n_states)
+    n_motors = as_n_motors(n_motors)
+    kind = _resolve(backend, mesh)
     if mesh is not None and mesh.size == 1:
         mesh = None
-    return _COUNTERS[name](n_states, n_motors, mesh)
+    return kind(n_states, n_motors, mesh)

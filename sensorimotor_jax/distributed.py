@@ -26,7 +26,7 @@ from sensorimotor_jax._checks import is_integer
 log = logging.getLogger(__name__)
 
 __all__ = ["MAX_INITIALIZATION_TIMEOUT", "check_settings", "initialize", "is_writer", "process_count",
-           "agree_with_writer", "host_array", "place", "same_on_every_process", "describe"]
+           "agree_with_writer", "device_mesh", "host_array", "place", "same_on_every_process", "describe"]
 
 
 MAX_INITIALIZATION_TIMEOUT = 86400  # seconds (a day)
@@ -177,6 +177,18 @@ def agree_with_writer(ok: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(np.asarray(multihost_utils.broadcast_one_to_all(np.int32(bool(ok)))))
+
+
+def device_mesh(n_devices: int | None = None):
+    """A 1-D mesh named ``"devices"`` over the first ``n_devices`` devices (None: all).
+
+    With ``jax.distributed.initialize()`` this spans every host's devices.
+    """
+    devices = jax.devices()
+    n = len(devices) if n_devices in (None, 0) else int(n_devices)
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"asked for {n_devices} devices, but {len(devices)} are available: {devices}.")
+    return jax.sharding.Mesh(np.asarray(devices[:n]), ("devices",))
 
 
 def host_array(x) -> np.ndarray:

@@ -38,10 +38,9 @@ from typing import NamedTuple
 import numpy as np
 
 from sensorimotor_jax._checks import check_memory, is_integer, is_real
-from sensorimotor_jax.information import _check_values
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
-from sensorimotor_jax.streaming import StreamedCounts
+from sensorimotor_jax.streaming import count_table
 
 __all__ = [
     "DIRECTIONS",
@@ -201,7 +200,7 @@ def permutation_chance(predicted: np.ndarray, true: np.ndarray) -> float:
 def _check_inputs(counts, layout: RetinaLayout, saccades) -> tuple[np.ndarray, np.ndarray]:
     """Shapes and dtypes, and the counts' values as the information functions check them (of a
     StreamedCounts only the dtype here: each block is checked as it is read)."""
-    counts = counts if isinstance(counts, StreamedCounts) else np.asarray(counts)
+    counts = count_table(counts, layout.rf_n_states, host=True)
     saccades = np.asarray(saccades)
     if saccades.ndim != 2 or saccades.shape[1] != 2 or (saccades.size and saccades.dtype.kind not in "iu"):
         raise ValueError(f"saccades must be a (Q, 2) integer array; got shape {saccades.shape}, "
@@ -210,7 +209,7 @@ def _check_inputs(counts, layout: RetinaLayout, saccades) -> tuple[np.ndarray, n
     if counts.shape != (len(saccades), s, s):
         raise ValueError(f"counts must have shape (Q, S, S) = {(len(saccades), s, s)} for this layout and "
                          f"{len(saccades)} saccades; got {counts.shape}.")
-    _check_values(np.zeros(0, counts.dtype) if isinstance(counts, StreamedCounts) else counts)
+    counts.check()
     return counts, saccades
 
 
@@ -266,16 +265,14 @@ def feature_matches(
     counts, saccades = _check_inputs(counts, layout, saccades)
     patches = decoded_patches(prototypes, sensor, layout)
     target = coupled_targets(layout, saccades)
-    off, n_states = layout.state_offsets, layout.rf_n_states
+    n_states = layout.rf_n_states
     blocks = [(q, a, int(target[q, a])) for q in range(len(saccades)) for a in range(layout.n_rf)
               if target[q, a] >= 0 and target[q, a] != a]
     names = ("block", "state", "predicted", "probability", "true", "row_count", "predicted_distance",
              "true_distance")
     rows = {k: [] for k in names}
     for m, (q, a, b) in enumerate(blocks):
-        block = counts[q, off[a] : off[a] + n_states[a], off[b] : off[b] + n_states[b]]
-        if isinstance(counts, StreamedCounts):
-            _check_values(block[None], (q, int(off[a]), int(off[b])))
+        block = counts.block(q, a, b)
         seen = block.sum(axis=1)
         # predictive_block's rows, in float64 on the host (no device program per block shape).
         p = np.where(seen[:, None] > 0, block / np.maximum(seen, 1)[:, None], 1.0 / n_states[b])

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from sensorimotor_jax.counts import _as_int, _as_sizes
+from sensorimotor_jax.count_checks import as_int, as_sizes, check_count_values
 
 __all__ = [
     "normalized_mutual_information",
@@ -33,31 +33,28 @@ __all__ = [
 
 def membership(n_states: Sequence[int]) -> np.ndarray:
     """(S, A) float32 0/1 matrix: which RF each global state belongs to."""
-    n_states = _as_sizes(n_states)
+    n_states = as_sizes(n_states)
     rf = np.repeat(np.arange(len(n_states)), n_states)
     return (rf[:, None] == np.arange(len(n_states))[None, :]).astype(np.float32)
 
 
-_MAX_COUNT = 2.0**63  # the int64 totals of counts_total; also keeps every float32 sum finite
-
-
 def _check_counts(counts, n_states) -> tuple[int, ...]:
-    """Checked ``n_states``; raise ValueError for a bad shape, and as :func:`_check_values`
+    """Checked ``n_states``; raise ValueError for a bad shape, and as :func:`check_count_values`
     (and for lazy :class:`~sensorimotor_jax.streaming.StreamedCounts`, which are read per saccade)."""
-    from sensorimotor_jax.streaming import StreamedCounts
+    from sensorimotor_jax.streaming import count_table
 
-    if isinstance(counts, StreamedCounts):
+    if not count_table(counts).in_memory:
         raise ValueError(f"counts is a StreamedCounts {counts.shape} (a streamed run's counts store, read lazily), "
                          f"which this function does not read whole: pass the saccades you need as an array, "
                          f"np.asarray(counts[q0:q1]), slab by slab (np.asarray(counts) reads the whole table).")
     n_states = _check_shape(counts, n_states)
-    _check_values(counts)
+    check_count_values(counts)
     return n_states
 
 
 def _check_shape(counts, n_states) -> tuple[int, ...]:
     """Checked ``n_states``; raise ValueError unless ``counts`` is (Q, S, S) with S = sum(n_states)."""
-    n_states = _as_sizes(n_states)
+    n_states = as_sizes(n_states)
     s = int(sum(n_states))
     if getattr(counts, "ndim", None) != 3 or counts.shape[1:] != (s, s):
         raise ValueError(
@@ -65,33 +62,6 @@ def _check_shape(counts, n_states) -> tuple[int, ...]:
             f"got {getattr(counts, 'shape', type(counts).__name__)}."
         )
     return n_states
-
-
-def _check_values(counts, where: tuple[int, ...] = (0, 0, 0)) -> None:
-    """Raise ValueError for a dtype other than int or float, and for a concrete array holding
-    a negative, non-finite, fractional or too large (>= 2^63) count (``where``: the offset
-    of ``counts`` in the full table, for the message)."""
-    try:
-        kind = np.dtype(counts.dtype).kind
-    except TypeError:
-        kind = "?"
-    if kind not in "iuf":
-        raise ValueError(f"counts must be an integer or float array of counts; got dtype {counts.dtype}.")
-    if isinstance(counts, jax.core.Tracer) or counts.size == 0:
-        return
-    x = np.asarray(counts)
-    if kind == "f":
-        with np.errstate(over="ignore"):  # 2^63 is inf in float16, past which nothing finite lies
-            bad = ~np.isfinite(x) | (x != np.floor(x)) | (x < 0) | (x >= _MAX_COUNT)
-    elif kind == "i":  # int64 holds nothing past 2^63 - 1
-        bad = x < 0 if x.min() < 0 else None
-    else:
-        bad = x > np.uint64(2**63 - 1) if x.dtype.itemsize == 8 and x.max() > 2**63 - 1 else None
-    if bad is not None and bad.any():
-        idx = tuple(int(v) for v in np.argwhere(bad)[0])
-        pos = ", ".join(str(i + o) for i, o in zip(idx, where, strict=True))
-        raise ValueError(f"counts[{pos}] = {x[idx]} is not a count (a whole number in [0, 2^63)); "
-                         f"pass the totals of transition_counts or counts_total.")
 
 
 def normalized_mutual_information(
@@ -185,13 +155,13 @@ def predictive_block(
     n_states = _check_shape(counts, n_states)
     traced_q = isinstance(q, jax.core.Tracer)
     for name, v, n in (("q", q, counts.shape[0]), ("a", a, len(n_states)), ("b", b, len(n_states))):
-        if not (name == "q" and traced_q) and not 0 <= _as_int(v, name) < n:
+        if not (name == "q" and traced_q) and not 0 <= as_int(v, name) < n:
             raise ValueError(f"{name} = {v} is out of range [0, {n}).")
-    q = q if traced_q else _as_int(q, "q")  # 1.0 indexes as 1
-    a, b = _as_int(a, "a"), _as_int(b, "b")
+    q = q if traced_q else as_int(q, "q")  # 1.0 indexes as 1
+    a, b = as_int(a, "a"), as_int(b, "b")
     off = np.concatenate([[0], np.cumsum(n_states)])
     block = counts[q, off[a] : off[a + 1], off[b] : off[b + 1]]
-    _check_values(block[None], (0 if traced_q else int(q), int(off[a]), int(off[b])))
+    check_count_values(block[None], (0 if traced_q else int(q), int(off[a]), int(off[b])))
     block = block.astype(jnp.float32)
     row = jnp.sum(block, axis=1, keepdims=True)
     return jnp.where(row > 0, block / jnp.maximum(row, 1.0), 1.0 / n_states[b])

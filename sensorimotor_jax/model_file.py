@@ -113,10 +113,11 @@ def _counts_member(path: Path, counts) -> dict:
     """``{"counts": int64 array}``, or for counts in a store its relative path and what ties the
     file to it (its :class:`~sensorimotor_jax.counts_store.StoreRecord`)."""
     from sensorimotor_jax.counts_store import store_record
-    from sensorimotor_jax.streaming import StreamedCounts
+    from sensorimotor_jax.streaming import count_table
 
-    if not isinstance(counts, StreamedCounts):
-        return {"counts": np.asarray(counts, np.int64)}
+    table = count_table(counts)
+    if table.in_memory:
+        return {"counts": np.asarray(table.array, np.int64)}
     store = Path(str(counts.array.store.root)).resolve()
     try:
         rel = os.path.relpath(store, path.resolve().parent)

@@ -27,8 +27,9 @@ import numpy as np
 
 from sensorimotor_jax import _checks, visual_field
 from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.counts import BACKENDS, Counter, counter, device_mesh
+from sensorimotor_jax.counts import BACKENDS, Counter, backend_names, counter
 from sensorimotor_jax.counts_store import check_store_destination
+from sensorimotor_jax.distributed import device_mesh
 from sensorimotor_jax.environment import squares_environment
 from sensorimotor_jax.exploration import (
     Progress,
@@ -48,7 +49,7 @@ from sensorimotor_jax.run_dir import RunDirLock
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
-from sensorimotor_jax.streaming import Spool, SpoolState, StreamedCounts, choose_slab_size, count_slabs, slab_memory
+from sensorimotor_jax.streaming import Spool, StreamedCounts, choose_slab_size, count_slabs, is_spooled, slab_memory
 from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_world
 
 log = logging.getLogger(__name__)
@@ -486,8 +487,8 @@ def check_options(options: RunOptions) -> int:
     Raises:
       ValueError: with one line saying what to change.
     """
-    if options.counts_backend not in BACKENDS:
-        raise ValueError(f"run.counts_backend must be one of {BACKENDS}; got {options.counts_backend!r}.")
+    if options.counts_backend not in backend_names():
+        raise ValueError(f"run.counts_backend must be one of {backend_names()}; got {options.counts_backend!r}.")
     if not is_integer(options.devices) or options.devices < 0:
         raise ValueError(f"run.devices must be an integer >= 0; got {options.devices!r}.")
     if options.state_map not in (None, True, False):
@@ -498,8 +499,10 @@ def check_options(options: RunOptions) -> int:
     n_dev = len(jax.devices()) if options.devices == 0 else options.devices
     if not 1 <= n_dev <= len(jax.devices()):
         raise ValueError(f"run.devices = {options.devices}, but {len(jax.devices())} devices are available.")
-    if n_dev > 1 and options.counts_backend == "numba":
-        raise ValueError("run.counts_backend=numba counts on the host and cannot be sharded over devices; use auto.")
+    kind = None if options.counts_backend == "auto" else BACKENDS[options.counts_backend]
+    if n_dev > 1 and kind is not None and not kind.shardable:
+        raise ValueError(f"run.counts_backend={kind.name} {'counts on the host and ' if kind.host_only else ''}cannot "
+                         f"be sharded over devices; use auto.")
     return n_dev
 
 
@@ -550,7 +553,8 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
                         for layer, rfs in enumerate(layout.rfs_of_layer))
         jobs.append(("kmeans", lambda: _fit.prepare(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter,
                                                     tol=config.kmeans_tol)))
-    if options.devices == 1 and options.counts_backend in ("auto", "numba"):
+    if options.devices == 1 and (options.counts_backend == "auto"
+                                 or getattr(BACKENDS.get(str(options.counts_backend)), "needs_warmup", False)):
         # Resolving the backend loads numba's kernel when it is the one used (see counts_init).
         jobs.append(("counts", lambda: counter(layout.rf_n_states, 1, backend=options.counts_backend).init()))
     # The information stage reads the int32 totals (see _information) while no cell has passed 2^30.
@@ -866,10 +870,10 @@ def run(
         if n_dev > 1:
             raise ValueError(f"{why}, so the run streams them, on one device: raise run.counts_memory_gb or use "
                              f"run.devices=1.")
-        if resume is not None and not isinstance(resume.counts, SpoolState):
+        if resume is not None and not is_spooled(resume.counts):
             raise ValueError(f"{why}, so the run streams them, but the checkpoint holds a table: resume with the "
                              f"run.counts_memory_gb it was written with, or start again in a new run dir.")
-    elif resume is not None and isinstance(resume.counts, SpoolState):
+    elif resume is not None and is_spooled(resume.counts):
         raise ValueError("the checkpoint is of a streamed run, but this one holds its counts in one table: resume "
                          "with the run.counts_memory_gb it was written with, or start again in a new run dir.")
     keys = _stage_keys(key)

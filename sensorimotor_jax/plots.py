@@ -27,7 +27,7 @@ from matplotlib.ticker import MaxNLocator
 from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
-from sensorimotor_jax.streaming import StreamedCounts
+from sensorimotor_jax.streaming import count_table
 
 __all__ = [
     "plot_fig3", "plot_fig4", "plot_mi_comparison", "plot_sweep", "plot_seed_summary", "plot_visual_field_maps",
@@ -68,7 +68,7 @@ def _result_parts(result):
     """(layout, saccades (Q,2), counts (Q,S,S), mi (Q,A,A)), checked against each other."""
     layout = result.config.layout
     saccades = np.asarray(result.saccades)
-    counts = result.counts if isinstance(result.counts, StreamedCounts) else np.asarray(result.counts)
+    counts = count_table(result.counts, layout.rf_n_states, host=True)
     mi = np.asarray(result.mutual_information, np.float64)
     a, s = layout.n_rf, layout.total_states
     if saccades.ndim != 2 or saccades.shape[1] != 2 or len(saccades) < 1:

@@ -22,20 +22,32 @@ import errno
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import jax
 import numpy as np
 
-from sensorimotor_jax.counts import _as_n_motors, _as_sizes, _check_structure, counter, validate_transitions
+from sensorimotor_jax.count_checks import (
+    as_n_motors,
+    as_sizes,
+    check_count_values,
+    check_structure,
+    state_offsets,
+    validate_transitions,
+)
+from sensorimotor_jax.counts import counter
 
 __all__ = [
     "BYTES_PER_CELL",
+    "CountTable",
+    "DenseCounts",
     "SpoolState",
     "Spool",
     "StreamedCounts",
     "choose_slab_size",
     "count_slabs",
+    "count_table",
+    "is_spooled",
     "slab_memory",
 ]
 
@@ -67,6 +79,12 @@ class SpoolState(NamedTuple):
     weight: np.ndarray
 
 
+def is_spooled(counts) -> bool:
+    """Whether an exploration's ``progress.counts`` is a :class:`SpoolState` (a streamed run,
+    its transitions in the spool's files) rather than the (Q, S, S) totals of a table."""
+    return isinstance(counts, SpoolState)
+
+
 def _state_dtype(n_states: Sequence[int]) -> np.dtype:
     top = max(n_states)
     return np.dtype(np.uint8 if top <= 256 else np.uint16 if top <= 65536 else np.int32)
@@ -91,8 +109,8 @@ class Spool:
     mesh = None
 
     def __init__(self, directory: str | os.PathLike, n_states: Sequence[int], n_motors: int, slab_size: int):
-        self.n_states = _as_sizes(n_states)
-        self.n_motors = _as_n_motors(n_motors)
+        self.n_states = as_sizes(n_states)
+        self.n_motors = as_n_motors(n_motors)
         if not 1 <= int(slab_size) <= self.n_motors:
             raise ValueError(f"slab_size must be in [1, Q = {self.n_motors}]; got {slab_size}.")
         self.slab_size = int(slab_size)
@@ -130,7 +148,7 @@ class Spool:
             validate_transitions(pre, post, motor, n_states=self.n_states, n_motors=self.n_motors, allow_empty=True,
                                  weight=weight)
         else:
-            _check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
+            check_structure(pre, post, motor, self.n_states, self.n_motors, True, weight)
         if any(isinstance(x, jax.core.Tracer) for x in (pre, post, motor, weight)):
             raise ValueError("a Spool writes host files and cannot run under jit; use a Counter there.")
         t = int(pre.shape[0]) if n_valid is None else min(int(pre.shape[0]), int(n_valid))
@@ -247,6 +265,99 @@ def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block
         yield q0, q1, table
 
 
+@runtime_checkable
+class CountTable(Protocol):
+    """(Q, S, S) transition counts as their consumers read them, in memory or in a store.
+
+    :func:`count_table` gives one for an array (a :class:`DenseCounts`); a streamed run's
+    :class:`StreamedCounts` is one. ``table[key]`` and ``np.asarray(table)`` read like the
+    array (the store: only what the key names).
+    """
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    ndim: int
+    n_states: tuple[int, ...] | None
+    in_memory: bool  # False: read from a store on demand (np.asarray reads it all)
+
+    def __getitem__(self, key): ...
+
+    def __array__(self, dtype=None, copy=None): ...
+
+    def check(self) -> None:
+        """Check the counts held in memory (:func:`~sensorimotor_jax.count_checks.check_count_values`):
+        a dense table's values, a store's dtype (its blocks are checked by :meth:`block`)."""
+
+    def block(self, q: int, a: int, b: int) -> np.ndarray:
+        """The (N_a, N_b) block of saccade ``q`` and RFs ``a``, ``b``, its values checked (a dense
+        table's by :meth:`check`)."""
+
+
+class DenseCounts:
+    """A (Q, S, S) array of counts (NumPy or JAX) as a :class:`CountTable`; ``array`` is it, untouched.
+
+    Args:
+      array: the counts.
+      n_states: A ints, for :meth:`block` (None: no blocks).
+    """
+
+    in_memory = True
+
+    def __init__(self, array, n_states: Sequence[int] | None = None):
+        self.array = array
+        self.n_states = None if n_states is None else tuple(int(n) for n in n_states)
+
+    def __repr__(self) -> str:
+        return f"DenseCounts(shape={self.shape}, dtype={self.dtype})"
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.array.shape)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.array.dtype
+
+    @property
+    def ndim(self) -> int:
+        return self.array.ndim
+
+    def __getitem__(self, key):
+        return self.array[key]
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.asarray(self.array)
+        return out if dtype is None else out.astype(dtype)
+
+    def check(self) -> None:
+        check_count_values(self.array)
+
+    def block(self, q: int, a: int, b: int):
+        off = _block_offsets(self.n_states)
+        return self.array[q, off[a] : off[a + 1], off[b] : off[b + 1]]
+
+
+def _block_offsets(n_states) -> np.ndarray:
+    if n_states is None:
+        raise ValueError("these counts were given without n_states, which their blocks need: "
+                         "count_table(counts, n_states).")
+    return np.concatenate([state_offsets(n_states), [sum(n_states)]])
+
+
+def count_table(counts: Any, n_states: Sequence[int] | None = None, *, host: bool = False) -> CountTable:
+    """``counts`` as a :class:`CountTable`: a table (e.g. :class:`StreamedCounts`) as it is, an
+    array as a :class:`DenseCounts` (of ``np.asarray(counts)`` with ``host``, else of ``counts``).
+
+    Args:
+      counts: (Q, S, S) counts: an array or a table.
+      n_states: A ints, for :meth:`CountTable.block` of an array.
+      host: read an array onto the host first (a table reads host arrays already).
+    """
+    if isinstance(counts, CountTable):
+        return counts
+    return DenseCounts(np.asarray(counts) if host else counts, n_states)
+
+
 class StreamedCounts:
     """The (Q, S, S) counts of a streamed run, read like the array for RF-aligned blocks.
 
@@ -264,6 +375,7 @@ class StreamedCounts:
     """
 
     ndim = 3
+    in_memory = False
 
     def __init__(self, array, n_states: Sequence[int], blocks: dict | None = None, record=None):
         self.array = array
@@ -303,3 +415,12 @@ class StreamedCounts:
     def __array__(self, dtype=None, copy=None):
         out = np.asarray(self.array[:])
         return out if dtype is None else out.astype(dtype)
+
+    def check(self) -> None:
+        check_count_values(np.zeros(0, self.dtype))  # the dtype only: each block is checked as it is read
+
+    def block(self, q: int, a: int, b: int) -> np.ndarray:
+        off = _block_offsets(self.n_states)
+        block = self[q, off[a] : off[a + 1], off[b] : off[b + 1]]
+        check_count_values(block[None], (q, int(off[a]), int(off[b])))
+        return block

@@ -31,7 +31,7 @@ import numpy as np
 import optax
 
 from sensorimotor_jax._checks import check_memory, is_integer, is_real
-from sensorimotor_jax.counts import _as_sizes
+from sensorimotor_jax.count_checks import as_sizes
 
 __all__ = [
     "ContinuityMap",
@@ -836,7 +836,7 @@ def information_distance(stay_counts, n_states: Sequence[int]) -> np.ndarray:
     Returns:
       (A, A) float64 distance.
     """
-    sizes = _as_sizes(n_states)
+    sizes = as_sizes(n_states)
     s = int(sum(sizes))
     c = np.asarray(stay_counts)
     if c.ndim != 2 or c.shape != (s, s):
