@@ -57,3 +57,66 @@ def test_library_modules_do_not_import_the_package_root():
             if isinstance(node, ast.ImportFrom) and node.module == PACKAGE:
                 names = {a.name for a in node.names}
                 assert names <= {p.stem for p in ROOT.iterdir()}, (path, names)  # only submodules
+
+
+# --------------------------------------------------------------------- the counting package's seams
+COUNTING = {"counts", "count_checks", "streaming", "counts_store"}  # private names pass between these only
+COUNT_TYPES = {"StreamedCounts", "CountsState", "SpoolState", "DenseCounts"}
+SOURCES = [ROOT, ROOT.parent / "benchmarks", ROOT.parent / "experiments"]
+
+
+def _counting_module(name: str | None) -> bool:
+    return bool(name) and name.startswith(f"{PACKAGE}.") and name.split(".")[1] in COUNTING
+
+
+def _seam_violations(source: str) -> list[str]:
+    """Private names taken from the counting modules, and isinstance tests on a count type."""
+    tree = ast.parse(source)
+    aliases, found = set(), []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and _counting_module(node.module):
+            found += [f"from {node.module} import {a.name}" for a in node.names if a.name.startswith("_")]
+        if isinstance(node, ast.ImportFrom) and node.module == PACKAGE:
+            aliases |= {a.asname or a.name for a in node.names if a.name in COUNTING}
+        if isinstance(node, ast.Import):
+            aliases |= {a.asname for a in node.names if a.asname and _counting_module(a.name)}
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                and node.attr.startswith("_") and not node.attr.startswith("__")):
+            found.append(f"{node.value.id}.{node.attr}")
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "isinstance":
+            names = {n.id if isinstance(n, ast.Name) else n.attr for n in ast.walk(node.args[1])
+                     if isinstance(n, ast.Name | ast.Attribute)} if len(node.args) == 2 else set()
+            found += [f"isinstance(..., {n})" for n in sorted(names & COUNT_TYPES)]
+    return found
+
+
+def test_nothing_outside_the_counting_modules_reads_their_private_names_or_checks_count_types():
+    bad = {}
+    for path in (p for root in SOURCES for p in root.rglob("*.py")):
+        if path.parent == ROOT and path.stem in COUNTING:
+            continue
+        if found := _seam_violations(path.read_text()):
+            bad[str(path.relative_to(ROOT.parent))] = found
+    assert not bad, bad
+
+
+def test_the_seam_detector_finds_each_kind_of_violation():
+    assert _seam_violations("from sensorimotor_jax.counts import _as_sizes, counter") == [
+        "from sensorimotor_jax.counts import _as_sizes"]
+    assert _seam_violations("from sensorimotor_jax import counts as c\nc._add_batch(1)\nc.__name__") == [
+        "c._add_batch"]
+    assert _seam_violations("import sensorimotor_jax.streaming as s\ns._naming") == ["s._naming"]
+    assert _seam_violations("isinstance(x, (np.ndarray, streaming.StreamedCounts))") == [
+        "isinstance(..., StreamedCounts)"]
+    assert _seam_violations("isinstance(x, SpoolState)\nisinstance(x, np.ndarray)") == ["isinstance(..., SpoolState)"]
+    assert _seam_violations("from sensorimotor_jax.count_checks import as_sizes\nisinstance(x, tuple)") == []
+
+
+def test_no_library_module_dispatches_on_a_backend_name():
+    names = {"numba", "onehot", "scatter"}
+    for path in ROOT.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Compare):
+                consts = {n.value for n in ast.walk(node) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+                assert not consts & names, (path.name, node.lineno, consts & names)
