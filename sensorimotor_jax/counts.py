@@ -6,13 +6,19 @@ exclusive cumulative sum of the per-RF numbers of states. Block ``(q, a, b)`` of
 ``(Q, S, S)`` array is the paper's block of the predictive model. With ``weight``, saccade
 ``t`` counts ``weight[t]`` times (e.g. one row per distinct saccade and its multiplicity).
 
-Kernels (``backend=``):
+Kernels (``backend=``, one :class:`Counter` subclass each, registered in :data:`BACKENDS`):
 
 * ``"numba"``: a compiled CPU loop, one thread per pre-saccadic RF ``a``, each filling
   its own rows (a ``(Q, N^a, S)`` table that stays in cache). The default on CPU.
 * ``"onehot"``: multi-hot bf16 matrices multiplied with float32 accumulation on the
   matrix units, exact while a chunk has fewer than 2^24 saccades. The default on GPU/TPU.
 * ``"scatter"``: plain JAX ``.at[].add``; portable reference, jittable.
+
+A new kernel is a :class:`Counter` subclass with its class attributes (``jittable``,
+``host_only``, ``shardable``, ``default_on``) and its ``add``, passed to
+:func:`register_backend`; nothing else reads a backend's name. The checks of the input
+are :mod:`sensorimotor_jax.count_checks`'s; :func:`device_mesh` is
+:func:`sensorimotor_jax.distributed.device_mesh`, re-exported here.
 
 Totals over many batches: :func:`counter` gives the kernel's :class:`Counter`, whose
 ``init`` / ``update`` / ``total`` are pure functions over a :class:`CountsState` of
@@ -383,8 +389,8 @@ def transition_counts(
       motor: (T,) integer saccade index.
       n_states: A positive ints, the number of states of each RF.
       n_motors: number of saccades Q.
-      backend: one of :data:`BACKENDS`.
-      mesh: a 1-D device mesh (see :func:`device_mesh`) to split the saccades over its
+      backend: ``"auto"`` or a name in :data:`BACKENDS` (see :func:`backend_names`).
+      mesh: a 1-D device mesh (see :func:`~sensorimotor_jax.distributed.device_mesh`) to split the saccades over its
         devices, each counting its share, summed with a psum (not with ``"numba"``,
         which runs on the host).
       weight: optional (T,) non-negative integers: saccade t counts ``weight[t]`` times.
@@ -759,9 +765,9 @@ def counter(
     Args:
       n_states: A positive ints.
       n_motors: Q >= 1.
-      backend: one of :data:`BACKENDS` (``"auto"``: :func:`default_backend`, or scatter /
+      backend: ``"auto"`` or a name in :data:`BACKENDS` (``"auto"``: :func:`default_backend`, or scatter /
         onehot on a mesh of several devices).
-      mesh: a 1-D device mesh (see :func:`device_mesh`) to split every batch's saccades
+      mesh: a 1-D device mesh (see :func:`~sensorimotor_jax.distributed.device_mesh`) to split every batch's saccades
         over (not with ``"numba"``, which runs on the host).
 
     Raises:

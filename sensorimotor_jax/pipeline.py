@@ -454,7 +454,7 @@ class RunOptions:
     """How a run executes. None of it changes a result: counts, MI and metrics are the same
     under any of these (the tests check it).
 
-    counts_backend: one of :data:`~sensorimotor_jax.counts.BACKENDS`.
+    counts_backend: one of :func:`~sensorimotor_jax.counts.backend_names`.
     devices: local devices to split exploration and counting over (0: all of them;
       1: no sharding). Under ``jax.distributed`` this spans every host's devices.
     state_map: look the exploration's states up in a per-environment map of every
