@@ -551,6 +551,7 @@ def main(argv=None) -> int:
         rows = [r for r in rows if r.get("series") != "counting_kernel"]
         rows += [dict(r, **tree) for r in counting_kernel_series(args.quick)]
         save_rows(rows, out)
+    failed = []
     for i, item in enumerate(plan, 1):
         key = point_key(item["overrides"], item["env_vars"], warm=args.warm)
         label = f"[{i}/{len(plan)} {item['series']}] {item['size']}x{item['size']} saccades={item['saccades']}"
@@ -559,7 +560,12 @@ def main(argv=None) -> int:
             continue
         print(f"{label} ...", flush=True)
         row = {k: v for k, v in item.items() if k not in ("overrides", "env_vars")}
-        row.update(measure(item["overrides"], env_vars=item["env_vars"], warm=args.warm, figures=args.figures))
+        try:
+            row.update(measure(item["overrides"], env_vars=item["env_vars"], warm=args.warm, figures=args.figures))
+        except RuntimeError as e:  # a failed point is not recorded (a rerun tries it again); the rest go on
+            print(f"{label}: FAILED\n{e}", flush=True)
+            failed.append(label)
+            continue
         row.update(point=key, overrides=" ".join(item["overrides"]), **tree,
                    finished=datetime.datetime.now().isoformat(timespec="seconds"))
         print("   ", {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()
@@ -571,6 +577,9 @@ def main(argv=None) -> int:
     save_rows(rows, out)
     write_report(rows, out, args.q_memory_gb)
     print(f"wrote {out}")
+    if failed:
+        print(f"{len(failed)} points failed (not recorded; rerun to retry them): {failed}", flush=True)
+        return 1
     return 0
 
 
