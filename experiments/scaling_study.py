@@ -34,6 +34,12 @@ as it finishes, and a point whose overrides were already run on the same tree (c
 and dirty flag; DIR itself is not counted as a change) is skipped unless ``--force``.
 Rerunning after a new commit replaces the point's row.
 
+A smoke test in a few minutes (both series, 7x7 and 9x9; memory_q needs a budget that
+makes 7x7's layer1 stream)::
+
+    python experiments/scaling_study.py --out /tmp/study --sizes 7,9 --n-saccades 2000 --n-environments 2 \\
+        --q-memory-gb 0.01 --extra kmeans.n_samples=2000 search.n_trials=200 exploration.chunk_size=2000
+
 Writes to DIR: scaling.csv, scaling.json, scaling.md (the tables and the fitted
 power-law exponents), scaling_time.png and scaling_memory.png (log-log wall time and
 peak RSS against A, one line per saccade set, the exponent in the legend),
