@@ -35,7 +35,7 @@ import numpy as np
 
 __all__ = [
     "STORE_FORMAT_VERSION", "CountsStoreError", "StoreRecord", "create_counts_store", "open_counts_store",
-    "StoreWriter", "check_store_destination", "temporary_store_path", "replace_store", "store_record",
+    "StoreWriter", "check_store_destination", "temporary_store_path", "replace_store", "move_store", "store_record",
 ]
 
 STORE_FORMAT_VERSION = 1
@@ -134,6 +134,12 @@ def replace_store(new: str | os.PathLike, path: str | os.PathLike):
     """
     import zarr
 
+    move_store(new, path)
+    return zarr.open_array(store=str(path), mode="r", zarr_format=3)
+
+
+def move_store(new: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Move the directory ``new`` to ``path``; what was there (if anything) is removed only after."""
     new, path = Path(new), check_store_destination(path)
     old = None
     if path.exists():
@@ -142,7 +148,6 @@ def replace_store(new: str | os.PathLike, path: str | os.PathLike):
     os.rename(new, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    return zarr.open_array(store=str(path), mode="r", zarr_format=3)
 
 
 def store_record(array) -> StoreRecord:

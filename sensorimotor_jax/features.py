@@ -305,12 +305,22 @@ def feature_matches(
                           cat["predicted_distance"], cat["true_distance"], scored, patches, summary)
 
 
+def _permutation_chances(block: np.ndarray, predicted: np.ndarray, true: np.ndarray, n_blocks: int) -> np.ndarray:
+    """:func:`permutation_chance` of every block's rows at once, in O(rows + blocks): (n_blocks,)
+    float64, 0.0 for a block without rows. ``block``, ``predicted``, ``true``: (R,) ints."""
+    m = int(max(predicted.max(initial=0), true.max(initial=0))) + 1
+    n_pred = np.bincount(block * m + predicted, minlength=n_blocks * m).reshape(n_blocks, m)
+    n_true = np.bincount(block * m + true, minlength=n_blocks * m).reshape(n_blocks, m)
+    agree = np.einsum("bj,bj->b", n_pred, n_true)  # int64, exact
+    n = np.bincount(block, minlength=n_blocks)
+    return np.where(n > 0, agree / np.maximum(n, 1).astype(np.float64) ** 2, 0.0)
+
+
 def _summarise(blocks, layers, direction, cat, scored, n_states) -> dict:
     block_of_row = cat["block"]
     ok = cat["predicted"] == cat["true"]
-    chance_block = np.array([permutation_chance(cat["predicted"][(block_of_row == m) & scored],
-                                                cat["true"][(block_of_row == m) & scored])
-                             for m in range(len(blocks))])
+    chance_block = _permutation_chances(block_of_row[scored], cat["predicted"][scored], cat["true"][scored],
+                                        len(blocks))
     inv_n_b = 1.0 / n_states[blocks[:, 2]]
 
     def stats(block_mask: np.ndarray) -> dict:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sensorimotor_jax._checks import check_array
+from sensorimotor_jax._checks import check_array, is_real
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.search import SearchTrials
-from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli
+from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli_cutoff
 
 __all__ = ["structure_metrics", "search_metrics", "coupling_metrics"]
 
@@ -39,7 +39,7 @@ def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, sacc
     coupled = np.zeros(mi.shape, bool)
     coupled[q, a, b] = True
     return {
-        **_recoveries("structure_recovery", mi, layout, q, a, b),
+        **_recoveries("structure_recovery", np.argmax(mi, axis=2), layout, q, a, b),
         "coupled_mi_mean": float(mi[coupled].mean()),
         "uncoupled_mi_mean": float(mi[~coupled].mean()),
         "n_coupled": int(len(q)),
@@ -83,7 +83,8 @@ def search_metrics(trials: SearchTrials) -> dict:
 
 
 def coupling_metrics(
-    stats: BlockStatistics, layout: RetinaLayout, saccades: np.ndarray, *, alpha: float = 0.01
+    stats: BlockStatistics, layout: RetinaLayout, saccades: np.ndarray, *, alpha: float = 0.01,
+    slab: int | None = None,
 ) -> dict:
     """Which RF receives which RF's content, by the bias-corrected and the significance rules.
 
@@ -91,13 +92,21 @@ def coupling_metrics(
     content lands on b* under saccade q); every other (q, a, b), ``a == b`` included, is
     uncoupled. The coupling graph is the set of (q, a, b) that the Benjamini-Yekutieli
     procedure rejects at false discovery rate ``alpha``, over the blocks with ``dof > 0`` (the
-    others cannot be tested and are not counted as hypotheses).
+    others cannot be tested and are not counted as hypotheses). The procedure is exact, in
+    float64: it can reject only p-values at most ``alpha``, so those and the number of
+    tests decide it (:func:`~sensorimotor_jax.statistics.benjamini_yekutieli_cutoff`).
+
+    The fields are read ``slab`` saccades at a time (``field[q0:q1]``), so statistics on
+    disk (a streamed run's :mod:`~sensorimotor_jax.statistics_store`) are summarised in
+    bounded memory: O(slab A^2 + Q A + detected couplings).
 
     Args:
-      stats: the :func:`~sensorimotor_jax.block_statistics` of the counts, (Q, A, A) fields.
+      stats: the :func:`~sensorimotor_jax.block_statistics` of the counts, (Q, A, A) fields
+        (arrays, or anything with ``shape``, ``dtype`` and ``[q0:q1]`` slices).
       layout: the retina.
       saccades: (Q, 2) content displacements.
       alpha: false discovery rate of the coupling graph, in (0, 1).
+      slab: saccades read at a time (None: all Q).
 
     Returns:
       dict with ``structure_recovery_miller_madow`` and ``structure_recovery_significance``
@@ -109,39 +118,66 @@ def coupling_metrics(
       ``coupling_alpha`` and ``coupling_graph`` (the detected (q, a, b) as a sorted list of
       [q, a, b] ints).
     """
+    if not (is_real(alpha) and 0.0 < float(alpha) < 1.0):
+        raise ValueError(f"alpha must be in (0, 1); got {alpha!r}.")
     target = coupled_targets(layout, saccades)
-    shape = (*target.shape, layout.n_rf)
-    fields = {name: np.asarray(getattr(stats, name)) for name in ("nmi_miller_madow", "z", "p_value", "dof")}
+    n_q, n_rf = target.shape
+    shape = (n_q, n_rf, n_rf)
+    slab = n_q if slab is None else max(1, int(slab))
+    fields = {name: getattr(stats, name) for name in _COUPLING_FIELDS}
     for name, value in fields.items():
-        if value.shape != shape:
-            raise ValueError(f"stats.{name} has shape {value.shape}; expected (Q, A, A) = {shape} "
-                             f"for {len(target)} saccades and {layout.n_rf} RFs.")
-        check_array(f"stats.{name}", value, shape, kinds="iu" if name == "dof" else "iuf")
+        if not hasattr(value, "shape") or not hasattr(value, "dtype"):
+            fields[name] = value = np.asarray(value)
+        if tuple(value.shape) != shape:
+            raise ValueError(f"stats.{name} has shape {tuple(value.shape)}; expected (Q, A, A) = {shape} "
+                             f"for {n_q} saccades and {n_rf} RFs.")
+    best = {name: np.zeros((n_q, n_rf), np.int64) for name in ("nmi_miller_madow", "z")}
+    n_tested, index, p_low = 0, [], []
+    for q0 in range(0, n_q, slab):
+        q1 = min(q0 + slab, n_q)
+        part = {name: check_array(f"stats.{name}[{q0}:{q1}]", np.asarray(value[q0:q1]), (q1 - q0, n_rf, n_rf),
+                                  kinds="iu" if name == "dof" else "iuf") for name, value in fields.items()}
+        p = part["p_value"]
+        bad = ~((p >= 0) & (p <= 1))  # NaN too
+        if bad.any():
+            i, a, b = (int(v) for v in np.argwhere(bad)[0])
+            raise ValueError(f"stats.p_value[{q0 + i}, {a}, {b}] = {p[i, a, b]} is not a probability in [0, 1].")
+        for name in best:
+            best[name][q0:q1] = np.argmax(part[name], axis=2)
+        candidate = (part["dof"] > 0).ravel()
+        n_tested += int(candidate.sum())
+        candidate &= p.ravel() <= alpha
+        index.append(np.flatnonzero(candidate) + q0 * n_rf * n_rf)
+        p_low.append(p.ravel()[candidate].astype(np.float64))
+        del part, p, candidate
+    index, p_low = np.concatenate(index), np.concatenate(p_low)
+    cutoff = benjamini_yekutieli_cutoff(p_low, n_tested, alpha=float(alpha))
+    detected = index[p_low <= cutoff]  # sorted flat (q, a, b) indices
     q, a = np.nonzero(target >= 0)
     b = target[q, a]
-    coupled = np.zeros(shape, bool)
-    coupled[q, a, b] = True
-    tested = fields["dof"] > 0
-    detected = np.asarray(benjamini_yekutieli(fields["p_value"], alpha=alpha, tested=tested))
-    n_detected = int(detected.sum())
-    hits = int((detected & coupled).sum())
+    n_detected = len(detected)
+    hits = int(np.isin(detected, (q * n_rf + a) * n_rf + b).sum())
 
     return {
-        **_recoveries("structure_recovery_miller_madow", fields["nmi_miller_madow"], layout, q, a, b),
-        **_recoveries("structure_recovery_significance", fields["z"], layout, q, a, b),
+        **_recoveries("structure_recovery_miller_madow", best["nmi_miller_madow"], layout, q, a, b),
+        **_recoveries("structure_recovery_significance", best["z"], layout, q, a, b),
         "coupling_precision": hits / n_detected if n_detected else 1.0,
         "coupling_recall": hits / len(q) if len(q) else 0.0,
         "n_couplings_detected": n_detected,
-        "n_couplings_tested": int(tested.sum()),
+        "n_couplings_tested": n_tested,
         "coupling_alpha": float(alpha),
-        "coupling_graph": np.argwhere(detected).tolist(),
+        "coupling_graph": np.stack(np.unravel_index(detected, shape), axis=1).tolist(),
     }
 
 
-def _recoveries(name: str, score: np.ndarray, layout: RetinaLayout, q, a, b) -> dict:
-    """``{name: fraction of the coupled (q, a) whose row argmax of score is b, name_same_resolution:
-    the same over the b of a's decimation, name_cross_resolution: over the others}`` (0.0 for none)."""
-    hit = np.argmax(score[q, a], axis=1) == b
+_COUPLING_FIELDS = ("nmi_miller_madow", "z", "p_value", "dof")
+
+
+def _recoveries(name: str, best: np.ndarray, layout: RetinaLayout, q, a, b) -> dict:
+    """``{name: fraction of the coupled (q, a) whose row argmax of a score (``best``, (Q, A)) is b,
+    name_same_resolution: the same over the b of a's decimation, name_cross_resolution: over the
+    others}`` (0.0 for none)."""
+    hit = best[q, a] == b
     dec = np.asarray(layout.decimation)[np.asarray(layout.layer_of_rf)]
     same = dec[a] == dec[b]
     out = {}

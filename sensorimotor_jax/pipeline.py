@@ -693,12 +693,15 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     """(plug-in NMI, statistics, :class:`StreamedCounts`, number of transitions) from the
     spooled transitions, one slab of saccades at a time.
 
-    Each slab's table is reduced (MI, statistics), its blocks that the search, the
-    feature matches and the figures read are kept (per (q, a): (a, a), (a, its true
+    Each slab's table is reduced (MI into one preallocated (Q, A, A) float32 array, the
+    statistics into ``statistics.zarr`` beside ``store_path``), its blocks that the search,
+    the feature matches and the figures read are kept (per (q, a): (a, a), (a, its true
     target), (a, its argmax-MI RF); per a: (a, fovea) of its best saccade), and it is
-    written to the zarr store at ``store_path`` on a background thread.
+    written to the zarr store at ``store_path`` on a background thread. The statistics
+    returned are the store's (Q, A, A) zarr arrays, read slab by slab.
     """
     from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, temporary_store_path
+    from sensorimotor_jax.statistics_store import StatisticsStore
 
     n_states, fovea = layout.rf_n_states, layout.fovea
     off = np.concatenate([[0], np.cumsum(n_states)])
@@ -706,44 +709,50 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
     # Written beside store_path, and moved there once complete: a failure leaves the old store.
     store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
-    mis, stats, blocks, n_transitions = [], [], {}, 0
-    best_mi, into_fovea = np.full(layout.n_rf, -np.inf), {}
+    run_id = store.attrs["sensorimotor_jax"]["run_id"]
+    statistics = StatisticsStore(store_path.with_name("statistics.zarr"), len(saccades), layout.n_rf, run_id)
+    mis = np.zeros((len(saccades), layout.n_rf, layout.n_rf), np.float32)
+    blocks, best_mi, into_fovea = {}, np.full(layout.n_rf, -np.inf), {}
     from tqdm.auto import tqdm
 
     bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting", disable=None if progress_bar is None
                else not progress_bar)
-    with StoreWriter(store, replace=store_path) as writer, bar:
-        for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
-            n = q1 - q0
-            narrow = _narrow(table)
-            mi = np.asarray(_mutual_information(narrow, n_states=n_states))[:n]
-            mis.append(mi)
-            stats.append(jax.tree.map(functools.partial(_head, n=n), _block_statistics(narrow, n_states=n_states)))
-            del narrow
-            table = table[:n].astype(dtype)
-            n_transitions += int(table.sum(dtype=np.int64))
-            for i, q in enumerate(range(q0, q1)):
-                for a in range(layout.n_rf):
-                    for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:
-                        blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]].copy()
-            # Into the fovea, only the block of each RF's best saccade so far (the search's;
-            # the first on ties, as np.argmax over every saccade).
-            best = np.argmax(mi[:, :, fovea], axis=0)
-            for a in np.flatnonzero(mi[best, np.arange(layout.n_rf), fovea] > best_mi):
-                best_mi[a] = mi[best[a], a, fovea]
-                block = table[best[a], off[a] : off[a + 1], off[fovea] : off[fovea + 1]]
-                into_fovea[a] = (q0 + int(best[a]), block.copy())
-            writer.write(q0, table)
-            del table
-            bar.update(1)
-            if (k + 1) % max(1, spool.n_slabs // 10) == 0 or k + 1 == spool.n_slabs:
-                log.info("counted saccades %d..%d of %d (slab %d/%d)", q0, q1 - 1, len(saccades), k + 1,
-                         spool.n_slabs)
+    try:
+        with StoreWriter(store, replace=store_path) as writer, bar:
+            for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
+                n = q1 - q0
+                narrow = _narrow(table)
+                mi = mis[q0:q1] = np.asarray(_mutual_information(narrow, n_states=n_states))[:n]
+                statistics.write(q0, jax.tree.map(functools.partial(_head, n=n),
+                                                  _block_statistics(narrow, n_states=n_states)))
+                del narrow
+                table = table[:n].astype(dtype)
+                for i, q in enumerate(range(q0, q1)):
+                    for a in range(layout.n_rf):
+                        for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:
+                            blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]].copy()
+                # Into the fovea, only the block of each RF's best saccade so far (the search's;
+                # the first on ties, as np.argmax over every saccade).
+                best = np.argmax(mi[:, :, fovea], axis=0)
+                for a in np.flatnonzero(mi[best, np.arange(layout.n_rf), fovea] > best_mi):
+                    best_mi[a] = mi[best[a], a, fovea]
+                    block = table[best[a], off[a] : off[a + 1], off[fovea] : off[fovea + 1]]
+                    into_fovea[a] = (q0 + int(best[a]), block.copy())
+                writer.write(q0, table)
+                del table
+                bar.update(1)
+                if (k + 1) % max(1, spool.n_slabs // 10) == 0 or k + 1 == spool.n_slabs:
+                    log.info("counted saccades %d..%d of %d (slab %d/%d)", q0, q1 - 1, len(saccades), k + 1,
+                             spool.n_slabs)
+        stats = statistics.close(run_id)
+    except BaseException:
+        statistics.discard()
+        raise
     for a, (q, block) in into_fovea.items():
         blocks.setdefault((q, a, fovea), block)
-    stats = jax.tree.map(lambda *parts: np.concatenate(parts), *stats)
     counts = StreamedCounts(writer.array, n_states, blocks, record=writer.record)
-    return np.concatenate(mis), stats, counts, n_transitions
+    # Every saccade adds one count to each of the A^2 blocks.
+    return mis, stats, counts, int(writer.record.totals.sum()) * layout.n_rf**2
 
 
 def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centroids) -> np.ndarray:
@@ -764,20 +773,21 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centro
     return stay.total(state)[0]
 
 
-def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, stay: np.ndarray, graph):
+def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, stay: np.ndarray, graph,
+                       slab: int | None = None):
     """Both maps of the visual field, and their scores against the true RF centres.
 
     The structure map is fitted to the argmax-z coupling of every (q, a) that the coupling
     graph (``graph``, [q, a, b] rows significant under Benjamini-Yekutieli) holds: a (q, a)
     whose content leaves the retina has no partner, and its argmax is noise that the map
     would otherwise have to trim (thousands of refits at 15 x 15 with every saccade).
-    Without enough of them for a layout, every argmax coupling is used.
+    Without enough of them for a layout, every argmax coupling is used. ``stats.z`` is read
+    ``slab`` saccades at a time.
     """
-    couplings, weights = visual_field.argmax_couplings(np.asarray(stats.z))
-    detected = np.zeros(np.shape(stats.z), bool)
-    if len(graph):
-        detected[tuple(np.asarray(graph, np.int64).T)] = True
-    keep = detected[couplings[:, 0], couplings[:, 1], couplings[:, 2]]
+    couplings, weights = visual_field.argmax_couplings(stats.z, slab=slab)
+    shape = tuple(stats.z.shape)
+    keep = np.isin(np.ravel_multi_index(tuple(couplings.T), shape),
+                   np.ravel_multi_index(tuple(np.asarray(graph, np.int64).reshape(-1, 3).T), shape))
     try:
         structure = visual_field.structure_map(couplings[keep], layout.n_rf, len(saccades), weights[keep])
     except ValueError:  # too few significant couplings for a 2-D layout
@@ -945,9 +955,9 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
         matches = feature_matches(counts, host_centroids(), setup.sensor, config.layout, setup.saccades)
         groups = feature_groups(matches, config.layout)
         stay = _stay_counts(config, jax.random.fold_in(key, _STAY_STREAM), setup, centroids)
-        coupling = coupling_metrics(stats, config.layout, setup.saccades)
+        coupling = coupling_metrics(stats, config.layout, setup.saccades, slab=slab)
         coupling_graph = coupling.pop("coupling_graph")
-        maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay, coupling_graph)
+        maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay, coupling_graph, slab)
 
     metrics = {
         **structure_metrics(mi, config.layout, setup.saccades),

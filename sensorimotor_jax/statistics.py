@@ -38,7 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from sensorimotor_jax.information import _check_counts, membership
 
-__all__ = ["BlockStatistics", "benjamini_yekutieli", "block_statistics"]
+__all__ = ["BlockStatistics", "benjamini_yekutieli", "benjamini_yekutieli_cutoff", "block_statistics"]
 
 _HI = jax.lax.Precision.HIGHEST  # float32 sums, never TF32 / bf16 passes on GPU / TPU
 
@@ -342,6 +342,42 @@ def benjamini_yekutieli(
     if mask.shape != p.shape or mask.dtype != bool:
         raise ValueError(f"tested must be a bool array of shape {p.shape}; got {mask.dtype} {mask.shape}.")
     return _by(p.ravel(), mask.ravel(), alpha).reshape(p.shape)
+
+
+def benjamini_yekutieli_cutoff(candidates, n_tested: int, *, alpha: float = 0.01) -> float:
+    """The Benjamini-Yekutieli step-up procedure from the only p-values it can reject, exactly.
+
+    Every p-value it rejects is at most ``k alpha / (m c(m)) <= alpha``, so the tested
+    p-values at most ``alpha`` (their ranks among them are their ranks among all m) and the
+    number m of tested hypotheses decide it. The thresholds are formed in float64 with
+    ``c(m) = sum_{i<=m} 1/i`` summed in float64, as ``scipy.stats.false_discovery_control``
+    does; the hypotheses then rejected are the tested ones with ``p <= cutoff``. Host
+    NumPy, for statistics read slab by slab (:func:`~sensorimotor_jax.coupling_metrics`).
+
+    Args:
+      candidates: the tested p-values ``<= alpha``, any order, any shape.
+      n_tested: m, every tested hypothesis (the candidates among them).
+      alpha: false discovery rate, in (0, 1).
+
+    Returns:
+      The cutoff, a p-value of ``candidates``; -inf when nothing is rejected.
+    """
+    p = np.sort(np.asarray(candidates, np.float64).ravel())
+    m = int(n_tested)
+    if not p.size or m < 1:
+        return -np.inf
+    if p.size > m or p[-1] > alpha:
+        raise ValueError(f"the candidates must be at most alpha = {alpha} and no more than the {m} tests; got "
+                         f"{p.size} up to {p[-1]}.")
+    k = np.arange(1, p.size + 1, dtype=np.float64)
+    below = np.flatnonzero(p <= k * alpha / (m * _harmonic(m)))
+    return float(p[below[-1]]) if below.size else -np.inf
+
+
+def _harmonic(m: int, block: int = 1 << 22) -> float:
+    """sum_{i<=m} 1/i in float64: as one NumPy sum up to ``block`` terms, in blocks beyond."""
+    return float(sum(np.sum(1.0 / np.arange(i, min(i + block, m + 1), dtype=np.float64))
+                     for i in range(1, m + 1, block)))
 
 
 @jax.jit

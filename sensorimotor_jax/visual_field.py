@@ -279,13 +279,16 @@ def _check_couplings(couplings, n_rf, n_motors, weights) -> tuple[np.ndarray, np
     return cp, w, int(n_rf), int(n_motors)
 
 
-def argmax_couplings(score, *, min_score: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def argmax_couplings(score, *, min_score: float | None = None, slab: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """The strongest coupling of every (q, a): ``b = argmax_b score[q, a, b]``, with its score as weight.
 
     Args:
       score: (Q, A, A) dependence of RF a's state before saccade q and RF b's after it (e.g. the
-        normalised MI, or the z of :func:`~sensorimotor_jax.block_statistics`).
+        normalised MI, or the z of :func:`~sensorimotor_jax.block_statistics`): an array, or
+        anything with ``shape`` and ``[q0:q1]`` slices (a field of a streamed run's statistics).
       min_score: keep only the (q, a) whose best score exceeds it (a finite number; None: keep all).
+      slab: saccades read at a time (None: all Q).
 
     Returns:
       ``(couplings, weights)``: (K, 3) int64 rows (q, a, b), and (K,) float64 scores clipped at 0,
@@ -293,13 +296,19 @@ def argmax_couplings(score, *, min_score: float | None = None) -> tuple[np.ndarr
     """
     if min_score is not None and not is_real(min_score):
         raise ValueError(f"min_score must be a finite number or None (keep all); got {min_score!r}.")
-    s = np.asarray(score, dtype=np.float64)
-    if s.ndim != 3 or s.shape[1] != s.shape[2] or s.shape[1] < 1:
-        raise ValueError(f"score must have shape (Q, A, A); got {s.shape}.")
-    if not np.isfinite(s).all():
-        raise ValueError("score holds NaN or infinite values.")
-    b = np.argmax(s, axis=2)
-    best = np.take_along_axis(s, b[..., None], axis=2)[..., 0]
+    if not hasattr(score, "shape"):
+        score = np.asarray(score)
+    shape = tuple(score.shape)
+    if len(shape) != 3 or shape[1] != shape[2] or shape[1] < 1:
+        raise ValueError(f"score must have shape (Q, A, A); got {shape}.")
+    slab = max(shape[0], 1) if slab is None else max(1, int(slab))
+    b, best = np.zeros(shape[:2], np.int64), np.zeros(shape[:2], np.float64)
+    for q0 in range(0, shape[0], slab):
+        s = np.asarray(score[q0 : q0 + slab], dtype=np.float64)
+        if not np.isfinite(s).all():
+            raise ValueError("score holds NaN or infinite values.")
+        b[q0 : q0 + slab] = np.argmax(s, axis=2)
+        best[q0 : q0 + slab] = np.take_along_axis(s, b[q0 : q0 + slab, :, None], axis=2)[..., 0]
     keep = np.ones(best.shape, bool) if min_score is None else best > min_score
     q, a = np.nonzero(keep)
     return np.stack([q, a, b[q, a]], axis=1).astype(np.int64), np.maximum(best[q, a], 0.0)

@@ -20,6 +20,7 @@ from sensorimotor_jax.features import (
     feature_groups,
     feature_labels,
     feature_matches,
+    _permutation_chances,
     permutation_chance,
     reduce_patches,
 )
@@ -315,6 +316,17 @@ def test_permutation_chance_is_the_mean_over_all_shuffles(pred, random):
     # Under a uniform shuffle each row gets each other row's prediction equally often.
     want = np.mean([[p == t for p in pred] for t in true])
     assert permutation_chance(pred, true) == pytest.approx(want)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 30), st.integers(0, 300), st.integers(1, 12), st.randoms(use_true_random=False))
+def test_permutation_chances_of_every_block_are_each_blocks_own(n_blocks, n_rows, k, random):
+    # The one-pass form (O(rows + blocks), for 1e5 blocks at 21 x 21) equals the per-block
+    # function bit for bit, blocks in any order and blocks without rows included.
+    rng = np.random.default_rng(random.randint(0, 2**32))
+    block, pred, true = rng.integers(0, n_blocks, n_rows), rng.integers(0, k, n_rows), rng.integers(0, k, n_rows)
+    want = [permutation_chance(pred[block == b], true[block == b]) for b in range(n_blocks)]
+    np.testing.assert_array_equal(_permutation_chances(block, pred, true, n_blocks), want)
 
 
 def test_bad_arguments_are_refused(rng):
