@@ -10,7 +10,12 @@ from scipy import stats
 
 from sensorimotor_jax.metrics import coupling_metrics, structure_metrics
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set
-from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
+from sensorimotor_jax.statistics import (
+    BlockStatistics,
+    benjamini_yekutieli,
+    benjamini_yekutieli_cutoff,
+    block_statistics,
+)
 
 SIZE = 300  # one p-value array length, so that the jitted procedure compiles once
 by_jit = jax.jit(benjamini_yekutieli, static_argnames="alpha")
@@ -41,6 +46,31 @@ def test_by_matches_scipy(seed, n_signal, alpha, frac_tested):
     if not tested.all():
         everything = np.ones(SIZE, bool)
         np.testing.assert_array_equal(benjamini_yekutieli(p, alpha=alpha), scipy_by(p, everything, alpha))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_signal=st.integers(0, SIZE), alpha=st.sampled_from([0.01, 0.05, 0.2]),
+       frac_tested=st.sampled_from([1.0, 0.7, 0.05, 0.0]), dtype=st.sampled_from([np.float32, np.float64]))
+def test_by_cutoff_from_the_low_p_values_alone_matches_scipy(seed, n_signal, alpha, frac_tested, dtype):
+    # What a streamed run keeps (the tested p-values <= alpha, and how many were tested)
+    # decides the procedure exactly.
+    rng = np.random.default_rng(seed)
+    p = rng.random(SIZE)
+    p[:n_signal] = rng.random(n_signal) ** rng.uniform(2, 12)
+    p[rng.random(SIZE) < 0.1] = 0.0
+    p = rng.permutation(p).astype(dtype)
+    tested = rng.random(SIZE) < frac_tested
+    low = rng.permutation(p[tested & (p <= alpha)])
+    cutoff = benjamini_yekutieli_cutoff(low, int(tested.sum()), alpha=alpha)
+    np.testing.assert_array_equal(tested & (p <= cutoff), scipy_by(p.astype(np.float64), tested, alpha))
+
+
+def test_by_cutoff_refuses_what_cannot_be_candidates():
+    with pytest.raises(ValueError, match="at most alpha"):
+        benjamini_yekutieli_cutoff(np.array([0.001, 0.02]), 10, alpha=0.01)
+    with pytest.raises(ValueError, match="no more than"):
+        benjamini_yekutieli_cutoff(np.array([0.001, 0.002]), 1, alpha=0.01)
+    assert benjamini_yekutieli_cutoff(np.zeros(0), 5, alpha=0.01) == -np.inf
 
 
 def test_by_by_hand():
@@ -222,3 +252,13 @@ def test_resolution_classes_of_structure_recovery(right_on):
         assert got["structure_recovery" + suffix] == pytest.approx(value), suffix
         assert got_c["structure_recovery_significance" + suffix] == pytest.approx(value), suffix
         assert got_c["structure_recovery_miller_madow" + suffix] == pytest.approx(value), suffix
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), slab=st.integers(1, 9))
+def test_coupling_metrics_read_slab_by_slab_are_the_whole(seed, slab):
+    """Statistics read a few saccades at a time (as a streamed run's store is) give the same
+    metrics and graph, bit for bit, as the whole arrays."""
+    counts = simulated_counts(np.random.default_rng(seed), 300, leak=float(np.random.default_rng(seed).uniform()))
+    stats_ = jax.tree.map(np.asarray, block_statistics(counts, LAYOUT.rf_n_states))
+    assert coupling_metrics(stats_, LAYOUT, SACCADES, slab=slab) == coupling_metrics(stats_, LAYOUT, SACCADES)

@@ -208,6 +208,12 @@ def test_a_streamed_run_gives_the_counts_and_metrics_of_one_table(tmp_path, stat
                                    atol=1e-6)
     _close_metrics(whole.metrics, streamed.metrics)
     assert not (tmp_path / "spool").exists(), "the spool outlived the counting"
+    # The statistics live in the store beside the counts, tied to them by the run id.
+    from sensorimotor_jax.statistics_store import open_statistics_store
+
+    stored = open_statistics_store(tmp_path / "statistics.zarr", counts_run_id=streamed.counts.record.run_id)
+    for name in stored._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(stored, name)), np.asarray(getattr(streamed.statistics, name)))
     # The model file names the store; loading it checks the store and reads blocks lazily.
     model = Model(config.layout, streamed.saccades, streamed.sensor, streamed.prototypes, streamed.counts,
                   streamed.mutual_information)
