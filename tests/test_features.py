@@ -14,13 +14,13 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.features import (
     DIRECTIONS,
+    _permutation_chances,
     coarse_distances,
     connected_components,
     decoded_patches,
     feature_groups,
     feature_labels,
     feature_matches,
-    _permutation_chances,
     permutation_chance,
     reduce_patches,
 )
