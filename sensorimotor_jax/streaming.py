@@ -27,7 +27,14 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from sensorimotor_jax.counts import _as_n_motors, _as_sizes, _check_structure, counter, validate_transitions
+from sensorimotor_jax.counts import (
+    CountsState,
+    _as_n_motors,
+    _as_sizes,
+    _check_structure,
+    counter,
+    validate_transitions,
+)
 
 __all__ = [
     "BYTES_PER_CELL",
@@ -233,18 +240,29 @@ def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block
       (every slab has the same shape, so nothing downstream recompiles).
     """
     counts = counter(spool.n_states, spool.slab_size, backend=backend)
+    c = None
     for k in range(spool.n_slabs):
         q0, q1 = spool.slab(k)
         rec = spool.read(state, k)
-        c = counts.init()
+        c = _zeroed(counts, c)
         for b in range(0, len(rec), block):
             part = rec[b : b + block]
             c = counts.update(c, part["pre"], part["post"], (part["motor"] - q0).astype(np.int32),
                               weight=part["weight"], validate=False)
         del rec
-        table = counts.total(c)
-        del c
-        yield q0, q1, table
+        yield q0, q1, counts.total(c)
+
+
+def _zeroed(counts, c: CountsState | None) -> CountsState:
+    """Zero totals: the host tables of the previous slab's state ``c`` zeroed in place (their
+    pages stay mapped: fresh ones cost more to fault in than the kernel spends on a slab,
+    benchmarks/NOTES.md v15), else ``counts.init()``."""
+    if c is None or not isinstance(c.low, np.ndarray):
+        return counts.init()
+    c.low.fill(0)
+    if c.high.any():
+        c.high.fill(0)
+    return CountsState(c.low, c.high, np.zeros((), np.int32))
 
 
 class StreamedCounts:

@@ -77,6 +77,22 @@ def test_slab_counts_match_a_reference_for_any_slab_size(tmp_path, slab_size, ba
     np.testing.assert_array_equal(got, expect)
 
 
+def test_a_slab_after_a_carry_starts_from_zero(tmp_path):
+    # count_slabs zeroes one host state between slabs: a slab whose totals carried into the
+    # high words (three updates of 2^30 - 1) must leave nothing in the next slab's table.
+    n_states, big = (2, 3), 2**30 - 1
+    spool = Spool(tmp_path, n_states, 3, 1)
+    state = spool.init()
+    pre = np.array([[1, 2], [1, 2], [1, 2], [0, 1], [1, 0]], np.int32)
+    post = np.array([[0, 1], [0, 1], [0, 1], [1, 2], [0, 0]], np.int32)
+    motor, weight = np.array([0, 0, 0, 1, 2], np.int32), np.array([big, big, big, 3, 1], np.int32)
+    state = spool.update(state, pre, post, motor, weight=weight)
+    expect = _reference(pre, post, motor, weight.astype(np.int64), n_states, 3)
+    got = [table for _, _, table in count_slabs(spool, state, backend="numba", block=1)]
+    assert got[0].max() == 3 * big  # past int32: carried into the high words
+    np.testing.assert_array_equal(np.concatenate(got), expect)
+
+
 def test_spool_refuses_bad_input_like_a_counter(tmp_path):
     spool = Spool(tmp_path, (3, 2), 4, 2)
     state = spool.init()
