@@ -293,12 +293,18 @@ def save_results(
             timings["figures"] = time.perf_counter() - t0
         if saved is not None:
             saved.result()
+    peaks = dict(result.peak_rss_mib or {})
+    if figures and write:
+        from sensorimotor_jax.pipeline import peak_rss_mib
+
+        peaks["figures"] = peak_rss_mib()
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,
         "feature_match_per_layer_pair": None if result.grounding is None
         else result.grounding["feature_matches"].summary["per_layer_pair"],
         "timings": timings,
+        "peak_rss_mib": peaks,
         "env": str(cfg.env.name),
         "world": world,
         "seed": int(cfg.seed),

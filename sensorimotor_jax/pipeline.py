@@ -130,7 +130,9 @@ class RunResult(NamedTuple):
     envs: the :class:`~sensorimotor_jax.worlds.Environments` explored (``envs.image(e)``: an
       environment's image; for noise fields, its top-left corner).
     options: the :class:`RunOptions` it ran under.
-    statistics: :func:`~sensorimotor_jax.block_statistics` of the counts ((Q, A, A) fields).
+    statistics: :func:`~sensorimotor_jax.block_statistics` of the counts ((Q, A, A) fields); for
+      a streamed run, the zarr arrays of ``statistics.zarr`` beside its counts store
+      (:mod:`~sensorimotor_jax.statistics_store`; ``field[q0:q1]`` reads those saccades).
     coupling_graph: the (q, a, b) found coupled (Benjamini-Yekutieli at 0.01), as [q, a, b] lists.
     grounding: what the model knows beyond the MI: ``feature_matches``
       (:class:`~sensorimotor_jax.features.FeatureMatches`), ``feature_groups``, and
@@ -138,6 +140,8 @@ class RunResult(NamedTuple):
       instant over ``n_fixations`` fixations of each environment, and the two maps of the
       visual field, ``structure_map`` and ``continuity_map`` (see
       :mod:`~sensorimotor_jax.visual_field`).
+    peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
+      the stage where it grows is where the run's peak was.
     """
 
     config: ExperimentConfig
@@ -154,6 +158,7 @@ class RunResult(NamedTuple):
     statistics: BlockStatistics = None
     coupling_graph: list = None
     grounding: dict = None
+    peak_rss_mib: dict = None
 
 
 def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
@@ -822,16 +827,28 @@ def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi,
 
 
 class _Timer:
-    """``with timer("stage"):`` records the stage's wall time; stages never overlap."""
+    """``with timer("stage"):`` records the stage's wall time and the peak memory so far; stages
+    never overlap."""
 
     def __init__(self):
         self.timings: dict[str, float] = {}
+        self.peak_rss_mib: dict[str, float] = {}
 
     @contextlib.contextmanager
     def __call__(self, name: str):
         t0 = time.perf_counter()
         yield
         self.timings[name] = time.perf_counter() - t0
+        self.peak_rss_mib[name] = peak_rss_mib()
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes on macOS)."""
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
 def run(
@@ -932,7 +949,9 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
     host_centroids = functools.cache(lambda: tuple(np.asarray(c) for c in centroids))
     with timed("exploration"):
         n_motors, n_states = len(setup.saccades), config.layout.rf_n_states
-        counts_backend = counter(n_states, n_motors, backend=options.counts_backend, mesh=mesh)
+        # A streamed run counts one slab of saccades at a time: only that table must fit.
+        counts_backend = counter(n_states, n_motors if work_dir is None else slab, backend=options.counts_backend,
+                                 mesh=mesh)
         sink = counts_backend
         if work_dir is not None:
             sink = Spool(work_dir / "spool", n_states, n_motors, slab)
@@ -982,4 +1001,5 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
         timings.update({f"warmup_{name}": t for name, t in warm.join().items()})
     return RunResult(config, setup.saccades, setup.sensor, host_centroids(), counts, mi, trials, metrics, timings,
                      setup.envs, options, stats, coupling_graph,
-                     {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps})
+                     {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps},
+                     timed.peak_rss_mib)

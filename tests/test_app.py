@@ -85,6 +85,14 @@ def test_cli_run_writes_outputs(tmp_path):
     for k in ("environments", "kmeans", "exploration", "information", "search"):
         assert res["timings"][k] >= 0
     assert res["timings"]["total"] >= sum(res["timings"][k] for k in ("kmeans", "exploration", "figures"))
+    # The peak memory so far at each stage's end: in stage order, never falling, below the
+    # whole process's peak (what the OS says of the child).
+    peaks = res["peak_rss_mib"]
+    assert list(peaks) == ["environments", "kmeans", "exploration", "information", "search", "grounding", "figures"]
+    assert all(50 < a <= b for a, b in zip(list(peaks.values()), list(peaks.values())[1:]))
+    import resource
+
+    assert peaks["figures"] <= resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: KiB
     assert res["metrics"]["structure_recovery"] == 1.0
     assert not (out / "checkpoint.npz").exists()
     # At INFO the log and the console hold the project's own lines, not other libraries' (JAX's backend probing).

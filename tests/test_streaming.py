@@ -425,3 +425,28 @@ def test_a_streamed_run_with_a_chunk_past_its_saccades_counts_as_one_chunk(tmp_p
     streamed = run(long, jax.random.key(3), options=options, prototypes=whole.prototypes, progress_bar=False)
     np.testing.assert_array_equal(np.asarray(streamed.counts), whole.counts)
     assert streamed.metrics["uniform_view_fraction"] == whole.metrics["uniform_view_fraction"]
+
+
+def test_a_streamed_run_needs_memory_for_a_slab_not_for_the_whole_table(tmp_path, monkeypatch):
+    """The point of streaming: a run whose (Q, S, S) table would not fit runs in slabs. (It was
+    refused before counting: the full-size counter was built for its kernel's name.)"""
+    import jax
+
+    from sensorimotor_jax import counts as counts_module
+    from sensorimotor_jax import run
+    from sensorimotor_jax.pipeline import RunOptions, table_rows
+    from tests.test_pipeline import tiny_config
+
+    config = tiny_config(n_saccades=2000, chunk_size=1000, search_trials=50, n_fixations=200)
+    s = config.layout.total_states
+    options = RunOptions(counts_memory_gb=slab_memory(2, s) / 2**30, work_dir=str(tmp_path))
+    assert table_rows(config, options) == 2
+    slab_tables = 2 * 4 * 2 * s * s  # the int32 low and high words of a slab of 2 saccades
+
+    def tables_fit(n_bytes, what, fix, *, host=True):
+        if n_bytes > slab_tables:
+            raise ValueError(f"{what} would take {n_bytes} bytes; {fix}.")
+
+    monkeypatch.setattr(counts_module, "check_memory", tables_fit)
+    result = run(config, jax.random.key(0), options=options, progress_bar=False)
+    assert result.counts.shape == (8, s, s) and result.metrics["structure_recovery"] > 0.9
