@@ -314,6 +314,9 @@ def argmax_couplings(score, *, min_score: float | None = None, slab: int | None 
     return np.stack([q, a, b[q, a]], axis=1).astype(np.int64), np.maximum(best[q, a], 0.0)
 
 
+_SUPPORT_ROWS = 1 << 20
+
+
 def coupling_support(couplings, n_rf: int, n_motors: int) -> np.ndarray:
     """For each coupling, how many other saccades close a commuting square with it.
 
@@ -347,19 +350,25 @@ def coupling_support(couplings, n_rf: int, n_motors: int) -> np.ndarray:
         offset = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         return rows[rep], uniq[np.repeat(s, n) + offset, 2]
 
-    k = np.repeat(np.arange(len(cp)), n_motors)
-    qp = np.tile(np.arange(n_motors), len(cp))
-    keep = qp != cp[k, 0]
-    rows = np.stack([k[keep], qp[keep]], axis=1)  # (coupling, q')
-    rows, d = expand(rows, rows[:, 1], cp[rows[:, 0], 1])  # d in T_q'(a)
-    rows = np.concatenate([rows, d[:, None]], axis=1)
-    rows, c = expand(rows, cp[rows[:, 0], 0], rows[:, 2])  # c in T_q(d)
-    q_, b_ = rows[:, 1], cp[rows[:, 0], 2]
-    want = (q_ * n_rf + b_) * n_rf + c  # is c in T_q'(b)?
-    pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
-    hit = keys[pos] == want
-    closed = np.unique(rows[hit][:, :2], axis=0)  # distinct (coupling, q')
-    return np.bincount(closed[:, 0], minlength=len(cp)).astype(np.int64)
+    def support(first: int, last: int) -> np.ndarray:
+        """The support of couplings first..last-1 (each coupling's squares are its own)."""
+        k = np.repeat(np.arange(first, last), n_motors)
+        qp = np.tile(np.arange(n_motors), last - first)
+        keep = qp != cp[k, 0]
+        rows = np.stack([k[keep], qp[keep]], axis=1)  # (coupling, q')
+        rows, d = expand(rows, rows[:, 1], cp[rows[:, 0], 1])  # d in T_q'(a)
+        rows = np.concatenate([rows, d[:, None]], axis=1)
+        rows, c = expand(rows, cp[rows[:, 0], 0], rows[:, 2])  # c in T_q(d)
+        q_, b_ = rows[:, 1], cp[rows[:, 0], 2]
+        want = (q_ * n_rf + b_) * n_rf + c  # is c in T_q'(b)?
+        pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+        hit = keys[pos] == want
+        closed = np.unique(rows[hit][:, :2], axis=0)  # distinct (coupling, q')
+        return np.bincount(closed[:, 0] - first, minlength=last - first).astype(np.int64)
+
+    # In blocks of about _SUPPORT_ROWS (coupling, q') rows: all K Q at once is gigabytes at 21 x 21.
+    step = max(1, _SUPPORT_ROWS // n_motors)
+    return np.concatenate([support(i, min(i + step, len(cp))) for i in range(0, len(cp), step)])
 
 
 def _mutual_best(cp, w, n_rf, n_motors) -> np.ndarray:

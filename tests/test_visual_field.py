@@ -133,8 +133,18 @@ def test_argmax_couplings_matches_a_loop(rng):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n_rf=st.integers(2, 7), n_motors=st.integers(1, 4), k=st.integers(0, 40))
-def test_coupling_support_matches_brute_force(seed, n_rf, n_motors, k):
+@given(seed=st.integers(0, 2**32 - 1), n_rf=st.integers(2, 7), n_motors=st.integers(1, 4), k=st.integers(0, 40),
+       block_rows=st.sampled_from([1, 3, 17, 1 << 20]))
+def test_coupling_support_matches_brute_force(seed, n_rf, n_motors, k, block_rows):
+    # block_rows: the couplings' squares are found a block at a time (bounded memory at 21 x 21).
+    vf._SUPPORT_ROWS, saved = block_rows, vf._SUPPORT_ROWS
+    try:
+        _check_support(seed, n_rf, n_motors, k)
+    finally:
+        vf._SUPPORT_ROWS = saved
+
+
+def _check_support(seed, n_rf, n_motors, k):
     rng = np.random.default_rng(seed)
     cp = np.stack([rng.integers(0, n_motors, k), rng.integers(0, n_rf, k), rng.integers(0, n_rf, k)], axis=1)
     links = {tuple(c) for c in cp.tolist()}
