@@ -690,7 +690,8 @@ def _information(layout: RetinaLayout, counts: Counter, totals) -> tuple[np.ndar
 def _narrow(table: np.ndarray) -> np.ndarray:
     """The int64 counts as int32 while no cell has passed 2^30 (a quarter of the float64
     bytes), else float32: what the information programs read, the same on any kernel or mesh."""
-    return table.astype(np.int32 if table.max(initial=0) < 2**30 else np.float32)
+    dtype = np.int32 if table.max(initial=0) < 2**30 else np.float32
+    return table if table.dtype == dtype else table.astype(dtype)
 
 
 def _head(x, n: int) -> np.ndarray:
@@ -735,7 +736,7 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
                 statistics.write(q0, jax.tree.map(functools.partial(_head, n=n),
                                                   _block_statistics(narrow, n_states=n_states)))
                 del narrow
-                table = table[:n].astype(dtype)
+                table = np.asarray(table[:n], dtype)  # a view when the slab is int32 already
                 for i, q in enumerate(range(q0, q1)):
                     for a in range(layout.n_rf):
                         for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:

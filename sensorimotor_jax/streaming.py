@@ -247,8 +247,9 @@ def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block
 
     Yields:
       ``(q0, q1, table)`` per slab: its saccades [q0, q1) and their exact counts, a
-      (slab_size, S, S) int64 array whose saccades from ``q1 - q0`` on are zero padding
-      (every slab has the same shape, so nothing downstream recompiles).
+      (slab_size, S, S) array whose saccades from ``q1 - q0`` on are zero padding (every
+      slab has the same shape, so nothing downstream recompiles): int32 while no count has
+      carried past the kernel's low word, else int64 (a third of the bytes in the usual case).
     """
     counts = counter(spool.n_states, spool.slab_size, backend=backend)
     c = None
@@ -261,7 +262,17 @@ def count_slabs(spool: Spool, state: SpoolState, *, backend: str = "auto", block
             c = counts.update(c, part["pre"], part["post"], (part["motor"] - q0).astype(np.int32),
                               weight=part["weight"], validate=False)
         del rec
-        yield q0, q1, counts.total(c)
+        yield q0, q1, _slab_total(counts, c)
+
+
+def _slab_total(counts, c: CountsState) -> np.ndarray:
+    """The exact totals of ``c``: its low words (copied: :func:`_zeroed` reuses them) when nothing
+    carried into the high words, else the int64 :meth:`~sensorimotor_jax.counts.Counter.total`."""
+    high = np.asarray(c.high)
+    if high.any():
+        return counts.total(c)
+    low = np.asarray(c.low)
+    return low.copy() if low is c.low else low
 
 
 def _zeroed(counts, c: CountsState | None) -> CountsState:

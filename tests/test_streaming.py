@@ -67,12 +67,15 @@ def test_slab_counts_match_a_reference_for_any_slab_size(tmp_path, slab_size, ba
     expect = _reference(pre, post, motor, weight.astype(np.int64), n_states, q)
     assert spool.n_seen(state) == int(weight.sum())
     got = np.zeros_like(expect)
-    seen = []
+    seen, tables = [], []
     for q0, q1, table in count_slabs(spool, state, backend=backend):
         assert table.shape == (slab_size, sum(n_states), sum(n_states))
+        assert table.dtype == np.int32  # no count near 2^31: the low words, a third of int64's bytes
         assert not table[q1 - q0 :].any(), "padding saccades of the last slab hold counts"
-        got[q0:q1] = table[: q1 - q0]
+        tables.append(table)  # kept: a later slab must not write into an earlier one's table
         seen.append((q0, q1))
+    for (q0, q1), table in zip(seen, tables, strict=True):
+        got[q0:q1] = table[: q1 - q0]
     assert seen == [(k, min(q, k + slab_size)) for k in range(0, q, slab_size)]
     np.testing.assert_array_equal(got, expect)
 
