@@ -310,7 +310,10 @@ def benjamini_yekutieli(
     With the m tested p-values sorted, ``p_(1) <= ... <= p_(m)``, it rejects the k
     smallest for the largest k with ``p_(k) <= k alpha / (m c(m))``, ``c(m) = sum_{i<=m}
     1/i`` (valid under any dependence between the tests). Same decisions as
-    ``scipy.stats.false_discovery_control(p, method="by") <= alpha``. Jittable.
+    ``scipy.stats.false_discovery_control(p, method="by") <= alpha``, exactly for concrete
+    inputs (float64 thresholds, from :func:`benjamini_yekutieli_cutoff`). Jittable: under
+    tracing the thresholds are in the p-values' float dtype (float32 without x64), which
+    can misjudge a p-value that sits at its threshold.
 
     Args:
       p_values: p-values of any shape, in [0, 1].
@@ -341,6 +344,11 @@ def benjamini_yekutieli(
     mask = jnp.ones(p.shape, bool) if tested is None else jnp.asarray(tested)
     if mask.shape != p.shape or mask.dtype != bool:
         raise ValueError(f"tested must be a bool array of shape {p.shape}; got {mask.dtype} {mask.shape}.")
+    if not any(isinstance(x, jax.core.Tracer) for x in (p_values, tested, alpha)):
+        # Concrete: exactly, in float64 (float32 thresholds misjudge p-values at them once m is large).
+        host, keep = np.asarray(p_values, np.float64), np.asarray(mask)
+        cutoff = benjamini_yekutieli_cutoff(host[keep & (host <= alpha)], int(keep.sum()), alpha=float(alpha))
+        return jnp.asarray(keep & (host <= cutoff))
     return _by(p.ravel(), mask.ravel(), alpha).reshape(p.shape)
 
 

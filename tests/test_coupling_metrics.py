@@ -73,6 +73,22 @@ def test_by_cutoff_refuses_what_cannot_be_candidates():
     assert benjamini_yekutieli_cutoff(np.zeros(0), 5, alpha=0.01) == -np.inf
 
 
+def test_by_is_exact_at_the_threshold_with_millions_of_tests():
+    """p-values sitting at their step-up thresholds, among 2e6 tests: scipy (float64) rejects
+    them all. The float32 thresholds rejected none (and 11 x 11 with every saccade lost 2 of
+    420,766 detections so); the concrete procedure is float64 now."""
+    m, alpha, n_low = 2_000_000, 0.01, 1000
+    k = np.arange(1, n_low + 1)
+    threshold = k * alpha / (m * np.sum(1.0 / np.arange(1, m + 1)))
+    low = threshold.astype(np.float32)
+    low = np.where(low.astype(np.float64) > threshold, np.nextafter(low, np.float32(0)), low)
+    p = np.random.default_rng(0).permutation(
+        np.concatenate([low, np.random.default_rng(1).uniform(0.05, 1, m - n_low).astype(np.float32)]))
+    want = scipy_by(p.astype(np.float64), np.ones(m, bool), alpha)
+    assert want.sum() == n_low
+    np.testing.assert_array_equal(np.asarray(benjamini_yekutieli(p, alpha=alpha)), want)
+
+
 def test_by_by_hand():
     # m = 4, c(4) = 25/12: thresholds k * 0.05 / (4 * 25/12) = 0.006 k.
     p = np.array([[0.005, 0.5], [0.013, 0.0179]])  # 0.005 <= 0.006, 0.013 > 0.012 but 0.0179 <= 0.018
