@@ -204,6 +204,7 @@ def _measure_once(overrides: list[str], *, env_vars: dict | None = None, figures
            "wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,  # ru_maxrss: KiB on Linux
            "disk_mib": disk / 2**20, "counts_zarr_mib": store_bytes / 2**20}
     row.update({f"time_{k}": v for k, v in res["timings"].items()})
+    row.update({f"peak_rss_mib_{k}": v for k, v in res.get("peak_rss_mib", {}).items()})  # peak so far, per stage
     row.update({k: v for k, v in res["metrics"].items()
                 if (k.startswith(METRIC_PREFIXES) or k in METRIC_NAMES) and not isinstance(v, list | dict)})
     return row
