@@ -841,6 +841,28 @@ class _Timer:
         yield
         self.timings[name] = time.perf_counter() - t0
         self.peak_rss_mib[name] = peak_rss_mib()
+        release_free_memory()
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the OS (glibc's ``malloc_trim``; nothing elsewhere).
+
+    Memory a stage freed, on the main thread or a warm-up thread's arena, otherwise stays
+    in this process's resident set, under the next stages' peaks."""
+    global _malloc_trim
+    if _malloc_trim is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            _malloc_trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):  # not glibc
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim = None
 
 
 def peak_rss_mib() -> float:
