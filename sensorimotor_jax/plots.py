@@ -24,6 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
+from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
@@ -176,6 +177,7 @@ def plot_fig3(
     title: str | None = None,
     tick_every: int | None = None,
     sort_rows: bool = False,
+    max_panels: int = 48,
 ) -> Path:
     """The paper's Fig. 3: predictive-model blocks (left) and the MI matrix of every saccade (right).
 
@@ -191,6 +193,9 @@ def plot_fig3(
         mark the first RF of each retina row: 1, 8, 15, ... for 7x7).
       sort_rows: order each block's rows by their most probable column (a coupled block
         then reads as a staircase); state numbers on the row axis are then positions only.
+      max_panels: at most this many MI matrices; past it, that many saccades evenly spaced
+        over the set, the first and the last included (440 panels of 441 x 441 at 21 x 21
+        took minutes and gigabytes to draw, and no one can read them).
 
     Returns:
       ``path`` as a :class:`~pathlib.Path`.
@@ -212,6 +217,11 @@ def plot_fig3(
             raise ValueError(f"block q = {blk[2]} is not a saccade index (0..{n_q - 1}).")
     target = coupled_targets(layout, saccades)
     every = tick_every or layout.grid
+    if not is_integer(max_panels) or max_panels < 1:
+        raise ValueError(f"max_panels must be an integer >= 1; got {max_panels!r}.")
+    shown = np.arange(n_q) if n_q <= max_panels else \
+        np.unique(np.round(np.linspace(0, n_q - 1, int(max_panels))).astype(np.int64))
+    n_all, n_q = n_q, len(shown)
 
     n_rows, n_cols = _grid_shape(n_q)
     panel = 1.9 if n_q <= 8 else 1.45
@@ -253,14 +263,15 @@ def plot_fig3(
             ax.set_axis_off()
             continue
         r, c = divmod(k, n_cols)
-        mim = ax.imshow(mi[k], cmap=_MI_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest")
-        ax.set_title(_motor_label(k), fontsize=8 if n_q <= 8 else 7, pad=2)
+        mim = ax.imshow(mi[shown[k]], cmap=_MI_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax.set_title(_motor_label(shown[k]), fontsize=8 if n_q <= 8 else 7, pad=2)
         last_in_col = k + n_cols >= n_q
         _mi_ticks(ax, n_rf, every, left=c == 0, bottom=last_in_col, fontsize=fs)
     cb = right.colorbar(mim, ax=list(axes.ravel()[:n_q]), shrink=0.8, aspect=40, pad=0.01)
     cb.set_label(r"$I(S^a; S^b\,|\,m_q)$  (rows $a$, columns $b$)", fontsize=7)
     cb.ax.tick_params(labelsize=6)
-    right.suptitle("normalised mutual information per saccade", fontsize=9)
+    right.suptitle("normalised mutual information per saccade" +
+                   (f" ({n_q} of {n_all}, evenly spaced)" if n_q < n_all else ""), fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)

@@ -138,6 +138,22 @@ def test_fig3_writes_png(result8, result_all, tmp_path):
     assert _no_pyplot_figures()
 
 
+def test_fig3_draws_at_most_max_panels_evenly_spaced(result_all, tmp_path, monkeypatch):
+    drawn = []
+    label = plots._motor_label
+    monkeypatch.setattr(plots, "_motor_label", lambda q: drawn.append(int(q)) or label(q))
+    n_q = len(result_all.saccades)
+    plots.plot_fig3(result_all, tmp_path / "five.png", max_panels=5)
+    assert len(drawn) == 5 and drawn[0] == 0 and drawn[-1] == n_q - 1
+    gaps = np.diff(drawn)
+    assert gaps.max() - gaps.min() <= 1  # evenly spaced
+    drawn.clear()
+    plots.plot_fig3(result_all, tmp_path / "all.png", max_panels=n_q)
+    assert drawn == list(range(n_q))
+    with pytest.raises(ValueError, match="max_panels"):
+        plots.plot_fig3(result_all, tmp_path / "bad.png", max_panels=0)
+
+
 def test_fig3_custom_blocks_and_sorting(result8, tmp_path):
     out = plots.plot_fig3(result8, tmp_path / "f.png", blocks=[(12, 11, 0)], sort_rows=True, tick_every=5)
     _read_png(out, 300, 500)
