@@ -51,9 +51,10 @@ __all__ = [
     "slab_memory",
 ]
 
-# Per cell of a slab: the counter's int32 low and high words (8), their int64 totals (8),
-# the int32 table the reductions read (4), and the float32 temporaries of the MI and
-# statistics programs (12, from XLA's memory analysis; benchmarks/NOTES.md v11).
+# Per cell of a slab: the counter's int32 low and high words (8), the int32 copy that
+# count_slabs yields, which the reductions read and the store writes (4; int64 totals, 8,
+# only once a count carried), and the float32 temporaries of the MI and statistics
+# programs (12, from XLA's memory analysis; benchmarks/NOTES.md v11): 32 with room to spare.
 BYTES_PER_CELL = 32
 
 
