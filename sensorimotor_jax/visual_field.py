@@ -438,20 +438,46 @@ def _spectral_fit(cp, w, members, n_motors):
     remap = -np.ones(len(members), np.int64)
     remap[idx] = np.arange(len(idx))
     n, m = len(cp), len(idx)
-    diff = np.zeros((n, m))
-    np.add.at(diff, (np.arange(n), remap[cp[:, 2]]), 1.0)
-    np.add.at(diff, (np.arange(n), remap[cp[:, 1]]), -1.0)
-    group = np.zeros((n, n_motors))
-    group[np.arange(n), cp[:, 0]] = 1.0
-    mass = group.T @ w
-    mean_map = (group.T @ (w[:, None] * diff)) / np.where(mass > 0, mass, 1.0)[:, None]  # (Q, m): v = mean_map @ p
-    resid = diff - group @ mean_map
-    form = resid.T @ (w[:, None] * resid)
+    if 8 * n * (m + n_motors) <= _DENSE_FORM_BYTES:
+        diff = np.zeros((n, m))
+        np.add.at(diff, (np.arange(n), remap[cp[:, 2]]), 1.0)
+        np.add.at(diff, (np.arange(n), remap[cp[:, 1]]), -1.0)
+        group = np.zeros((n, n_motors))
+        group[np.arange(n), cp[:, 0]] = 1.0
+        mass = group.T @ w
+        mean_map = (group.T @ (w[:, None] * diff)) / np.where(mass > 0, mass, 1.0)[:, None]  # (Q, m): v = mean_map @ p
+        resid = diff - group @ mean_map
+        form = resid.T @ (w[:, None] * resid)
+    else:  # the same form from sums over the couplings, in O(m^2 + Q m) memory (not O(n (m + Q)))
+        form = _reduced_form(remap[cp[:, 1]], remap[cp[:, 2]], cp[:, 0], w, m, n_motors)
     basis = np.linalg.qr(np.concatenate([np.ones((m, 1)), np.eye(m)[:, : m - 1]], axis=1))[0][:, 1:]
     _, vec = np.linalg.eigh(basis.T @ form @ basis)
     p = np.zeros((len(members), 2))
     p[idx] = basis @ vec[:, :2] * np.sqrt(m)
     return p
+
+
+_DENSE_FORM_BYTES = 1 << 28  # above this, _spectral_fit's dense (n, m + Q) design is summed sparsely
+
+
+def _reduced_form(a: np.ndarray, b: np.ndarray, q: np.ndarray, w: np.ndarray, m: int, n_motors: int) -> np.ndarray:
+    """The (m, m) quadratic form of :func:`_spectral_fit` with each v_q eliminated, from sums.
+
+    With d_k = e_b - e_a, S_q = sum_{k in q} w_k d_k and mass_q = sum_{k in q} w_k, the form
+    sum_k w_k (d_k - S_q / mass_q)(d_k - S_q / mass_q)^T is D - sum_q S_q S_q^T / mass_q, where
+    D = sum_k w_k d_k d_k^T is the couplings' weighted graph Laplacian. The same numbers as
+    the dense products up to float rounding (their sums run in another order).
+    """
+    s = np.zeros((n_motors, m))
+    np.add.at(s, (q, b), w)
+    np.add.at(s, (q, a), -w)
+    mass = np.bincount(q, w, n_motors)
+    lap = np.zeros((m, m))
+    np.add.at(lap, (a, a), w)
+    np.add.at(lap, (b, b), w)
+    np.add.at(lap, (a, b), -w)
+    np.add.at(lap, (b, a), -w)
+    return lap - s.T @ (s / np.where(mass > 0, mass, 1.0)[:, None])
 
 
 def _frame_pair(v: np.ndarray, known: np.ndarray) -> tuple[int, int] | None:

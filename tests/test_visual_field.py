@@ -207,6 +207,44 @@ def test_structure_map_with_30_percent_wrong_couplings_is_exact():
     assert vf.procrustes_disparity(layout.rf_rowcol, plain) > 0.05
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_rf=st.integers(2, 12), n_motors=st.integers(1, 6), k=st.integers(1, 80))
+def test_reduced_form_from_sums_is_the_dense_form(seed, n_rf, n_motors, k):
+    """What a large spectral fit sums in O(m^2 + Q m) memory: the dense design's form, in a float64 loop."""
+    rng = np.random.default_rng(seed)
+    q, a, b = rng.integers(0, n_motors, k), rng.integers(0, n_rf, k), rng.integers(0, n_rf, k)
+    w = rng.uniform(0, 3, k) * (rng.random(k) > 0.2)
+    d = np.zeros((k, n_rf))
+    for i in range(k):
+        d[i, b[i]] += 1.0
+        d[i, a[i]] -= 1.0
+    want = np.zeros((n_rf, n_rf))
+    for g in range(n_motors):
+        rows = q == g
+        if w[rows].sum() > 0:
+            mean = (w[rows, None] * d[rows]).sum(axis=0) / w[rows].sum()
+            for i in np.flatnonzero(rows):
+                want += w[i] * np.outer(d[i] - mean, d[i] - mean)
+    got = vf._reduced_form(a, b, q, w, n_rf, n_motors)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * max(1.0, np.abs(want).max()))
+
+
+def test_structure_map_from_the_summed_form_is_exact_too(monkeypatch):
+    """Past _DENSE_FORM_BYTES (21 x 21 with every saccade: 1.3 GB of dense design) the seed fit sums its form;
+    the map is as exact, with 30% wrong couplings."""
+    layout = RetinaLayout()
+    cp, sac = true_couplings(layout)
+    bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
+    monkeypatch.setattr(vf, "_DENSE_FORM_BYTES", 0)
+    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    np.testing.assert_array_equal(m.inliers, ~wrong)
+    cp5, sac5 = true_couplings(RetinaLayout(grid=5, rf_size=1, decimation=(1, 1, 1), n_states=(2, 2, 2)), "all")
+    m5 = vf.structure_map(cp5, 25, len(sac5))
+    assert vf.procrustes_disparity(RetinaLayout(grid=5, rf_size=1, decimation=(1, 1, 1),
+                                                n_states=(2, 2, 2)).rf_rowcol, m5.positions) < 1e-9
+
+
 def test_structure_map_refits_a_few_times_however_many_outliers(monkeypatch):
     """The trimmed fit dropped one coupling per refit: 411 refits for the 1083 wrong couplings
     of a 9 x 9 retina with every saccade, more than 10 minutes at 11 x 11. It now drops the worst
