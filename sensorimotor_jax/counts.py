@@ -529,7 +529,9 @@ class Counter:
         """Zero totals."""
         zeros = self._zeros()
         xp = np if isinstance(zeros, np.ndarray) else jnp
-        return CountsState(zeros, xp.zeros_like(zeros), xp.zeros((), xp.int32))
+        # zeros, not zeros_like: NumPy's zeros_like writes every page, while the high words stay
+        # untouched (and so not resident) until a count carries.
+        return CountsState(zeros, xp.zeros(zeros.shape, zeros.dtype), xp.zeros((), xp.int32))
 
     def update(
         self, state: CountsState, pre: Array, post: Array, motor: Array, *, weight: Array | None = None,

@@ -1,5 +1,7 @@
 """transition_counts and the CountsState accumulator against independent NumPy references."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -689,3 +691,23 @@ def test_restore_recovers_the_number_of_saccades(rng):
     c = counter(n_states, q)
     state = c.update(c.init(), pre, post, motor)
     assert c.n_seen(c.restore(c.total(state))) == c.n_seen(state) == 123
+
+
+def _resident_mib() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads Linux's /proc/self/status")
+def test_a_fresh_host_state_is_not_resident_until_counted():
+    """The high words of a host counter's state are written only on a carry, so a new state's
+    pages stay unmapped: 128 MB less under a 15x15 slab's peak (NumPy's zeros_like wrote them)."""
+    from sensorimotor_jax.counts import NumbaCounter
+
+    NumbaCounter((2,), 1).init()  # load the kernel first (numba's own memory)
+    s = 4096  # (2, S, S) int32: 128 MiB per word
+    before = _resident_mib()
+    state = NumbaCounter((s,), 2).init()
+    grown = _resident_mib() - before
+    assert state.high.shape == (2, s, s) and not state.high.any()
+    assert grown < 32, f"a fresh state made {grown:.0f} MiB resident"
