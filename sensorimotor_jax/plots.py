@@ -65,12 +65,23 @@ def _motor_label(q: int) -> str:
     return "m" + str(int(q) + 1).translate(_SUB)
 
 
+class _Float64View:
+    """``x[key]`` in float64, converting only what is read (a float64 copy of the whole (Q, A, A)
+    MI was 685 MB at 21 x 21 with every saccade, twice over for Fig. 3 and Fig. 4)."""
+
+    def __init__(self, x: np.ndarray):
+        self.x, self.shape = x, x.shape
+
+    def __getitem__(self, key):
+        return np.asarray(self.x[key], np.float64)
+
+
 def _result_parts(result):
     """(layout, saccades (Q,2), counts (Q,S,S), mi (Q,A,A)), checked against each other."""
     layout = result.config.layout
     saccades = np.asarray(result.saccades)
     counts = count_table(result.counts, layout.rf_n_states, host=True)
-    mi = np.asarray(result.mutual_information, np.float64)
+    mi = _Float64View(np.asarray(result.mutual_information))
     a, s = layout.n_rf, layout.total_states
     if saccades.ndim != 2 or saccades.shape[1] != 2 or len(saccades) < 1:
         raise ValueError(f"result.saccades must have shape (Q, 2) with Q >= 1; got {saccades.shape}.")
