@@ -86,11 +86,11 @@ def random_transitions(rng, t: int, n_states, n_motors: int, motor_hi: int, chun
 
 def _warm(n_states, n_motors, workdir: Path) -> dict:
     """Compile / load both kernels on tiny input; their first-call times."""
-    from sensorimotor_jax import counts as counts_mod
+    from sensorimotor_jax.counts import counter
     from sensorimotor_jax.streaming import Spool, count_slabs
 
     t0 = time.perf_counter()
-    counts_mod._numba_kernel()  # numba's on-disk cache, or a compile
+    counter((2,), 1, backend="numba").init()  # loads the kernel: numba's on-disk cache, or a compile
     ours = time.perf_counter() - t0
     spool = Spool(workdir / "warm", n_states[:2], 2, 1)
     st = spool.init()

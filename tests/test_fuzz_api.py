@@ -1489,6 +1489,6 @@ def test_every_public_name_is_fuzzed_or_takes_no_arrays():
     assert not stale, f"names no longer public: {sorted(stale)}"
     for name in NO_ARRAYS:  # nothing that takes arrays hides here: classes, constants, or no array parameter
         obj = getattr(sensorimotor_jax, name)  # (a PRNG key is no data array)
-        assert isinstance(obj, type | tuple) or not any(
+        assert isinstance(obj, type | tuple | dict) or not any(
             ("Array" in str(p.annotation) or "ndarray" in str(p.annotation)) and p.name != "key"
             for p in inspect.signature(obj).parameters.values()), name
