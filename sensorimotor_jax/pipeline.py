@@ -790,7 +790,7 @@ def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, s
     The structure map is fitted to the argmax-z coupling of every (q, a) that the coupling
     graph (``graph``, [q, a, b] rows significant under Benjamini-Yekutieli) holds: a (q, a)
     whose content leaves the retina has no partner, and its argmax is noise that the map
-    would otherwise have to trim (thousands of refits at 15 x 15 with every saccade).
+    would otherwise have to trim.
     Without enough of them for a layout, every argmax coupling is used. ``stats.z`` is read
     ``slab`` saccades at a time.
     """

@@ -366,6 +366,20 @@ def coupling_support(couplings, n_rf: int, n_motors: int) -> np.ndarray:
         closed = np.unique(rows[hit][:, :2], axis=0)  # distinct (coupling, q')
         return np.bincount(closed[:, 0] - first, minlength=last - first).astype(np.int64)
 
+    def support_of_maps(first: int, last: int) -> np.ndarray:
+        """:func:`support` when each (q, a) has at most one target: a table lookup per (coupling, q')."""
+        q, a, b = cp[first:last].T
+        d = target[:, a]  # (Q, k): T_q'(a)
+        c = np.where(d >= 0, target[q[None, :], np.maximum(d, 0)], -1)  # T_q(d)
+        closed = (c >= 0) & (target[:, b] == c)
+        closed[q, np.arange(last - first)] = False  # q' != q
+        return closed.sum(axis=0).astype(np.int64)
+
+    if (stop - start).max() <= 1:  # argmax couplings, for one: each (q, a) maps to one RF or none
+        target = np.full(n_motors * n_rf, -1, np.int64)
+        target[head] = uniq[:, 2]
+        target = target.reshape(n_motors, n_rf)
+        support = support_of_maps
     # In blocks of about _SUPPORT_ROWS (coupling, q') rows: all K Q at once is gigabytes at 21 x 21.
     step = max(1, _SUPPORT_ROWS // n_motors)
     return np.concatenate([support(i, min(i + step, len(cp))) for i in range(0, len(cp), step)])
@@ -493,7 +507,7 @@ def _frame_pair(v: np.ndarray, known: np.ndarray) -> tuple[int, int] | None:
     return int(ids[i]), int(ids[j])
 
 
-_MAX_REFITS = 300  # per trimmed fit, after which the placement is kept; the paper's runs need fewer than 30
+_MAX_REFITS = 300  # per trimmed fit, then the placement is kept; paper runs and every-saccade runs need one
 
 
 def _trimmed_fit(cp, w, inl, v, n_rf, n_motors, eps, tau=np.inf):
@@ -636,13 +650,17 @@ def _best_site(pos, wc, p, occupied, tau):
     """
     if len(pos) == 0:
         return None
-    diff = pos[:, None, :] - pos[None, :, :]
-    close = np.einsum("ijk,ijk->ij", diff, diff) < tau * tau
+    dx, dy = (pos[:, None, d] - pos[None, :, d] for d in range(2))
+    close = dx * dx + dy * dy < tau * tau
     score = close.astype(np.float64) @ wc
     best = None
     tied = np.flatnonzero(score >= score.max() * (1 - 1e-12))
     # Ties of the same cluster give the same site: each distinct cluster once, at its first tie.
-    tied = tied[np.sort(np.unique(np.packbits(close[tied], axis=1), axis=0, return_index=True)[1])]
+    rows = close[tied]
+    if (rows == rows[0]).all():  # one cluster (the usual case): no sort of the rows
+        tied = tied[:1]
+    else:
+        tied = tied[np.sort(np.unique(np.packbits(rows, axis=1), axis=0, return_index=True)[1])]
     for i in tied:
         site = pos[close[i]].mean(axis=0)
         free = not np.any(np.linalg.norm(p[occupied] - site, axis=1) < tau)
@@ -760,8 +778,9 @@ def structure_map(couplings, n_rf: int, n_motors: int, weights=None, *, max_roun
     2. From two starts, the seed positions and a single RF (the best-connected seed), rounds
        until the inlier set stops changing: unplaced RFs are placed greedily, best-supported
        first, where most coupling weight agrees (candidates ``p[b] - v_q`` and ``p[a] + v_q``
-       within ``tau``, half the median saccade length; ties go to a site no other RF occupies,
-       as distinct RFs are assumed at distinct places); placed RFs move where more weight
+       within ``tau``: half the median saccade length, but under 3/4 of the shortest saccades,
+       so that a coupling to a neighbour of its true target is not within it; ties go to a site
+       no other RF occupies, as distinct RFs are assumed at distinct places); placed RFs move where more weight
        agrees; inliers are the couplings within ``tau`` on the largest connected component;
        p and v are refitted on them by least squares (two saccade vectors held to fix the
        frame), dropping the coupling of largest studentised residual until every inlier
@@ -773,7 +792,8 @@ def structure_map(couplings, n_rf: int, n_motors: int, weights=None, *, max_roun
     true couplings (the other 6 leave an RF with one true coupling, ambiguous from couplings
     alone: weights such as the MI then decide); on the argmax-z couplings of 10 x 2e4 saccades
     in squares (20% wrong: the (q, a) whose content leaves the retina) and in noise (40%
-    wrong), exact. About 0.1-0.3 s there; 3 s for the 48 saccades of ``"all"``.
+    wrong), exact. On those of 10 x 10^5 saccades in squares with every saccade, exact in one
+    refit at 7 x 7, 9 x 9, 11 x 11 and 21 x 21 (0.2, 0.4, 1.3 and about 40 s).
 
     Args:
       couplings: (K, 3) int rows (q, a, b), e.g. from :func:`argmax_couplings` or a
@@ -819,8 +839,12 @@ def structure_map(couplings, n_rf: int, n_motors: int, weights=None, *, max_roun
     known = np.isfinite(v).all(axis=1)
     if _frame_pair(v, known) is None:
         raise ValueError("the couplings fix no 2-D layout: their saccade vectors are all parallel.")
-    step = float(np.median(np.linalg.norm(v[known], axis=1)))
-    tau, eps = 0.5 * step, 1e-6 * step
+    lengths = np.sort(np.linalg.norm(v[known], axis=1))
+    step = float(np.median(lengths))
+    # A coupling to a neighbour of its true target misses by one RF spacing, which half the median
+    # saccade is not below once there are long saccades (every saccade: several spacings), so tau
+    # is also held under the fourth shortest saccade (a square grid's four nearest moves).
+    tau, eps = min(0.5 * step, 0.75 * float(lengths[min(3, len(lengths) - 1)])), 1e-6 * step
     degree = np.bincount(cp[seed, 1], w[seed], n_rf) + np.bincount(cp[seed, 2], w[seed], n_rf)
     core = np.zeros(n_rf, bool)
     core[np.argmax(degree)] = True

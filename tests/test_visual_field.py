@@ -132,21 +132,25 @@ def test_argmax_couplings_matches_a_loop(rng):
         vf.argmax_couplings(score[0])
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n_rf=st.integers(2, 7), n_motors=st.integers(1, 4), k=st.integers(0, 40),
-       block_rows=st.sampled_from([1, 3, 17, 1 << 20]))
-def test_coupling_support_matches_brute_force(seed, n_rf, n_motors, k, block_rows):
+       block_rows=st.sampled_from([1, 3, 17, 1 << 20]), one_target=st.booleans())
+def test_coupling_support_matches_brute_force(seed, n_rf, n_motors, k, block_rows, one_target):
     # block_rows: the couplings' squares are found a block at a time (bounded memory at 21 x 21).
+    # one_target: each (q, a) has at most one target (argmax couplings), which a table lookup serves.
     vf._SUPPORT_ROWS, saved = block_rows, vf._SUPPORT_ROWS
     try:
-        _check_support(seed, n_rf, n_motors, k)
+        _check_support(seed, n_rf, n_motors, k, one_target)
     finally:
         vf._SUPPORT_ROWS = saved
 
 
-def _check_support(seed, n_rf, n_motors, k):
+def _check_support(seed, n_rf, n_motors, k, one_target=False):
     rng = np.random.default_rng(seed)
     cp = np.stack([rng.integers(0, n_motors, k), rng.integers(0, n_rf, k), rng.integers(0, n_rf, k)], axis=1)
+    if one_target:  # keep one target per (q, a), and repeat some rows (duplicates are allowed)
+        cp = cp[np.unique(cp[:, :2], axis=0, return_index=True)[1]]
+        cp = np.concatenate([cp, cp[: len(cp) // 3]])
     links = {tuple(c) for c in cp.tolist()}
 
     def targets(q, a):
@@ -259,6 +263,75 @@ def test_structure_map_refits_a_few_times_however_many_outliers(monkeypatch):
     assert len(calls) < 60, f"{len(calls)} refits for {wrong.sum()} wrong couplings"
     np.testing.assert_array_equal(m.inliers, ~wrong)
     assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
+
+
+def _best_site_loop(pos, wc, p, occupied, tau):
+    """_best_site in plain loops: each candidate's cluster (within tau) and its weight; of the heaviest, the first
+    whose site is free of the occupied RFs, else the first."""
+    if len(pos) == 0:
+        return None
+    members = [[j for j in range(len(pos)) if math.dist(pos[i], pos[j]) < tau] for i in range(len(pos))]
+    score = [math.fsum(wc[j] for j in m) for m in members]
+    best = None
+    for i in range(len(pos)):
+        if score[i] >= max(score) * (1 - 1e-12):
+            site = pos[members[i]].mean(axis=0)
+            key = (score[i], all(math.dist(p[o], site) >= tau for o in np.flatnonzero(occupied)))
+            if best is None or key > best[0]:
+                best = (key, site)
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(0, 30), n_sites=st.integers(1, 4), spread=st.sampled_from([0.0,
+       1e-9, 0.3]))
+def test_best_site_matches_a_loop(seed, k, n_sites, spread):
+    """Candidates in a few clusters (exact, tight or loose), weights of a few exact values (ties between clusters)."""
+    rng = np.random.default_rng(seed)
+    sites = rng.permutation(16)[:n_sites, None] // [4, 1] % 4 * 1.0  # distinct sites of a 4 x 4 grid
+    if rng.random() < 0.5:  # clusters of equal weight: the tie goes to the first free site
+        pos, wc = np.repeat(sites, k // n_sites + 1, axis=0), np.ones(n_sites * (k // n_sites + 1))
+    else:
+        pos, wc = sites[rng.integers(0, n_sites, k)], rng.choice([0.5, 1.0, 2.0], k)  # sums exact in any order
+    pos = pos + spread * rng.standard_normal(pos.shape)
+    p = np.concatenate([sites[:2], rng.integers(0, 4, (6 - len(sites[:2]), 2))]).astype(float)
+    occupied = rng.random(6) < 0.5
+    got, want = vf._best_site(pos, wc, p, occupied, 0.6), _best_site_loop(pos, wc, p, occupied, 0.6)
+    if want is None:
+        assert got is None
+    else:
+        assert got[0] == want[0]
+        np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-12)
+
+
+def near_miss(cp, layout, frac, rng):
+    """Move the target of a fraction of the couplings to a grid neighbour of it (not the source): (couplings, wrong)."""
+    out, wrong = cp.copy(), np.zeros(len(cp), bool)
+    rc, g = layout.rf_rowcol, layout.grid
+    for i in np.flatnonzero(rng.random(len(cp)) < frac):
+        r, c = rc[cp[i, 2]] + [(0, 1), (1, 0), (0, -1), (-1, 0)][rng.integers(4)]
+        if 0 <= r < g and 0 <= c < g and r * g + c != cp[i, 1]:
+            out[i, 2], wrong[i] = r * g + c, True
+    return out, wrong
+
+
+@pytest.mark.parametrize("grid", [9, 11])
+def test_structure_map_with_every_saccade_drops_near_misses_at_once(grid, monkeypatch):
+    """With every saccade the median saccade spans several RFs. Half of it (the old tolerance) let a coupling to a
+    neighbour of its true target count as agreeing, the trimmed fit then spent its 300 refits on them, and the map
+    of 9 x 9 and larger retinas with every saccade was the placement only (disparity 1e-2 at 11 x 11, 150 s of the
+    21 x 21 run). The tolerance is held under the shortest saccades, and one refit is exact."""
+    layout = RetinaLayout(grid=grid, rf_size=1, decimation=(1,) * ((grid + 1) // 2), n_states=(2,) * ((grid + 1) // 2))
+    cp, sac = true_couplings(layout, "all")
+    bad, wrong = near_miss(cp, layout, 0.3, np.random.default_rng(grid))
+    assert 0.2 < wrong.mean() < 0.3
+    calls = []
+    pinv = vf._gram_pinv  # one call per refit
+    monkeypatch.setattr(vf, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
+    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    np.testing.assert_array_equal(m.inliers, ~wrong)
+    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-20
+    assert len(calls) <= 8, f"{len(calls)} refits"
 
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
@@ -505,12 +578,12 @@ def test_the_gram_inverse_gives_the_pseudo_inverse_fit(rng):
 
 
 def test_structure_map_within_a_refit_budget_keeps_its_placement(monkeypatch):
-    """When no exact subset is found within the refit budget (thousands of refits at 15 x 15
-    with every saccade), the map is the consensus placement: close, not exact, and no error."""
+    """When no exact subset is found within the refit budget (here none at all), the map is the
+    consensus placement: close, not exact, and no error."""
     layout = RetinaLayout(grid=7, rf_size=1, decimation=(1,) * 4, n_states=(2,) * 4)
     cp, sac = true_couplings(layout, "all")
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
-    monkeypatch.setattr(vf, "_MAX_REFITS", 1)
+    monkeypatch.setattr(vf, "_MAX_REFITS", 0)
     m = vf.structure_map(bad, layout.n_rf, len(sac))
     assert m.placed.all() and m.inliers.sum() < (~wrong).sum()  # the fit gave up: fewer inliers
     assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 0.05
