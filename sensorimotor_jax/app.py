@@ -49,7 +49,7 @@ from omegaconf.errors import MissingMandatoryValue
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, load_checkpoint
-from sensorimotor_jax.model_file import Model, atomic_write, leftover_temporaries, save_model
+from sensorimotor_jax.model_file import Model, atomic_write_json, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
@@ -321,8 +321,7 @@ def save_results(
     if t_start is not None:
         timings["total"] = time.perf_counter() - t_start
     if write:
-        text = json.dumps(payload, indent=2).encode()
-        atomic_write(out_dir / "results.json", lambda f: f.write(text))
+        atomic_write_json(out_dir / "results.json", payload)  # streamed: the whole text was 0.85 GB at 21x21
     return payload
 
 

@@ -20,6 +20,7 @@ file has none of them: its store is checked for valid counts only.
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import threading
@@ -36,7 +37,7 @@ from sensorimotor_jax.sensor import Sensor
 
 __all__ = [
     "FORMAT_VERSION", "Model", "save_model", "load_model", "ModelFileError", "FileWriteError", "leftover_temporaries",
-    "atomic_savez", "atomic_write",
+    "atomic_savez", "atomic_write", "atomic_write_json",
 ]
 
 FORMAT_VERSION = 3
@@ -148,6 +149,34 @@ def atomic_savez(path: str | os.PathLike, arrays: dict) -> Path:
         or a read-only directory.
     """
     return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+_JSON_PIECE = 1 << 16  # characters joined per write (each fragment is a ~50-byte str)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> Path:
+    """``json.dumps(obj, indent=indent)`` (UTF-8) to ``path``, atomically (:func:`atomic_write`),
+    streamed in pieces of 64 Ki characters: the bytes are the same, but the whole text (and its
+    millions of fragments: 0.85 GB for a 110 MB results.json) is never held in memory.
+
+    Returns:
+      The path written.
+
+    Raises:
+      TypeError, ValueError: ``obj`` is not JSON-serialisable (as ``json.dumps``); ``path`` is unchanged.
+      FileWriteError: see :func:`atomic_write`.
+    """
+    def write(f: BinaryIO) -> None:
+        pieces, size = [], 0
+        for chunk in json.JSONEncoder(indent=indent).iterencode(obj):
+            pieces.append(chunk)
+            size += len(chunk)
+            if size >= _JSON_PIECE:
+                f.write("".join(pieces).encode())
+                pieces, size = [], 0
+        f.write("".join(pieces).encode())
+
+    return atomic_write(path, write)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:

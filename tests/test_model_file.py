@@ -2,6 +2,8 @@
 
 import errno
 import io
+import json
+import math
 import os
 import struct
 import threading
@@ -10,6 +12,8 @@ import zipfile
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sensorimotor_jax import RetinaLayout, init_sensor, saccade_set
 from sensorimotor_jax import model_file as mf
@@ -19,6 +23,7 @@ from sensorimotor_jax.model_file import (
     Model,
     ModelFileError,
     atomic_savez,
+    atomic_write_json,
     load_model,
     save_model,
 )
@@ -420,3 +425,52 @@ def test_leftover_temporaries_are_what_atomic_savez_writes(tmp_path, monkeypatch
     model_file.atomic_savez(tmp_path / "model.npz", {"x": np.zeros(3)})
     assert len(kept) == 1 and kept[0].exists()
     assert model_file.leftover_temporaries(tmp_path) == kept
+
+
+# ------------------------------------------------------------------ issue 21: results.json streamed
+_JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=5) | st.tuples(inner, inner)
+    | st.dictionaries(st.text(max_size=4) | st.integers(-5, 5) | st.none() | st.booleans() | st.floats(0, 2),
+                      inner, max_size=5),
+    max_leaves=40)
+
+
+@settings(max_examples=150, deadline=None)
+@given(obj=_JSON_VALUES, piece=st.sampled_from([1, 3, 64, 1 << 16]), indent=st.sampled_from([2, None, 0]))
+def test_atomic_write_json_writes_json_dumps_byte_for_byte(obj, piece, indent, tmp_path_factory):
+    """Whatever the piece boundaries: NaN, infinities, None, big ints, non-ASCII text, non-string keys, nesting."""
+    path = tmp_path_factory.mktemp("json") / "results.json"
+    old = mf._JSON_PIECE
+    mf._JSON_PIECE = piece
+    try:
+        atomic_write_json(path, obj, indent=indent)
+    finally:
+        mf._JSON_PIECE = old
+    assert path.read_bytes() == json.dumps(obj, indent=indent).encode()
+
+
+def test_atomic_write_json_holds_only_a_piece_of_the_text(tmp_path, rng):
+    """A results.json-like payload of 80k [q, a, b] rows (3 MB of text): json.dumps(indent=2) held its
+    ~0.5M fragments (~30 MB) and the text; the writer holds a piece."""
+    rows = rng.integers(0, 441, (80_000, 3)).tolist()
+    payload = {"metrics": {"x": math.nan, "y": None, "n": 3}, "coupling_graph": rows, "env": "squares"}
+    expected = json.dumps(payload, indent=2).encode()
+    tracemalloc.start()
+    try:
+        atomic_write_json(tmp_path / "results.json", payload)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert (tmp_path / "results.json").read_bytes() == expected
+    assert peak < len(expected) / 2, f"peak {peak / 2**20:.1f} MiB for {len(expected) / 2**20:.1f} MiB of text"
+
+
+def test_atomic_write_json_of_a_bad_payload_leaves_the_file(tmp_path):
+    """json.dumps's TypeError, raised mid-stream, leaves the previous file and no temporary file."""
+    path = atomic_write_json(tmp_path / "results.json", {"a": 1})
+    with pytest.raises(TypeError, match="not JSON serializable"):
+        atomic_write_json(path, {"a": [1.0] * 100_000 + [object()]})
+    assert path.read_bytes() == b'{\n  "a": 1\n}'
+    assert mf.leftover_temporaries(tmp_path) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
