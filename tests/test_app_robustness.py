@@ -525,3 +525,45 @@ def test_an_unknown_generator_key_is_one_error_line_from_the_cli(tmp_path):
         assert proc.returncode == 2, (key, proc.returncode, proc.stderr[-2000:])
         assert len(lines) == 1 and f"env.generator.{key}:" in lines[0] and "noise_environment" in lines[0], lines
         assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+# ------------------------------------------------------------------ issue 21: what save_results holds
+def test_save_results_does_not_hold_results_json_whole(compose_cfg, tmp_path):
+    """results.json is json.dumps(payload, indent=2) byte for byte, but never held whole: at 21x21 with every
+    saccade its 2.5M coupling rows (112 MB of text, ~10^7 fragments) added 0.85 GB to the run's peak."""
+    import math
+    import tracemalloc
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sensorimotor_jax.app import save_results
+    from sensorimotor_jax.pipeline import RunOptions, RunResult
+    from sensorimotor_jax.sensor import Sensor
+
+    rng = np.random.default_rng(21)
+    lay = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
+    sac = saccade_set(lay, "layer1")
+    s, r = lay.total_states, lay.size_px
+    protos = tuple(rng.random((len(lay.rfs_of_layer[i]), lay.n_states[i], lay.layer_dim(i))).astype(np.float32)
+                   for i in range(lay.n_layers))
+    perm = tuple(np.stack([rng.permutation(lay.layer_dim(i)) for _ in lay.rfs_of_layer[i]]).astype(np.int32)
+                 for i in range(lay.n_layers))
+    sensor = Sensor(rng.random((r, r)).astype(np.float32), rng.random((r, r)).astype(np.float32), perm)
+    graph = rng.integers(0, lay.n_rf, (80_000, 3)).tolist()
+    result = RunResult(ExperimentConfig(layout=lay, saccades="layer1"), sac, sensor, protos,
+                       rng.integers(0, 100, (len(sac), s, s)), rng.random((len(sac), lay.n_rf, lay.n_rf),
+                                                                          np.float32),
+                       None, {"structure_recovery": 1.0, "nan": math.nan, "none": None}, {"counting": 1.5},
+                       SimpleNamespace(names=["e0", "é1"]), options=RunOptions(), coupling_graph=graph)
+    cfg = compose_cfg(["+experiment=tiny", "env=squares_small"])
+    tracemalloc.start()
+    try:
+        payload = save_results(result, cfg, tmp_path, figures=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    text = json.dumps(payload, indent=2).encode()
+    assert (tmp_path / "results.json").read_bytes() == text
+    assert payload["coupling_graph"] is graph and (tmp_path / "model.npz").exists()
+    assert peak < len(text) / 2, f"peaked at {peak / 2**20:.1f} MiB for {len(text) / 2**20:.1f} MiB of JSON"
