@@ -5,7 +5,9 @@ counts store, ``.hydra/config.yaml``; read only, nothing is written there), then
 fresh high-water mark (``/proc/self/clear_refs``), the peak RSS above the RSS before it of: the model
 file, each figure, results.json, and the whole ``save_results`` (the model on its thread beside the
 figures). The visual-field maps are not saved by a run: noisy true RF positions stand in (the figure
-is (A, 2) points).
+is (A, 2) points). A run's figures read the blocks it kept in memory; the store does not hold them, so
+by default any block read is random counts of its shape (``--counts store`` reads the store: one
+saccade's whole chunk per block, minutes for Fig. 4 at 21x21).
 
     PYTHONPATH=$PWD python benchmarks/save_results_memory.py /work/wt/r21/t21b [--only json,model,...]
 """
@@ -13,6 +15,7 @@ is (A, 2) points).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import tempfile
@@ -35,6 +38,7 @@ def measure(name: str, fn) -> tuple[float, float]:
     """Run ``fn()``; print and return (peak RSS above the RSS before, seconds)."""
     from sensorimotor_jax.pipeline import release_free_memory
 
+    gc.collect()  # an earlier step's garbage (a figure's reference cycles) is not this one's
     release_free_memory()
     Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS
     base = _status("VmRSS")
@@ -46,7 +50,22 @@ def measure(name: str, fn) -> tuple[float, float]:
     return added, seconds
 
 
-def load_run(run_dir: Path):
+class _KeptBlocks:
+    """A (Q, S, S) int32 array-like whose every read is fresh random counts of the shape read: what
+    a run's kept blocks cost the figures (no chunk of the store is read); ``store.root``: the store's path."""
+
+    def __init__(self, shape, root: Path):
+        self.shape, self.dtype = tuple(shape), np.dtype(np.int32)
+        self.store = SimpleNamespace(root=str(root))
+        self._rng = np.random.default_rng(0)
+
+    def __getitem__(self, key):
+        key = key if isinstance(key, tuple) else (key,)
+        dims = [len(range(*k.indices(n))) for k, n in zip(key, self.shape) if isinstance(k, slice)]
+        return self._rng.integers(0, 1000, dims + list(self.shape[len(key):]), dtype=np.int32)
+
+
+def load_run(run_dir: Path, store: bool = False):
     """(RunResult, cfg, results.json payload) of a finished streamed run in ``run_dir``."""
     import zarr
     from omegaconf import OmegaConf
@@ -67,8 +86,10 @@ def load_run(run_dir: Path):
         sensor = Sensor(z["alpha"], z["beta"], tuple(z[f"perm_{i}"] for i in range(n_layers)))
         prototypes = tuple(z[f"prototypes_{i}"] for i in range(n_layers))
         saccades, mi = z["saccades"], z["mutual_information"]
-    counts = StreamedCounts(zarr.open_array(str(run_dir / "counts.zarr"), mode="r"), layout.rf_n_states,
-                            record=record)
+    array = zarr.open_array(str(run_dir / "counts.zarr"), mode="r")
+    if not store:
+        array = _KeptBlocks(array.shape, run_dir / "counts.zarr")
+    counts = StreamedCounts(array, layout.rf_n_states, record=record)
     rng = np.random.default_rng(0)
     true = np.asarray(layout.rf_rowcol, np.float64)
     maps = {f"{name}_map": SimpleNamespace(positions=true + rng.normal(0.0, 0.05, true.shape))
@@ -87,6 +108,8 @@ def main(argv=None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--only", default="model,fig3,fig4,features,maps,json,save_results",
                         help="comma-separated steps")
+    parser.add_argument("--counts", choices=("kept", "store"), default="kept",
+                        help="blocks read by the figures: random (as if kept in memory), or from the store")
     args = parser.parse_args(argv)
     steps = args.only.split(",")
 
@@ -94,7 +117,7 @@ def main(argv=None) -> int:
     from sensorimotor_jax.feature_plots import plot_feature_matches
     from sensorimotor_jax.model_file import Model, atomic_write, atomic_write_json, save_model
 
-    result, cfg, payload = load_run(args.run_dir)
+    result, cfg, payload = load_run(args.run_dir, store=args.counts == "store")
     print(f"loaded {args.run_dir}: MI {result.mutual_information.shape}, "
           f"{len(result.coupling_graph)} coupling rows; RSS {_status('VmRSS'):.0f} MiB", flush=True)
     with tempfile.TemporaryDirectory(prefix="save_results_memory-") as tmp:
