@@ -10,6 +10,11 @@ by default any block read is random counts of its shape (``--counts store`` read
 saccade's whole chunk per block, minutes for Fig. 4 at 21x21).
 
     PYTHONPATH=$PWD python benchmarks/save_results_memory.py /work/wt/r21/t21b [--only json,model,...]
+
+At 21x21 with every saccade (MI 342 MB, 2.5M coupling rows, results.json 112 MB), 2 shared cores: model
++16 MiB, fig3 +190, fig4 +205 (~10^4 artists), features and maps +15 each; results.json +846 MiB by
+``json.dumps(indent=2).encode()`` (step json_dumps), +1 by ``atomic_write_json`` (step json); the whole
+``save_results`` +1109 MiB before, +249 after.
 """
 
 from __future__ import annotations
