@@ -201,10 +201,13 @@ def _measure_once(overrides: list[str], *, env_vars: dict | None = None, figures
            "streamed": streamed is not None,
            "n_slabs": int(streamed.group(1)) if streamed else 1,
            "slab_size": int(streamed.group(2)) if streamed else q,
-           "wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,  # ru_maxrss: KiB on Linux
+           # ru_maxrss (KiB on Linux) misses the peaks before the child's last reset of its high-water
+           # mark (each stage resets it: pipeline.reset_peak_rss); results.json's peaks so far hold them.
+           "wall_s": wall, "peak_rss_mib": max([usage.ru_maxrss / 1024.0, *res.get("peak_rss_mib", {}).values()]),
            "disk_mib": disk / 2**20, "counts_zarr_mib": store_bytes / 2**20}
     row.update({f"time_{k}": v for k, v in res["timings"].items()})
     row.update({f"peak_rss_mib_{k}": v for k, v in res.get("peak_rss_mib", {}).items()})  # peak so far, per stage
+    row.update({f"stage_peak_rss_mib_{k}": v for k, v in res.get("stage_peak_rss_mib", {}).items()})  # its own
     row.update({k: v for k, v in res["metrics"].items()
                 if (k.startswith(METRIC_PREFIXES) or k in METRIC_NAMES) and not isinstance(v, list | dict)})
     return row

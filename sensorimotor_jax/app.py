@@ -280,7 +280,9 @@ def save_results(
         timings = dict(result.timings)
         if figures and write:
             from sensorimotor_jax import plots
+            from sensorimotor_jax.pipeline import reset_peak_rss
 
+            exact = reset_peak_rss()  # the figures' own peak, as the pipeline's stages
             t0 = time.perf_counter()
             where = f" ({world['path']})" if world["path"] is not None else ""
             plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment{where}")
@@ -294,10 +296,12 @@ def save_results(
         if saved is not None:
             saved.result()
     peaks = dict(result.peak_rss_mib or {})
+    stage_peaks = dict(result.stage_peak_rss_mib or {})
     if figures and write:
-        from sensorimotor_jax.pipeline import peak_rss_mib
+        from sensorimotor_jax.pipeline import peak_rss_since_reset_mib, peak_rss_mib
 
         peaks["figures"] = peak_rss_mib()
+        stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peaks["figures"]
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,
@@ -305,6 +309,7 @@ def save_results(
         else result.grounding["feature_matches"].summary["per_layer_pair"],
         "timings": timings,
         "peak_rss_mib": peaks,
+        "stage_peak_rss_mib": stage_peaks,
         "env": str(cfg.env.name),
         "world": world,
         "seed": int(cfg.seed),

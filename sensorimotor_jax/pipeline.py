@@ -142,6 +142,9 @@ class RunResult(NamedTuple):
       :mod:`~sensorimotor_jax.visual_field`).
     peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
       the stage where it grows is where the run's peak was.
+    stage_peak_rss_mib: per stage, the process's peak resident memory (MiB) during that stage
+      alone (its high-water mark reset at the stage's start, :func:`reset_peak_rss`; off Linux,
+      the peak so far), what :func:`estimate_stage_memory` predicts above the run's start.
     """
 
     config: ExperimentConfig
@@ -159,6 +162,7 @@ class RunResult(NamedTuple):
     coupling_graph: list = None
     grounding: dict = None
     peak_rss_mib: dict = None
+    stage_peak_rss_mib: dict = None
 
 
 def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
@@ -828,19 +832,24 @@ def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi,
 
 
 class _Timer:
-    """``with timer("stage"):`` records the stage's wall time and the peak memory so far; stages
-    never overlap."""
+    """``with timer("stage"):`` records the stage's wall time, the process's peak memory so far
+    (``peak_rss_mib``) and the stage's own peak (``stage_peak_rss_mib``: the high-water mark is
+    reset at the stage's start, see :func:`reset_peak_rss`); stages never overlap."""
 
     def __init__(self):
         self.timings: dict[str, float] = {}
         self.peak_rss_mib: dict[str, float] = {}
+        self.stage_peak_rss_mib: dict[str, float] = {}
 
     @contextlib.contextmanager
     def __call__(self, name: str):
+        exact = reset_peak_rss()
         t0 = time.perf_counter()
         yield
         self.timings[name] = time.perf_counter() - t0
         self.peak_rss_mib[name] = peak_rss_mib()
+        # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
+        self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
         release_free_memory()
 
 
@@ -863,15 +872,53 @@ def release_free_memory() -> None:
 
 
 _malloc_trim = None
+_peak_before_reset_mib = 0.0  # the high-water mark at the last reset_peak_rss, so that peak_rss_mib never falls
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes on macOS)."""
+def peak_rss_since_reset_mib() -> float:
+    """The high-water mark of this process's resident set since it was last reset (MiB):
+    ``VmHWM`` on Linux (``getrusage`` also keeps the peaks of threads that have exited),
+    else ``getrusage``."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**10  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return _rusage_peak_mib()
+
+
+def _rusage_peak_mib() -> float:
     import resource
     import sys
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes
+    on macOS), including the peaks before any :func:`reset_peak_rss`."""
+    return max(_rusage_peak_mib(), _peak_before_reset_mib)
+
+
+def reset_peak_rss() -> bool:
+    """Reset the kernel's high-water mark of this process's resident set to its current size
+    (Linux: "5" into ``/proc/self/clear_refs``), remembering the peak so far for
+    :func:`peak_rss_mib`; whether it could (False elsewhere: nothing changes).
+
+    The kernel's mark (``VmHWM``, ``getrusage``'s ``ru_maxrss``, also what a parent reads of
+    this process with ``RUSAGE_CHILDREN``) then holds only the peak since the reset."""
+    global _peak_before_reset_mib
+    peak = peak_rss_mib()
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return False
+    _peak_before_reset_mib = peak
+    return True
 
 
 def run(
@@ -1025,4 +1072,4 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
     return RunResult(config, setup.saccades, setup.sensor, host_centroids(), counts, mi, trials, metrics, timings,
                      setup.envs, options, stats, coupling_graph,
                      {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps},
-                     timed.peak_rss_mib)
+                     timed.peak_rss_mib, timed.stage_peak_rss_mib)
