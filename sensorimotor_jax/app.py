@@ -298,7 +298,7 @@ def save_results(
     peaks = dict(result.peak_rss_mib or {})
     stage_peaks = dict(result.stage_peak_rss_mib or {})
     if figures and write:
-        from sensorimotor_jax.pipeline import peak_rss_since_reset_mib, peak_rss_mib
+        from sensorimotor_jax.pipeline import peak_rss_mib, peak_rss_since_reset_mib
 
         peaks["figures"] = peak_rss_mib()
         stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peaks["figures"]

@@ -38,6 +38,7 @@ from sensorimotor_jax.exploration import (
     fixation_states,
     position_bounds,
     sample_views,
+    use_state_map,
 )
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
@@ -56,8 +57,9 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
-    "check_distinct_samples", "check_views", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
-    "explored_environments",
+    "check_distinct_samples", "check_views", "estimate_memory", "estimate_stage_memory", "memory_budget",
+    "saccade_shifts_px", "explored_images", "explored_environments", "peak_rss_mib", "peak_rss_since_reset_mib",
+    "reset_peak_rss", "release_free_memory",
 ]
 
 
@@ -246,6 +248,104 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
         # metrics' (K, n_trials) bool masks; two K-long lists of floats in the results.
         "search.max_saccades": 16 * trials * k + 128 * k,
     }
+
+
+# Calibrated: the bytes per byte of sensed view (4 (d + S), as in estimate_memory) that a stage's
+# sensing program holds at its peak, and the counting's bytes per cell of a slab; fitted to the
+# stages' measured peaks (7x7 retina, every saccade, two configs; benchmarks/NOTES.md v17).
+_VIEW_FACTOR = {"state_map": 0.56, "sensed": 1.0, "search": 0.82, "fixations": 0.82}
+# Per slab cell: the counter's int32 low words (its high words stay unwritten), the int32 copy that
+# count_slabs yields, the store writer's copy of the last slab in flight, the MI and statistics
+# programs' temporaries: 28 measured (streaming.BYTES_PER_CELL, 32, bounds it).
+_SLAB_BYTES_PER_CELL = 28
+
+
+def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
+                          options: RunOptions | None = None) -> dict[str, int]:
+    """A prediction of each stage's peak resident memory, in bytes ABOVE the process's resident
+    memory when the run starts (its programs already compiled: compiling is not counted), by
+    stage name as in ``RunResult.timings`` and ``RunResult.stage_peak_rss_mib``.
+
+    Every term comes from the shapes: A RFs, Q saccades, S states, the sensory dimension d
+    (a sensed view costs ``4 (d + S)`` bytes, as in :func:`estimate_memory`), the slab's rows
+    (:func:`table_rows`), the chunk, the K-means samples, the trials, the fixations and the
+    environments' size. What a stage keeps for the later ones (the (Q, A, A) float32 NMI and,
+    streamed, the kept int32 blocks; for one table, the int64 counts and the nine (Q, A, A)
+    statistics fields) is counted in every stage from the one that makes it. The sensing
+    programs' bytes per view and the counting's bytes per slab cell are calibrated
+    (``_VIEW_FACTOR``, ``_SLAB_BYTES_PER_CELL``); the rest is counted array by array. Unlike
+    :func:`estimate_memory` (an upper bound of the largest allocations, to refuse a run that
+    cannot fit), this is a prediction: tests/test_stage_memory.py checks it within 25% of the
+    measured peaks of a streamed run (with state maps; the sensing driver's term is not calibrated).
+
+    Args:
+      config, env_shape, options: as :func:`estimate_memory` (one device).
+
+    Returns:
+      ``{stage: bytes}`` for ``environments``, ``kmeans``, ``exploration``, ``information``,
+      ``search`` and ``grounding``.
+    """
+    lay = config.layout
+    options = RunOptions() if options is None else options
+    world = as_world(config.environment)
+    if env_shape is None:
+        env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
+    h, w = (int(n) for n in env_shape[:2])
+    n_env, n_rf = int(config.n_environments), lay.n_rf
+    saccades = saccade_set(lay, config.saccades)
+    q, s = len(saccades), lay.total_states
+    n_states = np.asarray(lay.rf_n_states, np.int64)
+    layers = range(lay.n_layers)
+    a_l = [len(lay.rfs_of_layer[layer]) for layer in layers]
+    d_l = [lay.layer_dim(layer) for layer in layers]
+    dims = sum(a * d for a, d in zip(a_l, d_l))
+    view = 4 * (dims + s)
+    chunk = min(int(config.chunk_size), int(config.n_saccades))
+    rows = table_rows(config, options)
+
+    environments = (n_env if getattr(world, "in_memory", True) else 2) * h * w + \
+        _generator_memory(config.environment, n_env, h, w)
+    # K-means: the float32 samples; beside them, while K-means computes (one RF at a time: its
+    # samples' and distances' float32 temporaries), the samples check's float64 copy of a layer
+    # with its (A_l, n) float64 projection and sorted copy (check_distinct_samples).
+    n = int(config.kmeans_samples)
+    kmeans = n * (4 * dims + max(8 * a * d + 16 * a for a, d in zip(a_l, d_l))
+                  + 4 * max(d + k for d, k in zip(d_l, lay.n_states)))
+    # Exploration with state maps: a block of sensed views (the map's positions in equal blocks
+    # of at most chunk_size), the (ph, pw, A) int32 map and its int16 copy, the previous
+    # environment's map, the (Q, ph, pw) int32 histogram, and its distinct (saccade, position)
+    # pairs' int16 states and spool records. Sensing: two chunks of two views each in flight.
+    ph, pw = max(h - lay.size_px + 1, 0), max(w - lay.size_px + 1, 0)
+    mapped = options.state_map if options.state_map is not None else \
+        getattr(world, "state_maps", True) and use_state_map(int(config.n_saccades), (h, w), lay)
+    if mapped:
+        n_pos = ph * pw
+        block = -(-n_pos // -(-n_pos // chunk)) if n_pos else 0
+        pairs = min(int(config.n_saccades), q * n_pos)
+        exploration = _VIEW_FACTOR["state_map"] * block * view + (4 + 2 + 2) * n_pos * n_rf + 4 * q * n_pos + \
+            pairs * (2 * 2 * n_rf + 4 * 8 + 2 * n_rf + 8)
+    else:
+        exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view
+    # What the information stage keeps: the (Q, A, A) float32 NMI and, streamed, per (q, a) the
+    # int32 (a, a), (a, target) and (a, argmax-MI) blocks: the argmax taken as the target where
+    # the content stays on the retina, else as an RF of the mean number of states.
+    mi = 4 * q * n_rf**2
+    if rows < q:
+        target = coupled_targets(lay, saccades)
+        on = (target >= 0) & (target != np.arange(n_rf))
+        partner = np.where(on, n_states[np.maximum(target, 0)], n_states.mean())
+        kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner))
+        information = kept + _SLAB_BYTES_PER_CELL * rows * s**2
+    else:  # one table: the counter's int32 words, its int64 total, the statistics fields
+        exploration += 8 * q * s**2
+        kept = mi + 9 * 4 * q * n_rf**2 + 8 * q * s**2
+        information = kept + 8 * q * s**2 + 4 * q * s**2 * 2  # the words, the programs' int32 copy and temporaries
+    search = kept + _VIEW_FACTOR["search"] * int(config.search_trials) * view
+    # Grounding: the fixations' sensed views, the stay counter's int32 low words and int64 total.
+    grounding = kept + _VIEW_FACTOR["fixations"] * int(config.n_fixations) * view + 12 * s**2
+    stages = {"environments": environments, "kmeans": kmeans, "exploration": exploration,
+              "information": information, "search": search, "grounding": grounding}
+    return {k: int(v) for k, v in stages.items()}
 
 
 def _generator_memory(environment, n_environments: int, h: int, w: int) -> int:

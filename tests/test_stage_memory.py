@@ -1,0 +1,109 @@
+"""Each stage's own peak memory, and estimate_stage_memory's prediction of it."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from sensorimotor_jax import pipeline
+
+MIB = 2**20
+
+
+def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
+    """A stage that allocates little reports its own small peak after one that allocated much;
+    the peak so far keeps the large one."""
+    if not pipeline.reset_peak_rss():
+        pytest.skip("no /proc/self/clear_refs here: a stage's peak is the peak so far (documented)")
+    timed = pipeline._Timer()
+    with timed("big"):
+        big = np.ones(300 * MIB // 8)  # written: resident
+        del big
+    with timed("small"):
+        small = np.ones(MIB // 8)
+        del small
+    assert timed.stage_peak_rss_mib["big"] - timed.stage_peak_rss_mib["small"] > 250
+    assert timed.peak_rss_mib["small"] >= timed.peak_rss_mib["big"] >= timed.stage_peak_rss_mib["big"]
+    assert pipeline.peak_rss_mib() >= timed.peak_rss_mib["big"]
+
+
+# The measured run, in a child process: once to compile its programs, then again, measured from
+# its start. MALLOC_MMAP_THRESHOLD_ fixes glibc's mmap threshold, so that a freed large array goes
+# back to the OS at once: otherwise the heap keeps what the first run freed and the second reuses
+# it, hiding tens of MiB of a stage's need (measured: the same stage 46 then 29 MiB above its start).
+CHILD = textwrap.dedent("""
+    import functools, json, sys
+    import jax
+    from sensorimotor_jax import pipeline
+    from sensorimotor_jax.environment import squares_environment
+    from sensorimotor_jax.retina import layout_from_lists
+
+    spec = json.loads(sys.argv[1])
+    config = pipeline.ExperimentConfig(
+        layout=layout_from_lists(*spec["layout"]),
+        environment=functools.partial(squares_environment, **spec["env"]), **spec["config"])
+    options = pipeline.RunOptions(**spec["options"])
+    for _ in range(2):
+        pipeline.release_free_memory()
+        pipeline.reset_peak_rss()
+        base = pipeline.peak_rss_since_reset_mib()
+        result = pipeline.run(config, jax.random.key(0), options=options, progress_bar=False)
+        peaks = {k: v - base for k, v in result.stage_peak_rss_mib.items()}
+        n_slabs = -(-len(result.saccades) // pipeline.table_rows(config, options))
+        del result
+    print(json.dumps({"peaks": peaks, "n_slabs": n_slabs}))
+""")
+
+# The paper's 7x7 retina with every saccade (Q = 48, S = 860), streamed over 16 slabs of 3
+# saccades; each knob sized so that its stage holds 50 to 150 MiB. Not the configs the
+# factors of estimate_stage_memory were fitted on (benchmarks/NOTES.md).
+SPEC = {
+    "layout": [7, 12, [1, 2, 3, 6], [60, 30, 20, 10]],
+    "env": {"size": 256, "n_squares": 40, "min_side": 2, "max_side": 30},
+    "config": {"saccades": "all", "n_environments": 2, "n_saccades": 20_000, "chunk_size": 15_000,
+               "kmeans_samples": 20_000, "search_trials": 3000, "n_fixations": 10_000},
+    "options": {"counts_memory_gb": 0.075},
+}
+# Below this a stage's increment is allocator and runtime noise (the environments' ~1 MiB; the
+# search's policy and trial record): the error is checked in MiB instead.
+FLOOR_MIB = 16
+
+
+def _config():
+    import functools
+
+    from sensorimotor_jax.environment import squares_environment
+    from sensorimotor_jax.retina import layout_from_lists
+
+    config = pipeline.ExperimentConfig(layout=layout_from_lists(*SPEC["layout"]),
+                                       environment=functools.partial(squares_environment, **SPEC["env"]),
+                                       **SPEC["config"])
+    return config, pipeline.RunOptions(**SPEC["options"])
+
+
+@pytest.mark.slow  # about 90 s: the child compiles every program once before the measured run
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a stage's own peak needs /proc/self/clear_refs")
+def test_estimate_stage_memory_predicts_each_stages_measured_peak():
+    config, options = _config()
+    predicted = {k: v / MIB for k, v in pipeline.estimate_stage_memory(config, options=options).items()}
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(os.path.dirname(pipeline.__file__)), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(SPEC)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    child = json.loads(out.stdout.strip().splitlines()[-1])
+    measured = child["peaks"]
+    assert child["n_slabs"] >= 8  # streamed
+    assert list(measured) == list(predicted)
+    assert max(predicted.values()) > 100  # well above the noise
+    report = {k: (round(predicted[k], 1), round(measured[k], 1)) for k in predicted}
+    for stage, p in predicted.items():
+        m = measured[stage]
+        if p >= FLOOR_MIB:
+            assert abs(p - m) <= 0.25 * m, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
+        else:
+            assert abs(p - m) <= FLOOR_MIB, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
