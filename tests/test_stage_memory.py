@@ -99,7 +99,7 @@ def test_estimate_stage_memory_predicts_each_stages_measured_peak():
     measured = child["peaks"]
     assert child["n_slabs"] >= 8  # streamed
     assert list(measured) == list(predicted)
-    assert max(predicted.values()) > 100  # well above the noise
+    assert max(measured.values()) > 100  # well above the noise
     report = {k: (round(predicted[k], 1), round(measured[k], 1)) for k in predicted}
     print("stage: (predicted, measured) MiB", report)  # shown with -s
     for stage, p in predicted.items():
