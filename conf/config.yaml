@@ -58,6 +58,9 @@ run:
   # transitions spooled to the run dir, counted one slab of saccades at a time, the
   # counts written to counts.zarr (one chunk per saccade) instead of into model.npz.
   counts_memory_gb: 1.0
+  # Record each stage's own peak memory (results.json stage_peak_rss_mib) by resetting the
+  # process's high-water mark at each stage: /usr/bin/time and getrusage then miss the earlier peaks.
+  stage_peaks: false
   # The app's:
   checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
   progress_bar: null     # null: only on a terminal

@@ -203,6 +203,7 @@ def run_options(cfg: DictConfig) -> RunOptions:
         devices=_int(cfg, "run.devices"),
         state_map=_auto_bool(_value(cfg, "run.state_map"), "run.state_map"),
         counts_memory_gb=_value(cfg, "run.counts_memory_gb"),
+        stage_peaks=_bool(cfg, "run.stage_peaks"),
     )
     check_options(options)
     if distributed.process_count() > 1 and options.devices not in (0, 1, jax.device_count()):
@@ -282,7 +283,7 @@ def save_results(
             from sensorimotor_jax import plots
             from sensorimotor_jax.pipeline import reset_peak_rss
 
-            exact = reset_peak_rss()  # the figures' own peak, as the pipeline's stages
+            exact = result.stage_peak_rss_mib is not None and reset_peak_rss()  # the figures' own peak
             t0 = time.perf_counter()
             where = f" ({world['path']})" if world["path"] is not None else ""
             plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment{where}")
@@ -296,12 +297,13 @@ def save_results(
         if saved is not None:
             saved.result()
     peaks = dict(result.peak_rss_mib or {})
-    stage_peaks = dict(result.stage_peak_rss_mib or {})
+    stage_peaks = None if result.stage_peak_rss_mib is None else dict(result.stage_peak_rss_mib)
     if figures and write:
         from sensorimotor_jax.pipeline import peak_rss_mib, peak_rss_since_reset_mib
 
         peaks["figures"] = peak_rss_mib()
-        stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peaks["figures"]
+        if stage_peaks is not None:
+            stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peaks["figures"]
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,
@@ -309,7 +311,7 @@ def save_results(
         else result.grounding["feature_matches"].summary["per_layer_pair"],
         "timings": timings,
         "peak_rss_mib": peaks,
-        "stage_peak_rss_mib": stage_peaks,
+        **({} if stage_peaks is None else {"stage_peak_rss_mib": stage_peaks}),
         "env": str(cfg.env.name),
         "world": world,
         "seed": int(cfg.seed),

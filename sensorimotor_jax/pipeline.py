@@ -144,9 +144,10 @@ class RunResult(NamedTuple):
       :mod:`~sensorimotor_jax.visual_field`).
     peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
       the stage where it grows is where the run's peak was.
-    stage_peak_rss_mib: per stage, the process's peak resident memory (MiB) during that stage
-      alone (its high-water mark reset at the stage's start, :func:`reset_peak_rss`; off Linux,
-      the peak so far), what :func:`estimate_stage_memory` predicts above the run's start.
+    stage_peak_rss_mib: with ``RunOptions.stage_peaks``, per stage, the process's peak resident
+      memory (MiB) during that stage alone (its high-water mark reset at the stage's start,
+      :func:`reset_peak_rss`; off Linux, the peak so far), what :func:`estimate_stage_memory`
+      predicts above the run's start; else None.
     """
 
     config: ExperimentConfig
@@ -251,8 +252,10 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
 
 
 # Calibrated: the bytes per byte of sensed view (4 (d + S), as in estimate_memory) that a stage's
-# sensing program holds at its peak, and the counting's bytes per cell of a slab; fitted to the
-# stages' measured peaks (7x7 retina, every saccade, two configs; benchmarks/NOTES.md v17).
+# sensing program holds at its peak, and the counting's bytes per cell of a slab: the slopes of
+# the stages' measured peaks (stage_peak_rss_mib, MALLOC_MMAP_THRESHOLD_=65536) between two streamed
+# 7x7 runs with every saccade (10k and 30k K-means samples, chunks of 10k and 20k, 500 and 5000
+# trials, 5k and 15k fixations, slabs of 2 and 4 saccades).
 _VIEW_FACTOR = {"state_map": 0.56, "sensed": 1.0, "search": 0.82, "fixations": 0.82}
 # Per slab cell: the counter's int32 low words (its high words stay unwritten), the int32 copy that
 # count_slabs yields, the store writer's copy of the last slab in flight, the MI and statistics
@@ -581,6 +584,10 @@ class RunOptions:
       run in that dir, in this process or another, is refused with a ``RunDirBusy``
       (a ValueError) instead of overwriting a store that a live result reads. Give each
       run its own work dir, or drop the earlier result first.
+    stage_peaks: measure each stage's own peak memory (``RunResult.stage_peak_rss_mib``) by
+      resetting the process's high-water mark at each stage's start (Linux). Off by default:
+      after a reset the kernel's mark (``getrusage``, ``VmHWM``, a parent's ``RUSAGE_CHILDREN``,
+      ``/usr/bin/time``) holds only the peak since it; :func:`peak_rss_mib` keeps the whole one.
     """
 
     counts_backend: str = "auto"
@@ -588,6 +595,7 @@ class RunOptions:
     state_map: bool | None = None
     counts_memory_gb: float = 1.0
     work_dir: str | None = None
+    stage_peaks: bool = False
 
 
 def check_options(options: RunOptions) -> int:
@@ -602,6 +610,8 @@ def check_options(options: RunOptions) -> int:
         raise ValueError(f"run.devices must be an integer >= 0; got {options.devices!r}.")
     if options.state_map not in (None, True, False):
         raise ValueError(f"run.state_map must be auto, true or false; got {options.state_map!r}.")
+    if not isinstance(options.stage_peaks, bool | np.bool_):
+        raise ValueError(f"run.stage_peaks must be true or false; got {options.stage_peaks!r}.")
     gb = options.counts_memory_gb
     if isinstance(gb, bool) or not isinstance(gb, int | float) or not np.isfinite(gb) or gb <= 0:
         raise ValueError(f"run.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
@@ -932,24 +942,26 @@ def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi,
 
 
 class _Timer:
-    """``with timer("stage"):`` records the stage's wall time, the process's peak memory so far
-    (``peak_rss_mib``) and the stage's own peak (``stage_peak_rss_mib``: the high-water mark is
-    reset at the stage's start, see :func:`reset_peak_rss`); stages never overlap."""
+    """``with timer("stage"):`` records the stage's wall time and the process's peak memory so far
+    (``peak_rss_mib``); with ``stage_peaks``, also the stage's own peak (``stage_peak_rss_mib``:
+    the high-water mark is reset at the stage's start, see :func:`reset_peak_rss`). Stages never
+    overlap."""
 
-    def __init__(self):
+    def __init__(self, stage_peaks: bool = False):
         self.timings: dict[str, float] = {}
         self.peak_rss_mib: dict[str, float] = {}
-        self.stage_peak_rss_mib: dict[str, float] = {}
+        self.stage_peak_rss_mib: dict[str, float] | None = {} if stage_peaks else None
 
     @contextlib.contextmanager
     def __call__(self, name: str):
-        exact = reset_peak_rss()
+        exact = self.stage_peak_rss_mib is not None and reset_peak_rss()
         t0 = time.perf_counter()
         yield
         self.timings[name] = time.perf_counter() - t0
         self.peak_rss_mib[name] = peak_rss_mib()
-        # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
-        self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
+        if self.stage_peak_rss_mib is not None:
+            # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
+            self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
         release_free_memory()
 
 
@@ -1107,7 +1119,7 @@ WORK_DIR_HINT = ("Wait for it to finish, or give each run its own RunOptions.wor
 def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
          progress_bar, warm) -> RunResult:
     """:func:`run` after its checks; a streamed run's ``work_dir`` is locked by the caller (None: one table)."""
-    timed = _Timer()
+    timed = _Timer(options.stage_peaks)
 
     with timed("environments"):
         setup = _set_up(config, keys)

@@ -19,7 +19,7 @@ def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
     the peak so far keeps the large one."""
     if not pipeline.reset_peak_rss():
         pytest.skip("no /proc/self/clear_refs here: a stage's peak is the peak so far (documented)")
-    timed = pipeline._Timer()
+    timed = pipeline._Timer(stage_peaks=True)
     with timed("big"):
         big = np.ones(300 * MIB // 8)  # written: resident
         del big
@@ -29,6 +29,7 @@ def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
     assert timed.stage_peak_rss_mib["big"] - timed.stage_peak_rss_mib["small"] > 250
     assert timed.peak_rss_mib["small"] >= timed.peak_rss_mib["big"] >= timed.stage_peak_rss_mib["big"]
     assert pipeline.peak_rss_mib() >= timed.peak_rss_mib["big"]
+    assert pipeline._Timer().stage_peak_rss_mib is None  # off by default: the kernel's mark is left alone
 
 
 # The measured run, in a child process: once to compile its programs, then again, measured from
@@ -66,7 +67,7 @@ SPEC = {
     "env": {"size": 256, "n_squares": 40, "min_side": 2, "max_side": 30},
     "config": {"saccades": "all", "n_environments": 2, "n_saccades": 20_000, "chunk_size": 15_000,
                "kmeans_samples": 20_000, "search_trials": 3000, "n_fixations": 10_000},
-    "options": {"counts_memory_gb": 0.075},
+    "options": {"counts_memory_gb": 0.075, "stage_peaks": True},
 }
 # Below this a stage's increment is allocator and runtime noise (the environments' ~1 MiB; the
 # search's policy and trial record): the error is checked in MiB instead.
