@@ -131,6 +131,7 @@ def test_impossible_configs_fail_fast(kw, match):
         (dict(devices=99), "devices"),
         (dict(devices=1.5), "devices"),
         (dict(state_map="maybe"), "state_map"),
+        (dict(stage_peaks="yes"), "stage_peaks"),
     ],
 )
 def test_impossible_options_fail_fast(kw, match):
