@@ -301,9 +301,9 @@ def save_results(
     if figures and write:
         from sensorimotor_jax.pipeline import peak_rss_mib, peak_rss_since_reset_mib
 
-        peaks["figures"] = peak_rss_mib()
         if stage_peaks is not None:
-            stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peaks["figures"]
+            stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
+        peaks["figures"] = peak_rss_mib()  # read after: never below the figures' own
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,

@@ -958,10 +958,10 @@ class _Timer:
         t0 = time.perf_counter()
         yield
         self.timings[name] = time.perf_counter() - t0
-        self.peak_rss_mib[name] = peak_rss_mib()
         if self.stage_peak_rss_mib is not None:
             # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
             self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
+        self.peak_rss_mib[name] = peak_rss_mib()  # read after: never below the stage's own
         release_free_memory()
 
 
@@ -984,7 +984,9 @@ def release_free_memory() -> None:
 
 
 _malloc_trim = None
-_peak_before_reset_mib = 0.0  # the high-water mark at the last reset_peak_rss, so that peak_rss_mib never falls
+# The highest peak_rss_mib so far: it keeps the peaks before a reset_peak_rss, and the kernel's mark
+# can also fall a little without one (RSS handed back by madvise is not always recorded in it first).
+_highest_mib = 0.0
 
 
 def peak_rss_since_reset_mib() -> float:
@@ -1011,8 +1013,10 @@ def _rusage_peak_mib() -> float:
 
 def peak_rss_mib() -> float:
     """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes
-    on macOS), including the peaks before any :func:`reset_peak_rss`."""
-    return max(_rusage_peak_mib(), _peak_before_reset_mib)
+    on macOS; and ``VmHWM``), including the peaks before any :func:`reset_peak_rss`; it never falls."""
+    global _highest_mib
+    _highest_mib = max(_rusage_peak_mib(), peak_rss_since_reset_mib(), _highest_mib)
+    return _highest_mib
 
 
 def reset_peak_rss() -> bool:
@@ -1022,14 +1026,12 @@ def reset_peak_rss() -> bool:
 
     The kernel's mark (``VmHWM``, ``getrusage``'s ``ru_maxrss``, also what a parent reads of
     this process with ``RUSAGE_CHILDREN``) then holds only the peak since the reset."""
-    global _peak_before_reset_mib
-    peak = peak_rss_mib()
+    peak_rss_mib()  # remembered in _highest_mib
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
     except OSError:
         return False
-    _peak_before_reset_mib = peak
     return True
 
 

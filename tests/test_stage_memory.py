@@ -109,3 +109,20 @@ def test_estimate_stage_memory_predicts_each_stages_measured_peak():
             assert abs(p - m) <= 0.25 * m, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
         else:
             assert abs(p - m) <= FLOOR_MIB, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
+
+
+def test_app_records_stage_peaks_when_asked(tmp_path):
+    """run.stage_peaks=true: results.json has each stage's own peak (the figures' too), none above
+    the peak so far; the peaks so far still never fall (the reset itself: the test above)."""
+    out = tmp_path / "run"
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, "-m", "sensorimotor_jax", "+experiment=tiny", "env=squares_small",
+                           "exploration.n_saccades=2000", "run.stage_peaks=true", f"hydra.run.dir={out}"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    so_far, own = res["peak_rss_mib"], res["stage_peak_rss_mib"]
+    assert list(own) == list(so_far) == ["environments", "kmeans", "exploration", "information", "search",
+                                         "grounding", "figures"]
+    assert all(50 < own[k] <= so_far[k] + 1e-6 for k in own)
+    assert all(a <= b for a, b in zip(list(so_far.values()), list(so_far.values())[1:]))
