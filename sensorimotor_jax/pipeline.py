@@ -256,7 +256,8 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
 # the stages' measured peaks (stage_peak_rss_mib, MALLOC_MMAP_THRESHOLD_=65536) between two streamed
 # 7x7 runs with every saccade (10k and 30k K-means samples, chunks of 10k and 20k, 500 and 5000
 # trials, 5k and 15k fixations, slabs of 2 and 4 saccades).
-_VIEW_FACTOR = {"state_map": 0.56, "sensed": 1.0, "search": 0.82, "fixations": 0.82}
+# The sensing driver's ("sensed") is the rest above its arrays, fitted to one run (7x7, chunks of 15k).
+_VIEW_FACTOR = {"state_map": 0.56, "sensed": 0.017, "search": 0.82, "fixations": 0.82}
 # Per slab cell: the counter's int32 low words (its high words stay unwritten), the int32 copy that
 # count_slabs yields, the store writer's copy of the last slab in flight, the MI and statistics
 # programs' temporaries: 28 measured (streaming.BYTES_PER_CELL, 32, bounds it).
@@ -279,7 +280,8 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
     (``_VIEW_FACTOR``, ``_SLAB_BYTES_PER_CELL``); the rest is counted array by array. Unlike
     :func:`estimate_memory` (an upper bound of the largest allocations, to refuse a run that
     cannot fit), this is a prediction: tests/test_stage_memory.py checks it within 25% of the
-    measured peaks of a streamed run (with state maps; the sensing driver's term is not calibrated).
+    measured peaks of a streamed run and of one table (with state maps; the sensing driver's
+    views are fitted to one run).
 
     Args:
       config, env_shape, options: as :func:`estimate_memory` (one device).
@@ -317,7 +319,9 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
     # Exploration with state maps: a block of sensed views (the map's positions in equal blocks
     # of at most chunk_size), the (ph, pw, A) int32 map and its int16 copy, the previous
     # environment's map, the (Q, ph, pw) int32 histogram, and its distinct (saccade, position)
-    # pairs' int16 states and spool records. Sensing: two chunks of two views each in flight.
+    # pairs' int16 states and spool records. Sensing: two chunks in flight (one counted, one
+    # computing), each its (T, A) int32 pre and post states; the spool's reordered int32 copies,
+    # records and int64 indices; and the programs' views.
     ph, pw = max(h - lay.size_px + 1, 0), max(w - lay.size_px + 1, 0)
     mapped = options.state_map if options.state_map is not None else \
         getattr(world, "state_maps", True) and use_state_map(int(config.n_saccades), (h, w), lay)
@@ -328,7 +332,8 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
         exploration = _VIEW_FACTOR["state_map"] * block * view + (4 + 2 + 2) * n_pos * n_rf + 4 * q * n_pos + \
             pairs * (2 * 2 * n_rf + 4 * 8 + 2 * n_rf + 8)
     else:
-        exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view
+        exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view + chunk * (16 * n_rf + 8 * n_rf) + \
+            chunk * (2 * n_rf + 8 + 6 * 8)
     # What the information stage keeps: the (Q, A, A) float32 NMI and, streamed, per (q, a) the
     # int32 (a, a), (a, target) and (a, argmax-MI) blocks: the argmax taken as the target where
     # the content stays on the retina, else as an RF of the mean number of states.
@@ -339,11 +344,17 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
         partner = np.where(on, n_states[np.maximum(target, 0)], n_states.mean())
         kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner))
         information = kept + _SLAB_BYTES_PER_CELL * rows * s**2
-    else:  # one table: the counter's int32 words, its int64 total, the statistics fields
-        exploration += 8 * q * s**2
+        search_table = 0
+    else:
+        # One table: the counter's int32 low words from the exploration on (its high words stay
+        # unwritten); kept, the int64 total and the nine (Q, A, A) statistics fields; at the
+        # information's peak the table's 32 bytes a cell (streaming.BYTES_PER_CELL: 32.4 measured)
+        # of which the int64 total is kept; in the search, an int32 copy of the table (measured).
+        exploration += 4 * q * s**2
         kept = mi + 9 * 4 * q * n_rf**2 + 8 * q * s**2
-        information = kept + 8 * q * s**2 + 4 * q * s**2 * 2  # the words, the programs' int32 copy and temporaries
-    search = kept + _VIEW_FACTOR["search"] * int(config.search_trials) * view
+        information = kept + slab_memory(q, s) - 8 * q * s**2
+        search_table = 4 * q * s**2
+    search = kept + search_table + _VIEW_FACTOR["search"] * int(config.search_trials) * view
     # Grounding: the fixations' sensed views, the stay counter's int32 low words and int64 total.
     grounding = kept + _VIEW_FACTOR["fixations"] * int(config.n_fixations) * view + 12 * s**2
     stages = {"environments": environments, "kmeans": kmeans, "exploration": exploration,

@@ -47,34 +47,37 @@ CHILD = textwrap.dedent("""
     config = pipeline.ExperimentConfig(
         layout=layout_from_lists(*spec["layout"]),
         environment=functools.partial(squares_environment, **spec["env"]), **spec["config"])
-    options = pipeline.RunOptions(**spec["options"])
-    for _ in range(2):
-        pipeline.release_free_memory()
-        pipeline.reset_peak_rss()
-        base = pipeline.peak_rss_since_reset_mib()
-        result = pipeline.run(config, jax.random.key(0), options=options, progress_bar=False)
-        peaks = {k: v - base for k, v in result.stage_peak_rss_mib.items()}
-        n_slabs = -(-len(result.saccades) // pipeline.table_rows(config, options))
-        del result
-    print(json.dumps({"peaks": peaks, "n_slabs": n_slabs}))
+    out = []
+    for kw in spec["options"]:
+        options = pipeline.RunOptions(**kw)
+        for _ in range(2):
+            pipeline.release_free_memory()
+            pipeline.reset_peak_rss()
+            base = pipeline.peak_rss_since_reset_mib()
+            result = pipeline.run(config, jax.random.key(0), options=options, progress_bar=False)
+            peaks = {k: v - base for k, v in result.stage_peak_rss_mib.items()}
+            del result
+        out.append({"peaks": peaks, "n_slabs": -(-48 // pipeline.table_rows(config, options))})
+    print(json.dumps(out))
 """)
 
-# The paper's 7x7 retina with every saccade (Q = 48, S = 860), streamed over 16 slabs of 3
-# saccades; each knob sized so that its stage holds 50 to 150 MiB. Not the configs the
-# factors of estimate_stage_memory were fitted on (benchmarks/NOTES.md).
+# The paper's 7x7 retina with every saccade (Q = 48, S = 860); each knob sized so that its stage
+# holds 50 to 150 MiB (the table 1.1 GiB). Not the two streamed configs that estimate_stage_memory's factors were
+# fitted on (its one-table terms were read off this config's table run).
 SPEC = {
     "layout": [7, 12, [1, 2, 3, 6], [60, 30, 20, 10]],
     "env": {"size": 256, "n_squares": 40, "min_side": 2, "max_side": 30},
     "config": {"saccades": "all", "n_environments": 2, "n_saccades": 20_000, "chunk_size": 15_000,
                "kmeans_samples": 20_000, "search_trials": 3000, "n_fixations": 10_000},
-    "options": {"counts_memory_gb": 0.075, "stage_peaks": True},
+    # Streamed over 16 slabs of 3 saccades; then in one (Q, S, S) table (1.1 GiB at 32 bytes a cell).
+    "options": [{"counts_memory_gb": 0.075, "stage_peaks": True}, {"counts_memory_gb": 2.0, "stage_peaks": True}],
 }
 # Below this a stage's increment is allocator and runtime noise (the environments' ~1 MiB; the
 # search's policy and trial record): the error is checked in MiB instead.
 FLOOR_MIB = 16
 
 
-def _config():
+def _config(options: dict):
     import functools
 
     from sensorimotor_jax.environment import squares_environment
@@ -83,32 +86,31 @@ def _config():
     config = pipeline.ExperimentConfig(layout=layout_from_lists(*SPEC["layout"]),
                                        environment=functools.partial(squares_environment, **SPEC["env"]),
                                        **SPEC["config"])
-    return config, pipeline.RunOptions(**SPEC["options"])
+    return config, pipeline.RunOptions(**options)
 
 
 @pytest.mark.slow  # about 90 s: the child compiles every program once before the measured run
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a stage's own peak needs /proc/self/clear_refs")
 def test_estimate_stage_memory_predicts_each_stages_measured_peak():
-    config, options = _config()
-    predicted = {k: v / MIB for k, v in pipeline.estimate_stage_memory(config, options=options).items()}
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "PYTHONPATH": os.pathsep.join(
         [os.path.dirname(os.path.dirname(pipeline.__file__)), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(SPEC)], env=env, capture_output=True, text=True,
-                         timeout=600)
+                         timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
-    child = json.loads(out.stdout.strip().splitlines()[-1])
-    measured = child["peaks"]
-    assert child["n_slabs"] >= 8  # streamed
-    assert list(measured) == list(predicted)
-    assert max(measured.values()) > 100  # well above the noise
-    report = {k: (round(predicted[k], 1), round(measured[k], 1)) for k in predicted}
-    print("stage: (predicted, measured) MiB", report)  # shown with -s
-    for stage, p in predicted.items():
-        m = measured[stage]
-        if p >= FLOOR_MIB:
-            assert abs(p - m) <= 0.25 * m, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
-        else:
-            assert abs(p - m) <= FLOOR_MIB, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB; {report}"
+    runs = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [r["n_slabs"] for r in runs] == [16, 1]  # streamed, then one table
+    for options, child in zip(SPEC["options"], runs, strict=True):
+        config, opts = _config(options)
+        predicted = {k: v / MIB for k, v in pipeline.estimate_stage_memory(config, options=opts).items()}
+        measured = child["peaks"]
+        assert list(measured) == list(predicted)
+        assert max(measured.values()) > 100  # well above the noise
+        report = {k: (round(predicted[k], 1), round(measured[k], 1)) for k in predicted}
+        print(f"counts_memory_gb={options['counts_memory_gb']}: stage: (predicted, measured) MiB", report)  # -s
+        for stage, p in predicted.items():
+            m = measured[stage]
+            bound = 0.25 * m if p >= FLOOR_MIB else FLOOR_MIB
+            assert abs(p - m) <= bound, f"{stage}: predicted {p:.1f} MiB, measured {m:.1f} MiB ({options}); {report}"
 
 
 def test_app_records_stage_peaks_when_asked(tmp_path):
