@@ -38,6 +38,7 @@ from sensorimotor_jax.exploration import (
     fixation_states,
     position_bounds,
     sample_views,
+    use_state_map,
 )
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
@@ -56,8 +57,9 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
-    "check_distinct_samples", "check_views", "estimate_memory", "memory_budget", "saccade_shifts_px", "explored_images",
-    "explored_environments",
+    "check_distinct_samples", "check_views", "estimate_memory", "estimate_stage_memory", "memory_budget",
+    "saccade_shifts_px", "explored_images", "explored_environments", "peak_rss_mib", "peak_rss_since_reset_mib",
+    "reset_peak_rss", "release_free_memory",
 ]
 
 
@@ -142,6 +144,10 @@ class RunResult(NamedTuple):
       :mod:`~sensorimotor_jax.visual_field`).
     peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
       the stage where it grows is where the run's peak was.
+    stage_peak_rss_mib: with ``RunOptions.stage_peaks``, per stage, the process's peak resident
+      memory (MiB) during that stage alone (its high-water mark reset at the stage's start,
+      :func:`reset_peak_rss`; off Linux, the peak so far), what :func:`estimate_stage_memory`
+      predicts above the run's start; else None.
     """
 
     config: ExperimentConfig
@@ -159,6 +165,7 @@ class RunResult(NamedTuple):
     coupling_graph: list = None
     grounding: dict = None
     peak_rss_mib: dict = None
+    stage_peak_rss_mib: dict = None
 
 
 def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
@@ -242,6 +249,117 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
         # metrics' (K, n_trials) bool masks; two K-long lists of floats in the results.
         "search.max_saccades": 16 * trials * k + 128 * k,
     }
+
+
+# Calibrated: the bytes per byte of sensed view (4 (d + S), as in estimate_memory) that a stage's
+# sensing program holds at its peak, and the counting's bytes per cell of a slab: the slopes of
+# the stages' measured peaks (stage_peak_rss_mib, MALLOC_MMAP_THRESHOLD_=65536) between two streamed
+# 7x7 runs with every saccade (10k and 30k K-means samples, chunks of 10k and 20k, 500 and 5000
+# trials, 5k and 15k fixations, slabs of 2 and 4 saccades).
+# The sensing driver's ("sensed") is the rest above its arrays, fitted to one run (7x7, chunks of 15k).
+_VIEW_FACTOR = {"state_map": 0.56, "sensed": 0.017, "search": 0.82, "fixations": 0.82}
+# Per slab cell: the counter's int32 low words (its high words stay unwritten), the int32 copy that
+# count_slabs yields, the store writer's copy of the last slab in flight, the MI and statistics
+# programs' temporaries: 28 measured (streaming.BYTES_PER_CELL, 32, bounds it).
+_SLAB_BYTES_PER_CELL = 28
+
+
+def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
+                          options: RunOptions | None = None) -> dict[str, int]:
+    """A prediction of each stage's peak resident memory, in bytes ABOVE the process's resident
+    memory when the run starts (its programs already compiled: compiling is not counted), by
+    stage name as in ``RunResult.timings`` and ``RunResult.stage_peak_rss_mib``.
+
+    Every term comes from the shapes: A RFs, Q saccades, S states, the sensory dimension d
+    (a sensed view costs ``4 (d + S)`` bytes, as in :func:`estimate_memory`), the slab's rows
+    (:func:`table_rows`), the chunk, the K-means samples, the trials, the fixations and the
+    environments' size. What a stage keeps for the later ones (the (Q, A, A) float32 NMI and,
+    streamed, the kept int32 blocks; for one table, the int64 counts and the nine (Q, A, A)
+    statistics fields) is counted in every stage from the one that makes it. The sensing
+    programs' bytes per view and the counting's bytes per slab cell are calibrated
+    (``_VIEW_FACTOR``, ``_SLAB_BYTES_PER_CELL``); the rest is counted array by array. Unlike
+    :func:`estimate_memory` (an upper bound of the largest allocations, to refuse a run that
+    cannot fit), this is a prediction: tests/test_stage_memory.py checks it within 25% of the
+    measured peaks of a streamed run and of one table (with state maps; the sensing driver's
+    views are fitted to one run).
+
+    Args:
+      config, env_shape, options: as :func:`estimate_memory` (one device).
+
+    Returns:
+      ``{stage: bytes}`` for ``environments``, ``kmeans``, ``exploration``, ``information``,
+      ``search`` and ``grounding``.
+    """
+    lay = config.layout
+    options = RunOptions() if options is None else options
+    world = as_world(config.environment)
+    if env_shape is None:
+        env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
+    h, w = (int(n) for n in env_shape[:2])
+    n_env, n_rf = int(config.n_environments), lay.n_rf
+    saccades = saccade_set(lay, config.saccades)
+    q, s = len(saccades), lay.total_states
+    n_states = np.asarray(lay.rf_n_states, np.int64)
+    layers = range(lay.n_layers)
+    a_l = [len(lay.rfs_of_layer[layer]) for layer in layers]
+    d_l = [lay.layer_dim(layer) for layer in layers]
+    dims = sum(a * d for a, d in zip(a_l, d_l))
+    view = 4 * (dims + s)
+    chunk = min(int(config.chunk_size), int(config.n_saccades))
+    rows = table_rows(config, options)
+
+    environments = (n_env if getattr(world, "in_memory", True) else 2) * h * w + \
+        _generator_memory(config.environment, n_env, h, w)
+    # K-means: the float32 samples; beside them, while K-means computes (one RF at a time: its
+    # samples' and distances' float32 temporaries), the samples check's float64 copy of a layer
+    # with its (A_l, n) float64 projection and sorted copy (check_distinct_samples).
+    n = int(config.kmeans_samples)
+    kmeans = n * (4 * dims + max(8 * a * d + 16 * a for a, d in zip(a_l, d_l))
+                  + 4 * max(d + k for d, k in zip(d_l, lay.n_states)))
+    # Exploration with state maps: a block of sensed views (the map's positions in equal blocks
+    # of at most chunk_size), the (ph, pw, A) int32 map and its int16 copy, the previous
+    # environment's map, the (Q, ph, pw) int32 histogram, and its distinct (saccade, position)
+    # pairs' int16 states and spool records. Sensing: two chunks in flight (one counted, one
+    # computing), each its (T, A) int32 pre and post states; the spool's reordered int32 copies,
+    # records and int64 indices; and the programs' views.
+    ph, pw = max(h - lay.size_px + 1, 0), max(w - lay.size_px + 1, 0)
+    mapped = options.state_map if options.state_map is not None else \
+        getattr(world, "state_maps", True) and use_state_map(int(config.n_saccades), (h, w), lay)
+    if mapped:
+        n_pos = ph * pw
+        block = -(-n_pos // -(-n_pos // chunk)) if n_pos else 0
+        pairs = min(int(config.n_saccades), q * n_pos)
+        exploration = _VIEW_FACTOR["state_map"] * block * view + (4 + 2 + 2) * n_pos * n_rf + 4 * q * n_pos + \
+            pairs * (2 * 2 * n_rf + 4 * 8 + 2 * n_rf + 8)
+    else:
+        exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view + chunk * (16 * n_rf + 8 * n_rf) + \
+            chunk * (2 * n_rf + 8 + 6 * 8)
+    # What the information stage keeps: the (Q, A, A) float32 NMI and, streamed, per (q, a) the
+    # int32 (a, a), (a, target) and (a, argmax-MI) blocks: the argmax taken as the target where
+    # the content stays on the retina, else as an RF of the mean number of states.
+    mi = 4 * q * n_rf**2
+    if rows < q:
+        target = coupled_targets(lay, saccades)
+        on = (target >= 0) & (target != np.arange(n_rf))
+        partner = np.where(on, n_states[np.maximum(target, 0)], n_states.mean())
+        kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner))
+        information = kept + _SLAB_BYTES_PER_CELL * rows * s**2
+        search_table = 0
+    else:
+        # One table: the counter's int32 low words from the exploration on (its high words stay
+        # unwritten); kept, the int64 total and the nine (Q, A, A) statistics fields; at the
+        # information's peak the table's 32 bytes a cell (streaming.BYTES_PER_CELL: 32.4 measured)
+        # of which the int64 total is kept; in the search, an int32 copy of the table (measured).
+        exploration += 4 * q * s**2
+        kept = mi + 9 * 4 * q * n_rf**2 + 8 * q * s**2
+        information = kept + slab_memory(q, s) - 8 * q * s**2
+        search_table = 4 * q * s**2
+    search = kept + search_table + _VIEW_FACTOR["search"] * int(config.search_trials) * view
+    # Grounding: the fixations' sensed views, the stay counter's int32 low words and int64 total.
+    grounding = kept + _VIEW_FACTOR["fixations"] * int(config.n_fixations) * view + 12 * s**2
+    stages = {"environments": environments, "kmeans": kmeans, "exploration": exploration,
+              "information": information, "search": search, "grounding": grounding}
+    return {k: int(v) for k, v in stages.items()}
 
 
 def _generator_memory(environment, n_environments: int, h: int, w: int) -> int:
@@ -477,6 +595,10 @@ class RunOptions:
       run in that dir, in this process or another, is refused with a ``RunDirBusy``
       (a ValueError) instead of overwriting a store that a live result reads. Give each
       run its own work dir, or drop the earlier result first.
+    stage_peaks: measure each stage's own peak memory (``RunResult.stage_peak_rss_mib``) by
+      resetting the process's high-water mark at each stage's start (Linux). Off by default:
+      after a reset the kernel's mark (``getrusage``, ``VmHWM``, a parent's ``RUSAGE_CHILDREN``,
+      ``/usr/bin/time``) holds only the peak since it; :func:`peak_rss_mib` keeps the whole one.
     """
 
     counts_backend: str = "auto"
@@ -484,6 +606,7 @@ class RunOptions:
     state_map: bool | None = None
     counts_memory_gb: float = 1.0
     work_dir: str | None = None
+    stage_peaks: bool = False
 
 
 def check_options(options: RunOptions) -> int:
@@ -498,6 +621,8 @@ def check_options(options: RunOptions) -> int:
         raise ValueError(f"run.devices must be an integer >= 0; got {options.devices!r}.")
     if options.state_map not in (None, True, False):
         raise ValueError(f"run.state_map must be auto, true or false; got {options.state_map!r}.")
+    if not isinstance(options.stage_peaks, bool | np.bool_):
+        raise ValueError(f"run.stage_peaks must be true or false; got {options.stage_peaks!r}.")
     gb = options.counts_memory_gb
     if isinstance(gb, bool) or not isinstance(gb, int | float) or not np.isfinite(gb) or gb <= 0:
         raise ValueError(f"run.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
@@ -828,19 +953,26 @@ def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi,
 
 
 class _Timer:
-    """``with timer("stage"):`` records the stage's wall time and the peak memory so far; stages
-    never overlap."""
+    """``with timer("stage"):`` records the stage's wall time and the process's peak memory so far
+    (``peak_rss_mib``); with ``stage_peaks``, also the stage's own peak (``stage_peak_rss_mib``:
+    the high-water mark is reset at the stage's start, see :func:`reset_peak_rss`). Stages never
+    overlap."""
 
-    def __init__(self):
+    def __init__(self, stage_peaks: bool = False):
         self.timings: dict[str, float] = {}
         self.peak_rss_mib: dict[str, float] = {}
+        self.stage_peak_rss_mib: dict[str, float] | None = {} if stage_peaks else None
 
     @contextlib.contextmanager
     def __call__(self, name: str):
+        exact = self.stage_peak_rss_mib is not None and reset_peak_rss()
         t0 = time.perf_counter()
         yield
         self.timings[name] = time.perf_counter() - t0
-        self.peak_rss_mib[name] = peak_rss_mib()
+        if self.stage_peak_rss_mib is not None:
+            # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
+            self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
+        self.peak_rss_mib[name] = peak_rss_mib()  # read after: never below the stage's own
         release_free_memory()
 
 
@@ -863,15 +995,55 @@ def release_free_memory() -> None:
 
 
 _malloc_trim = None
+# The highest peak_rss_mib so far: it keeps the peaks before a reset_peak_rss, and the kernel's mark
+# can also fall a little without one (RSS handed back by madvise is not always recorded in it first).
+_highest_mib = 0.0
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes on macOS)."""
+def peak_rss_since_reset_mib() -> float:
+    """The high-water mark of this process's resident set since it was last reset (MiB):
+    ``VmHWM`` on Linux (``getrusage`` also keeps the peaks of threads that have exited),
+    else ``getrusage``."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**10  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return _rusage_peak_mib()
+
+
+def _rusage_peak_mib() -> float:
     import resource
     import sys
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes
+    on macOS; and ``VmHWM``), including the peaks before any :func:`reset_peak_rss`; it never falls."""
+    global _highest_mib
+    _highest_mib = max(_rusage_peak_mib(), peak_rss_since_reset_mib(), _highest_mib)
+    return _highest_mib
+
+
+def reset_peak_rss() -> bool:
+    """Reset the kernel's high-water mark of this process's resident set to its current size
+    (Linux: "5" into ``/proc/self/clear_refs``), remembering the peak so far for
+    :func:`peak_rss_mib`; whether it could (False elsewhere: nothing changes).
+
+    The kernel's mark (``VmHWM``, ``getrusage``'s ``ru_maxrss``, also what a parent reads of
+    this process with ``RUSAGE_CHILDREN``) then holds only the peak since the reset."""
+    peak_rss_mib()  # remembered in _highest_mib
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return False
+    return True
 
 
 def run(
@@ -960,7 +1132,7 @@ WORK_DIR_HINT = ("Wait for it to finish, or give each run its own RunOptions.wor
 def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
          progress_bar, warm) -> RunResult:
     """:func:`run` after its checks; a streamed run's ``work_dir`` is locked by the caller (None: one table)."""
-    timed = _Timer()
+    timed = _Timer(options.stage_peaks)
 
     with timed("environments"):
         setup = _set_up(config, keys)
@@ -1025,4 +1197,4 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
     return RunResult(config, setup.saccades, setup.sensor, host_centroids(), counts, mi, trials, metrics, timings,
                      setup.envs, options, stats, coupling_graph,
                      {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps},
-                     timed.peak_rss_mib)
+                     timed.peak_rss_mib, timed.stage_peak_rss_mib)
