@@ -36,6 +36,7 @@ import numpy as np
 __all__ = [
     "STORE_FORMAT_VERSION", "CountsStoreError", "StoreRecord", "create_counts_store", "open_counts_store",
     "StoreWriter", "check_store_destination", "temporary_store_path", "replace_store", "move_store", "store_record",
+    "store_run_id",
 ]
 
 STORE_FORMAT_VERSION = 1
@@ -98,6 +99,11 @@ def create_counts_store(path: str | os.PathLike, n_states, n_motors: int, dtype=
                             config={"write_empty_chunks": True})
     arr.attrs[_ATTR] = {"format_version": STORE_FORMAT_VERSION, "n_states": n_states, "run_id": secrets.token_hex(16)}
     return arr
+
+
+def store_run_id(array) -> str:
+    """The run id that :func:`create_counts_store` gave the store ``array`` (a ``zarr.Array``)."""
+    return array.attrs[_ATTR]["run_id"]
 
 
 def check_store_destination(path: str | os.PathLike) -> Path:

@@ -33,17 +33,36 @@ def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, sacc
     """
     target = coupled_targets(layout, saccades)
     mi = np.asarray(check_array("mutual_information", mutual_information, (*target.shape, layout.n_rf),
-                                kinds="iuf"), np.float64)
+                                kinds="iuf"))
     q, a = np.nonzero(target >= 0)
     b = target[q, a]
-    coupled = np.zeros(mi.shape, bool)
-    coupled[q, a, b] = True
     return {
-        **_recoveries("structure_recovery", np.argmax(mi, axis=2), layout, q, a, b),
-        "coupled_mi_mean": float(mi[coupled].mean()),
-        "uncoupled_mi_mean": float(mi[~coupled].mean()),
+        **_recoveries("structure_recovery", np.argmax(mi, axis=2), layout, q, a, b),  # float64 would tie the same
+        "coupled_mi_mean": float(mi[q, a, b].astype(np.float64).mean()),  # in C order, as a mask takes them
+        "uncoupled_mi_mean": _uncoupled_mean(mi, q, a, b),
         "n_coupled": int(len(q)),
     }
+
+
+_MEAN_CELLS = 1 << 24  # cells of the MI taken in float64 at once (268 MB); 11 x 11 with every saccade has 1.8e6
+
+
+def _uncoupled_mean(mi: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """The float64 mean of ``mi`` over every (q, a, b) but the coupled ones, in slabs of
+    saccades of at most ``_MEAN_CELLS`` cells (one slab: NumPy's mean of the masked array)."""
+    n_q = mi.shape[0]
+    step = max(1, _MEAN_CELLS // max(1, mi[0].size))
+    total, count = 0.0, 0
+    for q0 in range(0, n_q, step):
+        part = np.asarray(mi[q0 : q0 + step], np.float64)
+        keep = np.ones(part.shape, bool)
+        rows = (q >= q0) & (q < q0 + step)
+        keep[q[rows] - q0, a[rows], b[rows]] = False
+        values = part[keep]
+        if step >= n_q:
+            return float(values.mean())
+        total, count = total + float(values.sum()), count + len(values)
+    return total / count
 
 
 def search_metrics(trials: SearchTrials) -> dict:

@@ -50,7 +50,16 @@ from sensorimotor_jax.run_dir import RunDirLock
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
-from sensorimotor_jax.streaming import Spool, StreamedCounts, choose_slab_size, count_slabs, is_spooled, slab_memory
+from sensorimotor_jax.streaming import (
+    KeptBlocks,
+    Spool,
+    StreamedCounts,
+    blocks_fit_in_memory,
+    choose_slab_size,
+    count_slabs,
+    is_spooled,
+    slab_memory,
+)
 from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_world
 
 log = logging.getLogger(__name__)
@@ -335,14 +344,16 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
         exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view + chunk * (16 * n_rf + 8 * n_rf) + \
             chunk * (2 * n_rf + 8 + 6 * 8)
     # What the information stage keeps: the (Q, A, A) float32 NMI and, streamed, per (q, a) the
-    # int32 (a, a), (a, target) and (a, argmax-MI) blocks: the argmax taken as the target where
-    # the content stays on the retina, else as an RF of the mean number of states.
+    # int32 (a, a), (a, target) and (a, argmax-MI) blocks (unless they go to a file): the argmax
+    # taken as the target where the content stays on the retina, else as an RF of the mean
+    # number of states.
     mi = 4 * q * n_rf**2
     if rows < q:
         target = coupled_targets(lay, saccades)
         on = (target >= 0) & (target != np.arange(n_rf))
         partner = np.where(on, n_states[np.maximum(target, 0)], n_states.mean())
-        kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner))
+        in_memory = blocks_fit_in_memory(n_states, q, rows, int(options.counts_memory_gb * 2**30))
+        kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner)) * in_memory
         information = kept + _SLAB_BYTES_PER_CELL * rows * s**2
         search_table = 0
     else:
@@ -824,7 +835,7 @@ def _head(x, n: int) -> np.ndarray:
 
 
 def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled, backend: str, store_path: Path,
-                          n_saccades_total: int, progress_bar: bool | None):
+                          n_saccades_total: int, progress_bar: bool | None, memory_bytes: int):
     """(plug-in NMI, statistics, :class:`StreamedCounts`, number of transitions) from the
     spooled transitions, one slab of saccades at a time.
 
@@ -832,10 +843,12 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     statistics into ``statistics.zarr`` beside ``store_path``), its blocks that the search,
     the feature matches and the figures read are kept (per (q, a): (a, a), (a, its true
     target), (a, its argmax-MI RF); per a: (a, fovea) of its best saccade), and it is
-    written to the zarr store at ``store_path`` on a background thread. The statistics
-    returned are the store's (Q, A, A) zarr arrays, read slab by slab.
+    written to the zarr store at ``store_path`` on a background thread. The kept blocks are
+    held in memory when their bound (:func:`~sensorimotor_jax.streaming.kept_blocks_bound`)
+    fits in ``memory_bytes`` beside the slab, else in a temporary file beside the store. The
+    statistics returned are the store's (Q, A, A) zarr arrays, read slab by slab.
     """
-    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, temporary_store_path
+    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, store_run_id, temporary_store_path
     from sensorimotor_jax.statistics_store import StatisticsStore
 
     n_states, fovea = layout.rf_n_states, layout.fovea
@@ -844,10 +857,12 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
     # Written beside store_path, and moved there once complete: a failure leaves the old store.
     store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
-    run_id = store.attrs["sensorimotor_jax"]["run_id"]
+    run_id = store_run_id(store)
     statistics = StatisticsStore(store_path.with_name("statistics.zarr"), len(saccades), layout.n_rf, run_id)
     mis = np.zeros((len(saccades), layout.n_rf, layout.n_rf), np.float32)
-    blocks, best_mi, into_fovea = {}, np.full(layout.n_rf, -np.inf), {}
+    fits = blocks_fit_in_memory(n_states, len(saccades), spool.slab_size, memory_bytes)
+    blocks = KeptBlocks(None if fits else store_path.parent)
+    best_mi, into_fovea = np.full(layout.n_rf, -np.inf), {}
     from tqdm.auto import tqdm
 
     bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting", disable=None if progress_bar is None
@@ -865,7 +880,7 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
                 for i, q in enumerate(range(q0, q1)):
                     for a in range(layout.n_rf):
                         for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:
-                            blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]].copy()
+                            blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]]  # copied
                 # Into the fovea, only the block of each RF's best saccade so far (the search's;
                 # the first on ties, as np.argmax over every saccade).
                 best = np.argmax(mi[:, :, fovea], axis=0)
@@ -1163,7 +1178,7 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
         else:
             mi, stats, counts, n_transitions = _information_streamed(
                 config.layout, setup.saccades, sink, totals, counts_backend.name, work_dir / "counts.zarr",
-                config.n_saccades * config.n_environments, progress_bar)
+                config.n_saccades * config.n_environments, progress_bar, int(options.counts_memory_gb * 2**30))
             sink.remove()
         del totals
     log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], n_transitions)

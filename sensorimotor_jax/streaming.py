@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import errno
 import os
+import tempfile
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol, runtime_checkable
@@ -41,6 +43,8 @@ __all__ = [
     "BYTES_PER_CELL",
     "CountTable",
     "DenseCounts",
+    "KeptBlocks",
+    "blocks_fit_in_memory",
     "SpoolState",
     "Spool",
     "StreamedCounts",
@@ -48,6 +52,7 @@ __all__ = [
     "count_slabs",
     "count_table",
     "is_spooled",
+    "kept_blocks_bound",
     "slab_memory",
 ]
 
@@ -67,6 +72,87 @@ def choose_slab_size(n_motors: int, total_states: int, memory_bytes: int) -> int
     """The most saccades per slab whose counting fits ``memory_bytes`` (at least 1, at most Q)."""
     per_saccade = slab_memory(1, total_states)
     return int(max(1, min(int(n_motors), int(memory_bytes) // per_saccade)))
+
+
+def kept_blocks_bound(n_states: Sequence[int], n_motors: int) -> int:
+    """Bytes that a streamed run's kept int32 blocks take at most: per (q, a) three blocks of
+    N_a rows ((a, a), (a, its target), (a, its argmax-MI RF)) of at most max N columns, and
+    per a one (a, fovea) block: ``4 (Q sum_a N_a (N_a + 2 max N) + sum_a N_a max N)``."""
+    n = np.asarray(as_sizes(n_states), np.int64)
+    return int(4 * (int(n_motors) * np.sum(n * (n + 2 * n.max())) + np.sum(n) * n.max()))
+
+
+def blocks_fit_in_memory(n_states: Sequence[int], n_motors: int, slab_size: int, memory_bytes: int) -> bool:
+    """Whether a streamed run holds its kept blocks in memory: when their bound
+    (:func:`kept_blocks_bound`) fits in ``memory_bytes`` beside the slab (:func:`slab_memory`);
+    else they go to a file (:class:`KeptBlocks`), and its memory does not grow with Q by them."""
+    n_states = as_sizes(n_states)
+    return kept_blocks_bound(n_states, n_motors) + slab_memory(slab_size, sum(n_states)) <= int(memory_bytes)
+
+
+class KeptBlocks:
+    """``{(q, a, b): (N_a, N_b) block}``: the counts blocks a streamed run keeps for the search,
+    the feature matches and the figures, in memory or, with ``directory``, in an unnamed
+    temporary file there (deleted when this object is, or when the process ends).
+
+    Read like a dict (``key in blocks``, ``blocks[key]``, ``len``); a block from the file is
+    read back at each access (read-only). Writing is for the run that fills it, from one thread;
+    reading is thread-safe.
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None):
+        self._blocks: dict = {}
+        self._file = None if directory is None else tempfile.TemporaryFile(dir=directory, prefix=".kept_blocks_")
+        self._end = 0
+        self._lock = threading.Lock()
+
+    @property
+    def on_disk(self) -> bool:
+        return self._file is not None
+
+    def __setitem__(self, key, block) -> None:
+        if self._file is None:
+            self._blocks[key] = np.array(block, order="C")  # a copy: the slab it comes from goes
+            return
+        block = np.ascontiguousarray(block)
+        with self._lock:
+            self._file.seek(self._end)
+            self._file.write(block.tobytes())
+            self._blocks[key] = (self._end, block.shape, block.dtype.str)
+            self._end += block.nbytes
+
+    def setdefault(self, key, block) -> None:
+        if key not in self._blocks:
+            self[key] = block
+
+    def __contains__(self, key) -> bool:
+        return key in self._blocks
+
+    def __len__(self) -> int:
+        return len(self._blocks)
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes of the blocks held (in memory or in the file)."""
+        return self._end if self._file is not None else sum(b.nbytes for b in self._blocks.values())
+
+    def __getitem__(self, key) -> np.ndarray:
+        value = self._blocks[key]
+        if self._file is None:
+            return value
+        offset, shape, dtype = value
+        dtype = np.dtype(dtype)
+        n = int(np.prod(shape)) * dtype.itemsize
+        with self._lock:
+            self._file.flush()
+        data = os.pread(self._file.fileno(), n, offset)
+        if len(data) != n:
+            raise OSError(errno.EIO, f"the kept-blocks file ended early at block {key} (its disk was changed?)")
+        return np.frombuffer(data, dtype).reshape(shape)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
 
 
 class SpoolState(NamedTuple):

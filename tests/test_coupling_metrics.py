@@ -278,3 +278,42 @@ def test_coupling_metrics_read_slab_by_slab_are_the_whole(seed, slab):
     counts = simulated_counts(np.random.default_rng(seed), 300, leak=float(np.random.default_rng(seed).uniform()))
     stats_ = jax.tree.map(np.asarray, block_statistics(counts, LAYOUT.rf_n_states))
     assert coupling_metrics(stats_, LAYOUT, SACCADES, slab=slab) == coupling_metrics(stats_, LAYOUT, SACCADES)
+
+
+def _structure_means_reference(mi, layout, saccades):
+    """The two MI means as the metrics took them in one float64 pass over masked copies."""
+    target = coupled_targets(layout, saccades)
+    mi64 = np.asarray(mi, np.float64)
+    coupled = np.zeros(mi64.shape, bool)
+    q, a = np.nonzero(target >= 0)
+    coupled[q, a, target[q, a]] = True
+    return float(mi64[coupled].mean()), float(mi64[~coupled].mean()), np.argmax(mi64, axis=2)
+
+
+def test_structure_metrics_in_slabs_of_saccades_bit_for_bit_in_one_and_in_bounded_memory(monkeypatch):
+    """At 21 x 21 with every saccade the one-pass means took a float64 copy of the (Q, A, A) MI and
+    another of its uncoupled cells: 1.4 GB above the run's peak, the largest of the whole run."""
+    import tracemalloc
+
+    import sensorimotor_jax.metrics as metrics
+
+    layout = RetinaLayout(grid=15, rf_size=1, decimation=(1,) * 8, n_states=(2,) * 8)
+    saccades = saccade_set(layout, "all")
+    mi = np.random.default_rng(0).random((len(saccades), layout.n_rf, layout.n_rf), dtype=np.float32)
+    coupled_mean, uncoupled_mean, argmax = _structure_means_reference(mi, layout, saccades)
+    whole = structure_metrics(mi, layout, saccades)  # 11.3e6 cells: one slab, NumPy's mean as before
+    assert (whole["coupled_mi_mean"], whole["uncoupled_mi_mean"]) == (coupled_mean, uncoupled_mean)
+    q, a = np.nonzero(coupled_targets(layout, saccades) >= 0)
+    assert whole["structure_recovery"] == np.mean(argmax[q, a] == coupled_targets(layout, saccades)[q, a])
+    monkeypatch.setattr(metrics, "_MEAN_CELLS", 8 * layout.n_rf**2, raising=False)  # slabs of 8 saccades
+    tracemalloc.start()
+    try:
+        sliced = structure_metrics(mi, layout, saccades)
+        peak = tracemalloc.get_traced_memory()[1]  # the finite check's (Q, A, A) bool is a quarter of the MI
+    finally:
+        tracemalloc.stop()
+    assert sliced["coupled_mi_mean"] == coupled_mean
+    assert sliced["uncoupled_mi_mean"] == pytest.approx(uncoupled_mean, rel=1e-13)
+    assert {k: v for k, v in sliced.items() if "mi_mean" not in k} == \
+        {k: v for k, v in whole.items() if "mi_mean" not in k}
+    assert peak < 0.4 * mi.nbytes, f"{peak / 2**20:.1f} MiB for {mi.nbytes / 2**20:.1f} MiB of MI"

@@ -15,10 +15,13 @@ import pytest
 from sensorimotor_jax.counts_store import CountsStoreError, create_counts_store, open_counts_store
 from sensorimotor_jax.streaming import (
     BYTES_PER_CELL,
+    KeptBlocks,
     Spool,
     StreamedCounts,
+    blocks_fit_in_memory,
     choose_slab_size,
     count_slabs,
+    kept_blocks_bound,
     slab_memory,
 )
 
@@ -220,6 +223,9 @@ def test_a_streamed_run_gives_the_counts_and_metrics_of_one_table(tmp_path, stat
     assert table_rows(config, options) == 3  # 8 saccades in slabs of 3, 3, 2
     streamed = run(config, jax.random.key(1), options=options, prototypes=whole.prototypes, progress_bar=False)
     assert isinstance(streamed.counts, StreamedCounts)
+    # The slab takes the whole allowance: the kept blocks went to a file, and their bound holds.
+    blocks = streamed.counts.blocks
+    assert blocks.on_disk and 0 < blocks.nbytes <= kept_blocks_bound(config.layout.rf_n_states, 8)
     np.testing.assert_array_equal(np.asarray(streamed.counts), whole.counts)
     np.testing.assert_allclose(streamed.mutual_information, whole.mutual_information, rtol=0, atol=1e-6)
     for name in ("g", "dof", "nmi_miller_madow"):
@@ -245,6 +251,61 @@ def test_a_streamed_run_gives_the_counts_and_metrics_of_one_table(tmp_path, stat
 
     with pytest.raises(ModelFileError, match="counts_store"):
         load_model(tmp_path / "model.npz")
+
+
+def test_kept_blocks_read_the_same_from_memory_and_from_their_file(tmp_path):
+    import gc
+    import threading
+
+    rng = np.random.default_rng(0)
+    blocks = {(q, a, b): rng.integers(0, 2**31 - 1, (rng.integers(1, 9), rng.integers(1, 9)), dtype=np.int32)
+              for q, a, b in rng.integers(0, 6, (60, 3)).tolist()}
+    blocks[(9, 0, 0)] = rng.integers(0, 2**40, (3, 4), dtype=np.int64)
+    held, spilled = KeptBlocks(), KeptBlocks(tmp_path)
+    assert not held.on_disk and spilled.on_disk
+    for key, block in blocks.items():
+        for kept in (held, spilled):
+            kept[key] = block[:, ::-1][:, ::-1]  # a strided view: stored as a copy
+    block[...] = -1  # the source is reused (the next slab): no kept block changes (block: the last one)
+    spilled.setdefault((9, 0, 0), np.zeros((1, 1), np.int32))  # present: kept as it was
+    for kept in (held, spilled):
+        assert len(kept) == len(blocks) and (1, 2, 3) not in kept
+        assert kept.nbytes == sum(b.nbytes for b in blocks.values())
+    for key in blocks:
+        np.testing.assert_array_equal(spilled[key], held[key])
+        assert spilled[key].dtype == held[key].dtype
+    assert (held[(9, 0, 0)] != -1).any()
+    # Reads from several threads at once (the figures and the model file's writer) agree.
+    errors = []
+
+    def read(kept):
+        try:
+            for key in list(blocks) * 20:
+                np.testing.assert_array_equal(kept[key], held[key])
+        except AssertionError as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=read, args=(spilled,)) for _ in range(4)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert not errors
+    # The file has no name in the directory, and goes with the object.
+    assert list(tmp_path.iterdir()) == []
+    import weakref
+
+    file = weakref.ref(spilled._file)
+    del spilled, kept
+    gc.collect()
+    assert file() is None
+
+
+def test_kept_blocks_go_to_a_file_exactly_when_they_do_not_fit_beside_the_slab():
+    n_states, q = (60, 30, 30, 20), 48
+    bound, slab = kept_blocks_bound(n_states, q), slab_memory(2, sum(n_states))
+    n = np.array(n_states)
+    assert bound == 4 * (q * np.sum(n * (n + 2 * 60)) + np.sum(n) * 60)  # as documented
+    assert blocks_fit_in_memory(n_states, q, 2, bound + slab)
+    assert not blocks_fit_in_memory(n_states, q, 2, bound + slab - 1)
 
 
 class _Stop(Exception):
