@@ -92,7 +92,9 @@ def test_cli_run_writes_outputs(tmp_path):
     assert all(50 < a <= b for a, b in zip(list(peaks.values()), list(peaks.values())[1:]))
     import resource
 
-    assert peaks["figures"] <= resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: KiB
+    # The kernel's RSS counters are batched per CPU: a reading inside the run (VmHWM, getrusage)
+    # can lead the maximum it records at exit by some pages per CPU (0.18 MiB seen, from an empty HOME).
+    assert peaks["figures"] <= resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024 + 4  # Linux: KiB
     assert res["metrics"]["structure_recovery"] == 1.0
     assert not (out / "checkpoint.npz").exists()
     # At INFO the log and the console hold the project's own lines, not other libraries' (JAX's backend probing).
