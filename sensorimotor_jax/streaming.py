@@ -103,7 +103,8 @@ class KeptBlocks:
     def __init__(self, directory: str | os.PathLike | None = None):
         self._blocks: dict = {}
         self._file = None if directory is None else tempfile.TemporaryFile(dir=directory, prefix=".kept_blocks_")
-        self._end = 0
+        self._end = 0  # the file's size: only writes move its position (reads use pread)
+        self._unflushed = False
         self._lock = threading.Lock()
 
     @property
@@ -116,10 +117,10 @@ class KeptBlocks:
             return
         block = np.ascontiguousarray(block)
         with self._lock:
-            self._file.seek(self._end)
-            self._file.write(block.tobytes())
+            self._file.write(block.tobytes())  # buffered: a seek here would flush every block
             self._blocks[key] = (self._end, block.shape, block.dtype.str)
             self._end += block.nbytes
+            self._unflushed = True
 
     def setdefault(self, key, block) -> None:
         if key not in self._blocks:
@@ -143,8 +144,10 @@ class KeptBlocks:
         offset, shape, dtype = value
         dtype = np.dtype(dtype)
         n = int(np.prod(shape)) * dtype.itemsize
-        with self._lock:
-            self._file.flush()
+        if self._unflushed:
+            with self._lock:
+                self._file.flush()
+                self._unflushed = False
         data = os.pread(self._file.fileno(), n, offset)
         if len(data) != n:
             raise OSError(errno.EIO, f"the kept-blocks file ended early at block {key} (its disk was changed?)")
