@@ -177,6 +177,14 @@ def world(name: str, path: str | None):
     return image_worlds.skimage_world(images.NATURAL_IMAGES if name == "natural" else images.TEXTURE_IMAGES, name)
 
 
+def trial_keys(keys: pipeline.Keys, n_extra: int) -> tuple[list, list]:
+    """(environment keys, search keys): the run's own search first, then ``n_extra`` more,
+    all drawn from ``keys.extra``, which the run never uses."""
+    k_env, k_search = jax.random.split(keys.extra)
+    return ([keys.search_env, *jax.random.split(k_env, n_extra)],
+            [keys.search, *jax.random.split(k_search, n_extra)])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", choices=WORLDS, default="squares")
@@ -206,13 +214,12 @@ def main(argv=None) -> int:
           f"search_success_rate (K = 1) {res.metrics['search_success_rate']:.4f}", flush=True)
 
     layout = config.layout
-    keys = pipeline._stage_keys(key)
+    keys = pipeline.stage_keys(key)
     readout = readout_tables(res.sensor, layout)
     centroids = tuple(jnp.asarray(c) for c in res.prototypes)
     shifts = jnp.asarray(pipeline.saccade_shifts_px(layout, res.saccades))
     policy = search_policy(res.mutual_information, res.counts, layout, res.saccades)
-    env_keys = [keys.search_env, *jax.random.split(jax.random.fold_in(key, 1), args.extra_envs)]
-    search_keys = [keys.search, *jax.random.split(jax.random.fold_in(key, 2), args.extra_envs)]
+    env_keys, search_keys = trial_keys(keys, args.extra_envs)
     search_world = as_world(config.environment)
     envs = [np.asarray(search_world.search_image(k)) for k in env_keys]  # an image world's: some of its images
     margin = int(np.abs(np.asarray(shifts)).max())

@@ -689,7 +689,7 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     layout = config.layout
     jobs = []
     if fit_prototypes:
-        k_kmeans = _stage_keys(jax.random.key(0)).kmeans  # only its shape and dtype matter here
+        k_kmeans = stage_keys(jax.random.key(0)).kmeans  # only its shape and dtype matter here
         samples = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)), jnp.float32)
                         for layer, rfs in enumerate(layout.rfs_of_layer))
         jobs.append(("kmeans", lambda: _fit.prepare(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter,
@@ -706,10 +706,13 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     return Warmup(jobs)
 
 
-_STAY_STREAM = 0x57A7  # fold_in of the run's key for the fixations (the stage keys stay as they were)
+class Keys(NamedTuple):
+    """The run's PRNG keys, one per stage: ``stage_keys(key)``, the run's key split once.
 
+    ``extra`` is never used by :func:`run`: draws beyond the run's (e.g. more search
+    environments) come from it, independent of every stage's.
+    """
 
-class _Keys(NamedTuple):
     sensor: jax.Array
     envs: jax.Array
     samples: jax.Array
@@ -717,14 +720,28 @@ class _Keys(NamedTuple):
     explore: jax.Array
     search_env: jax.Array
     search: jax.Array
+    fixations: jax.Array
+    shuffles: jax.Array
+    extra: jax.Array
 
 
-def _stage_keys(key: jax.Array) -> _Keys:
-    """One key per stage, split once."""
-    return _Keys(*jax.random.split(key, 7))
+def host_seed(key: jax.Array) -> int:
+    """A NumPy seed (an int in [0, 2^32)) drawn from ``key``, for the stages that draw on the host."""
+    return int(jax.random.bits(key, dtype=jnp.uint32))
 
 
-class _Setup(NamedTuple):
+def stage_keys(key: jax.Array) -> Keys:
+    """The run's key split once into one key per stage (:class:`Keys`).
+
+    Under JAX's default (partitionable) threefry, a split's keys do not depend on how many
+    are split off, so the first seven are those the run has always drawn with.
+    """
+    return Keys(*jax.random.split(key, len(Keys._fields)))
+
+
+class Setup(NamedTuple):
+    """What every stage reads: the sensor, its readout, the environments and the saccades' geometry."""
+
     sensor: Sensor
     readout: Any
     envs: Environments
@@ -738,7 +755,7 @@ class _Setup(NamedTuple):
 def explored_environments(config: ExperimentConfig, key: jax.Array) -> Environments:
     """The :class:`~sensorimotor_jax.worlds.Environments` that ``run(config, key)`` explores,
     e.g. to fingerprint a checkpoint by their ``digest()``."""
-    return as_world(config.environment).environments(_stage_keys(key).envs, config.n_environments)
+    return as_world(config.environment).environments(stage_keys(key).envs, config.n_environments)
 
 
 def explored_images(config: ExperimentConfig, key: jax.Array) -> np.ndarray:
@@ -748,7 +765,7 @@ def explored_images(config: ExperimentConfig, key: jax.Array) -> np.ndarray:
     return np.stack([envs.image(e) for e in range(envs.n)])
 
 
-def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
+def set_up(config: ExperimentConfig, keys: Keys) -> Setup:
     """The sensor, its readout tables, the environments and the saccades."""
     layout = config.layout
     saccades = saccade_set(layout, config.saccades)
@@ -767,10 +784,10 @@ def _set_up(config: ExperimentConfig, keys: _Keys) -> _Setup:
     sizes = sorted({tuple(int(v) for v in x) for x in envs.extents})
     log.info("retina %s; %d saccades; %d environments (%s) of %s", layout.describe(), len(saccades), envs.n,
              getattr(world, "name", type(world).__name__), sizes[0] if len(sizes) == 1 else f"{len(sizes)} sizes")
-    return _Setup(sensor, readout, envs, saccades, shifts, margin, his, n_positions)
+    return Setup(sensor, readout, envs, saccades, shifts, margin, his, n_positions)
 
 
-def _fit_prototypes(config: ExperimentConfig, keys: _Keys, setup: _Setup) -> tuple[jax.Array, ...]:
+def _fit_prototypes(config: ExperimentConfig, keys: Keys, setup: Setup) -> tuple[jax.Array, ...]:
     """K-means prototypes per layer, (A_l, N_l, d_l), computed (not just dispatched)."""
     layout = config.layout
     check_views(config, setup.envs)  # when the positions are few
@@ -905,7 +922,7 @@ def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled,
     return mis, stats, counts, int(writer.record.totals.sum()) * layout.n_rf**2
 
 
-def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: _Setup, centroids) -> np.ndarray:
+def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroids) -> np.ndarray:
     """(S, S) int64 joint counts of every pair of RFs' states at the same instant, over
     ``config.n_fixations`` random fixations of each environment."""
     layout = config.layout
@@ -955,7 +972,7 @@ def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, s
     return {"structure_map": structure, "continuity_map": continuity}, metrics
 
 
-def _search(config: ExperimentConfig, keys: _Keys, setup: _Setup, centroids, mi, counts) -> SearchTrials:
+def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, counts) -> SearchTrials:
     layout = config.layout
     search_env = np.asarray(as_world(config.environment).search_image(keys.search_env))
     hi = position_bounds(search_env.shape, layout, setup.margin, ["the search image"])[0]
@@ -1113,7 +1130,7 @@ def run(
     elif resume is not None and is_spooled(resume.counts):
         raise ValueError("the checkpoint is of a streamed run, but this one holds its counts in one table: resume "
                          "with the run.counts_memory_gb it was written with, or start again in a new run dir.")
-    keys = _stage_keys(key)
+    keys = stage_keys(key)
     mesh = device_mesh(options.devices) if n_dev > 1 else None
     if config.chunk_size % n_dev:
         raise ValueError(f"exploration.chunk_size = {config.chunk_size} must be a multiple of the {n_dev} devices.")
@@ -1150,7 +1167,7 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
     timed = _Timer(options.stage_peaks)
 
     with timed("environments"):
-        setup = _set_up(config, keys)
+        setup = set_up(config, keys)
     with timed("kmeans"):
         if prototypes is None:
             centroids = _fit_prototypes(config, keys, setup)
@@ -1186,8 +1203,8 @@ def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, o
         trials = _search(config, keys, setup, centroids, mi, counts)
     with timed("grounding"):
         matches = feature_matches(counts, host_centroids(), setup.sensor, config.layout, setup.saccades)
-        groups = feature_groups(matches, config.layout)
-        stay = _stay_counts(config, jax.random.fold_in(key, _STAY_STREAM), setup, centroids)
+        groups = feature_groups(matches, config.layout, seed=host_seed(keys.shuffles))
+        stay = _stay_counts(config, keys.fixations, setup, centroids)
         coupling = coupling_metrics(stats, config.layout, setup.saccades, slab=slab)
         coupling_graph = coupling.pop("coupling_graph")
         maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay, coupling_graph, slab)
