@@ -17,10 +17,9 @@ import numpy as np
 
 from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax.environment import make_environments, squares_environment
-from sensorimotor_jax.exploration import explore_chunk, position_range, sample_sensory_vectors, uniform_view_map
+from sensorimotor_jax.exploration import explore_chunk, sample_sensory_vectors, uniform_view_map
 from sensorimotor_jax.kmeans import fit_prototypes
-from sensorimotor_jax.pipeline import saccade_shifts_px
-from sensorimotor_jax.retina import RetinaLayout, saccade_set
+from sensorimotor_jax.retina import RetinaLayout, position_range, saccade_set, saccade_shifts_px
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import image_pixels
 

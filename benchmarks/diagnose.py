@@ -106,8 +106,7 @@ def kmeans_section(key, layout, samples, max_iter, tol):
 def exploration_section(key, layout, envs, readout, centroids, chunk, repeats):
     from benchmarks.context import call_explore_chunk
     from sensorimotor_jax.exploration import quantise, sample_positions, uniform_view_map
-    from sensorimotor_jax.pipeline import saccade_shifts_px
-    from sensorimotor_jax.retina import saccade_set
+    from sensorimotor_jax.retina import saccade_set, saccade_shifts_px
     from sensorimotor_jax.sensor import sense
 
     shifts = jnp.asarray(saccade_shifts_px(layout, saccade_set(layout)), jnp.int32)
@@ -246,8 +245,7 @@ def main(argv=None) -> dict:
            {k: f"{s:.4f} s  (compile {max(f - s, 0):.2f} s)" for k, (f, s) in ex.items()})
 
     # realistic states from the exploration, and random ones
-    from sensorimotor_jax.pipeline import saccade_shifts_px
-    from sensorimotor_jax.retina import saccade_set
+    from sensorimotor_jax.retina import saccade_set, saccade_shifts_px
 
     shifts = jnp.asarray(saccade_shifts_px(layout, saccade_set(layout)), jnp.int32)
     pre, post, motor = [], [], []

@@ -25,8 +25,7 @@ from sensorimotor_jax.environment import (
     noise_environment,
     squares_environment,
 )
-from sensorimotor_jax.pipeline import saccade_shifts_px
-from sensorimotor_jax.retina import RetinaLayout, saccade_set
+from sensorimotor_jax.retina import RetinaLayout, position_range, saccade_set, saccade_shifts_px
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import image_pixels
 
@@ -47,9 +46,9 @@ def _programs(layout: RetinaLayout) -> dict:
     for name, make in (("noise", functools.partial(noise_environment, size=256)), ("squares", squares_environment)):
         envs = make_environments(key, make, 2)
         uniform = ex.uniform_view_map(envs[0], size=layout.size_px)
-        cases[name] = ((envs[0], uniform), image_pixels, *ex.position_range(256, layout, margin))
+        cases[name] = ((envs[0], uniform), image_pixels, *position_range(256, layout, margin))
     cases["field"] = ((NoiseField().environments(key, 2).world(0), None), field_view_pixels,
-                      *ex.position_range(FIELD_SIDE, layout, margin))
+                      *position_range(FIELD_SIDE, layout, margin))
     programs, default = {}, ex._TILE
     try:
         for name, ((world, uniform), pixels, lo, hi) in cases.items():

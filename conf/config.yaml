@@ -44,9 +44,19 @@ science:
   search_max_saccades: ${search.max_saccades}
   n_fixations: ${exploration.n_fixations}
 
+# How the run executes, as the library's RunOptions (built from the run keys below).
+# Override the run keys, not these.
+options:
+  _target_: sensorimotor_jax.pipeline.RunOptions
+  counts_backend: ${run.counts_backend}
+  devices: ${run.devices}
+  state_map: ${run.state_map}
+  counts_memory_gb: ${run.counts_memory_gb}
+  stage_peaks: ${run.stage_peaks}
+
 # How the run executes; none of it changes a result, and a checkpoint resumes under any of it.
 run:
-  # The library's RunOptions:
+  # The library's RunOptions (the options node above):
   counts_backend: auto   # auto | numba | onehot | scatter
   # Devices to split exploration and counting over: 1 = no sharding, 0 = all local
   # devices (all hosts' devices under jax.distributed).

@@ -27,8 +27,9 @@ import numpy as np
 
 from sensorimotor_jax import pipeline
 from sensorimotor_jax.environment import noise_environment
-from sensorimotor_jax.exploration import position_bounds, quantise
+from sensorimotor_jax.exploration import quantise
 from sensorimotor_jax.metrics import search_metrics
+from sensorimotor_jax.retina import position_bounds, saccade_shifts_px
 from sensorimotor_jax.search import SearchPolicy, SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import readout_tables, sense
 from sensorimotor_jax.worlds import as_world
@@ -217,7 +218,7 @@ def main(argv=None) -> int:
     keys = pipeline.stage_keys(key)
     readout = readout_tables(res.sensor, layout)
     centroids = tuple(jnp.asarray(c) for c in res.prototypes)
-    shifts = jnp.asarray(pipeline.saccade_shifts_px(layout, res.saccades))
+    shifts = jnp.asarray(saccade_shifts_px(layout, res.saccades))
     policy = search_policy(res.mutual_information, res.counts, layout, res.saccades)
     env_keys, search_keys = trial_keys(keys, args.extra_envs)
     search_world = as_world(config.environment)

@@ -26,6 +26,7 @@ import logging.handlers
 import math
 import os
 import platform
+import re
 import shutil
 import sys
 import tempfile
@@ -54,19 +55,55 @@ from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
     RunResult,
-    check_config,
-    check_options,
+    check_run,
     check_views,
     explored_environments,
     run,
     warmup,
 )
-from sensorimotor_jax.retina import saccade_set
 from sensorimotor_jax.run_dir import RunDirLock
 
 log = logging.getLogger(__name__)
 
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+# The library names its own parameters; a message of the library's says, for a user of the app,
+# the config key that sets each. Longest first, so that no name is taken for the start of another.
+HYDRA_KEYS = {
+    "ExperimentConfig.layout": "retina",
+    "ExperimentConfig.environment": "env.generator",
+    "ExperimentConfig.saccades": "saccades",
+    "ExperimentConfig.n_environments": "exploration.n_environments",
+    "ExperimentConfig.n_saccades": "exploration.n_saccades",
+    "ExperimentConfig.chunk_size": "exploration.chunk_size",
+    "ExperimentConfig.n_fixations": "exploration.n_fixations",
+    "ExperimentConfig.kmeans_samples": "kmeans.n_samples",
+    "ExperimentConfig.kmeans_max_iter": "kmeans.max_iter",
+    "ExperimentConfig.kmeans_tol": "kmeans.tol",
+    "ExperimentConfig.search_trials": "search.n_trials",
+    "ExperimentConfig.search_max_saccades": "search.max_saccades",
+    "RetinaLayout.": "retina.",
+    "RunOptions.state_map=None or False": "run.state_map=auto or false",
+    "RunOptions.state_map must be None, True or False": "run.state_map must be auto, true or false",
+    "RunOptions.stage_peaks must be True or False": "run.stage_peaks must be true or false",
+    "RunOptions.work_dir": "the run dir",
+    "RunOptions.": "run.",
+    "the environment's ": "env.generator.",
+    "initialize.enabled is true": "run.distributed.enabled=true",
+    "initialize.process_id = 0": "run.distributed.process_id=0",
+    "must be an integer or None": "must be an integer or null",
+    "initialize.": "run.distributed.",
+    "None takes them all": "null takes them all",
+    "another run dir": "another hydra.run.dir",
+}
+_HYDRA_KEY = re.compile("|".join(re.escape(k) for k in sorted(HYDRA_KEYS, key=len, reverse=True)))
+
+
+def hydra_message(message: str) -> str:
+    """``message`` (from the library) with each of its parameter names as the config key
+    that sets it (:data:`HYDRA_KEYS`), e.g. ``ExperimentConfig.n_saccades`` as ``exploration.n_saccades``."""
+    return _HYDRA_KEY.sub(lambda m: HYDRA_KEYS[m.group(0)], message)
 
 
 def _area_scaled(n: int, size: int, reference: int = 256) -> int:
@@ -178,34 +215,26 @@ def _check_env_keys_set(cfg: DictConfig) -> None:
 
 
 def experiment_config(cfg: DictConfig) -> ExperimentConfig:
-    """The library's :class:`ExperimentConfig`, instantiated from the config's ``science`` node.
+    """The library's :class:`ExperimentConfig`, instantiated from the config's ``science`` node
+    (checked by :func:`~sensorimotor_jax.pipeline.check_run`, in :func:`run_from_config`).
 
     Raises:
-      ValueError: naming the key, for a value of the wrong type (2.5 saccades, "abc"), or an
-        ``env`` key that must be given (env=folder's ``env.path``).
+      ValueError: naming the key, for an ``env`` key that must be given (env=folder's
+        ``env.path``), a generator key its function does not take, or a value its target refuses.
     """
     _check_env_keys_set(cfg)
     _check_generator(cfg)
-    config = _instantiate(cfg.science)
-    check_config(config)
-    return config
+    return _instantiate(cfg.science)
 
 
 def run_options(cfg: DictConfig) -> RunOptions:
-    """The library's :class:`RunOptions` from the config's ``run`` node.
+    """The library's :class:`RunOptions`, instantiated from the config's ``options`` node.
 
     With several processes, ``run.devices`` must be 0 (every device of every process), 1
     (each process computes alone) or the number of devices of all of them: a mesh of the
     first few devices would leave some processes out.
     """
-    options = RunOptions(
-        counts_backend=_str(cfg, "run.counts_backend"),
-        devices=_int(cfg, "run.devices"),
-        state_map=_auto_bool(_value(cfg, "run.state_map"), "run.state_map"),
-        counts_memory_gb=_value(cfg, "run.counts_memory_gb"),
-        stage_peaks=_bool(cfg, "run.stage_peaks"),
-    )
-    check_options(options)
+    options = _instantiate(cfg.options)
     if distributed.process_count() > 1 and options.devices not in (0, 1, jax.device_count()):
         raise ValueError(
             f"run.devices = {options.devices}, but with {distributed.process_count()} processes the mesh must span "
@@ -358,6 +387,7 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
 def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentConfig, options: RunOptions,
             seed: int) -> dict:
     """:func:`run_from_config` with its work dir chosen."""
+    checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
@@ -371,7 +401,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     if write:
         _remove_temporary_files(out_dir)
     restored = load_checkpoint(out_dir, fingerprint, layout=config.layout,
-                               n_motors=len(saccade_set(config.layout, config.saccades)),
+                               n_motors=config.n_motors,
                                n_environments=config.n_environments, n_saccades=config.n_saccades,
                                chunk_size=config.chunk_size)
     resume, prototypes = restored if restored is not None else (None, None)
@@ -388,7 +418,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         result = run(config, jax.random.key(seed), options=options, resume=resume, prototypes=prototypes,
                      on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
                      progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
-                     warm=warm)
+                     warm=warm, checked=checked)
     payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write)
     del result  # its counts' lock on the work dir goes with it
     if write:
@@ -460,7 +490,7 @@ def error_message(e: BaseException, run_dir: str | os.PathLike | None = None) ->
     where the space is missing instead of suggesting another run dir.
     """
     if isinstance(e, ValueError):
-        return str(e)
+        return hydra_message(str(e))
     if isinstance(e, OSError):
         where = f" ({e.filename})" if e.filename else ""
         outside = e.filename and run_dir is not None and not _inside(e.filename, run_dir)

@@ -216,7 +216,7 @@ def load_checkpoint(
     schedule = (n_environments, n_saccades, chunk_size)
     if any(v is not None for v in schedule) and any(v is None for v in schedule):
         raise ValueError("load_checkpoint: give all of n_environments, n_saccades and chunk_size, or none.")
-    hint = "Delete this checkpoint to start over, or use another hydra.run.dir."
+    hint = "Delete this checkpoint to start over, or use another run dir."
     try:
         with NpzReader(path, "checkpoint") as npz:
             m = _Members(npz, path, "checkpoint")
@@ -247,12 +247,12 @@ def _check_fingerprint(m: _Members, config: dict) -> None:
         raise CheckpointMismatch(
             f"{m.path} was written by a run that explored other images: the configuration is the same, but the "
             f"environments it gives now differ from the checkpoint's ({images[0]}), e.g. the files an environment "
-            f"generator reads or its code changed, so the counts are of other images. Use another hydra.run.dir, "
+            f"generator reads or its code changed, so the counts are of other images. Use another run dir, "
             f"or delete the checkpoint to start over."
         )
     raise CheckpointMismatch(
         f"{m.path} was written by a run with another configuration ({'; '.join(changes) or 'unknown change'}). "
-        f"Use another hydra.run.dir, or delete the checkpoint to start over."
+        f"Use another run dir, or delete the checkpoint to start over."
     )
 
 

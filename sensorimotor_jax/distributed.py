@@ -43,18 +43,18 @@ def check_settings(coordinator_address, num_processes, process_id) -> None:
       process_id: this process's index in [0, num_processes), or None.
 
     Raises:
-      ValueError: naming the ``run.distributed`` key and how to fix it.
+      ValueError: naming the setting and how to fix it.
     """
     for name, value in (("num_processes", num_processes), ("process_id", process_id)):
         if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
-            raise ValueError(f"run.distributed.{name} must be an integer or null; got {value!r}.")
+            raise ValueError(f"initialize.{name} must be an integer or None; got {value!r}.")
     if num_processes is not None and num_processes < 1:
-        raise ValueError(f"run.distributed.num_processes must be >= 1; got {num_processes}.")
+        raise ValueError(f"initialize.num_processes must be >= 1; got {num_processes}.")
     if process_id is not None and process_id < 0:
-        raise ValueError(f"run.distributed.process_id must be >= 0; got {process_id}.")
+        raise ValueError(f"initialize.process_id must be >= 0; got {process_id}.")
     if num_processes is not None and process_id is not None and process_id >= num_processes:
         raise ValueError(
-            f"run.distributed.process_id must be in [0, {num_processes}) (num_processes = {num_processes}); "
+            f"initialize.process_id must be in [0, {num_processes}) (num_processes = {num_processes}); "
             f"got {process_id}."
         )
     if coordinator_address is not None:
@@ -64,7 +64,7 @@ def check_settings(coordinator_address, num_processes, process_id) -> None:
 def _check_address(address) -> None:
     """``host:port`` (or ``[v6]:port``) with a port in 1..65535."""
     bad = ValueError(
-        f"run.distributed.coordinator_address must be host:port, the address of process 0 and a free port "
+        f"initialize.coordinator_address must be host:port, the address of process 0 and a free port "
         f"(e.g. 127.0.0.1:12345, or [::1]:12345); got {address!r}."
     )
     if not isinstance(address, str) or ":" not in address:
@@ -101,9 +101,9 @@ def _wait_for_coordinator(address: str, timeout: float) -> None:
         except OSError as e:
             if time.monotonic() + 0.2 >= deadline:
                 raise ValueError(
-                    f"run.distributed.enabled=true, but no coordinator answered at {address} within "
-                    f"run.distributed.initialization_timeout = {timeout:g} s ({e.strerror or e}): start process 0 "
-                    f"(run.distributed.process_id=0) with the same coordinator_address, or raise the timeout."
+                    f"initialize.enabled is true, but no coordinator answered at {address} within "
+                    f"initialize.initialization_timeout = {timeout:g} s ({e.strerror or e}): start process 0 "
+                    f"(initialize.process_id = 0) with the same initialize.coordinator_address, or raise the timeout."
                 ) from None
         time.sleep(0.2)
 
@@ -131,7 +131,7 @@ def initialize(enabled: bool, coordinator_address: str | None = None, num_proces
         return
     check_settings(coordinator_address, num_processes, process_id)
     if not is_integer(initialization_timeout) or not 1 <= initialization_timeout <= MAX_INITIALIZATION_TIMEOUT:
-        raise ValueError(f"run.distributed.initialization_timeout must be an integer between 1 and "
+        raise ValueError(f"initialize.initialization_timeout must be an integer between 1 and "
                          f"{MAX_INITIALIZATION_TIMEOUT} (seconds); got {initialization_timeout!r}.")
     if jax.config.jax_cpu_collectives_implementation is None:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -146,11 +146,11 @@ def initialize(enabled: bool, coordinator_address: str | None = None, num_proces
         jax.distributed.initialize(coordinator_address, num_processes, process_id, initialization_timeout=left)
     except Exception as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        how = ("check that process 0 runs and listens on run.distributed.coordinator_address, and that every "
-               "process gives the same address and num_processes") if coordinator_address is not None else \
-            ("on one machine, set run.distributed.coordinator_address, num_processes and process_id; on a "
-             "cluster, launch one process per host or GPU (e.g. SLURM tasks)")
-        raise ValueError(f"run.distributed.enabled=true, but jax.distributed.initialize() failed ({first}): "
+        how = ("check that process 0 runs and listens on initialize.coordinator_address, and that every "
+               "process gives the same address and initialize.num_processes") if coordinator_address is not None else \
+            ("on one machine, set initialize.coordinator_address, initialize.num_processes and "
+             "initialize.process_id; on a cluster, launch one process per host or GPU (e.g. SLURM tasks)")
+        raise ValueError(f"initialize.enabled is true, but jax.distributed.initialize() failed ({first}): "
                          f"{how}.") from None
 
 

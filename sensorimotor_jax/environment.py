@@ -46,7 +46,7 @@ MAX_SIZE = 1 << 30
 
 def _check_int(name: str, value, lo: int, hi: int = MAX_SIZE) -> None:
     if not is_integer(value) or not lo <= value <= hi:
-        raise ValueError(f"env.generator.{name} must be an integer between {lo} and {hi}; got {value!r}.")
+        raise ValueError(f"the environment's {name} must be an integer between {lo} and {hi}; got {value!r}.")
 
 
 def squares_environment(
@@ -88,7 +88,7 @@ def squares_environment(
     if n_squares < 0:
         raise ValueError(f"n_squares must be >= 0; got {n_squares}.")
     if not isinstance(texture, str) or texture not in TEXTURES:
-        raise ValueError(f"env.generator.texture must be one of {', '.join(TEXTURES)}; got {texture!r}.")
+        raise ValueError(f"the environment's texture must be one of {', '.join(TEXTURES)}; got {texture!r}.")
     _check_int("period", period, 1)
     k_side, k_pos = jax.random.split(key)
     side = jax.random.randint(k_side, (n_squares,), min_side, max_side + 1)

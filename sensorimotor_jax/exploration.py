@@ -32,7 +32,7 @@ from sensorimotor_jax._checks import check_array, check_key, is_integer
 from sensorimotor_jax.distributed import place
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
-from sensorimotor_jax.retina import RetinaLayout
+from sensorimotor_jax.retina import RetinaLayout, position_bounds
 from sensorimotor_jax.sensor import Readout, encode, sense
 from sensorimotor_jax.worlds import Environments, ImageStack, image_pixels
 
@@ -41,8 +41,6 @@ log = logging.getLogger(__name__)
 __all__ = [
     "Transitions",
     "quantise",
-    "position_range",
-    "position_bounds",
     "sample_positions",
     "uniform_view_map",
     "sample_sensory_vectors",
@@ -111,43 +109,6 @@ def _check_quantise(sensed, centroids, layout: RetinaLayout) -> None:
         a_l, d_l = len(layout.rfs_of_layer[layer]), layout.layer_dim(layer)
         t = check_array(f"sensed[{layer}]", x, (a_l, t, d_l)).shape[1]
         check_array(f"centroids[{layer}]", c, (a_l, layout.n_states[layer], d_l))
-
-
-def position_range(env_size: int, layout: RetinaLayout, margin: int) -> tuple[int, int]:
-    """Inclusive range of the retina's top-left coordinate that keeps every saccade inside.
-
-    Raises:
-      ValueError: when the environment is too small for the retina plus a saccade.
-    """
-    lo, hi = margin, env_size - layout.size_px - margin
-    if hi < lo:
-        raise ValueError(
-            f"the environment ({env_size}px) is too small for a {layout.size_px}px retina plus saccades of "
-            f"up to {margin}px each way: it needs at least {layout.size_px + 2 * margin}px per side."
-        )
-    return lo, hi
-
-
-def position_bounds(shapes, layout: RetinaLayout, margin: int, names=None) -> np.ndarray:
-    """(E, 2) int64 inclusive upper bounds (row, col) of the retina's top-left coordinate in
-    images of ``shapes`` (E, 2), the lower bound being ``margin`` (see :func:`position_range`).
-
-    Raises:
-      ValueError: naming the first image (``names[e]``, else its index) too small for the
-        retina plus a saccade, and the size it needs.
-    """
-    shapes = np.asarray(shapes, np.int64).reshape(-1, 2)
-    hi = shapes - layout.size_px - margin
-    small = np.flatnonzero((hi < margin).any(axis=1))
-    if len(small):
-        e = int(small[0])
-        what = names[e] if names is not None else f"environment {e}"
-        need = layout.size_px + 2 * margin
-        raise ValueError(
-            f"{what} ({shapes[e, 0]}x{shapes[e, 1]} px) is too small for a {layout.size_px}px retina plus saccades "
-            f"of up to {margin}px each way: an image needs at least {need}x{need} px"
-            f"{f' ({len(small)} of the {len(shapes)} images are smaller)' if len(small) > 1 else ''}.")
-    return hi
 
 
 def sample_positions(key: PRNGKeyArray, n: int, lo: int, hi) -> Int[Array, "n 2"]:
@@ -561,9 +522,9 @@ def schedule(n_saccades: int, chunk_size: int, extents, layout: RetinaLayout, ma
         ``names``).
     """
     if n_saccades < 1:
-        raise ValueError(f"exploration.n_saccades must be >= 1; got {n_saccades}.")
+        raise ValueError(f"n_saccades must be >= 1; got {n_saccades}.")
     if chunk_size < 1:
-        raise ValueError(f"exploration.chunk_size must be >= 1; got {chunk_size}.")
+        raise ValueError(f"chunk_size must be >= 1; got {chunk_size}.")
     hi = position_bounds(extents, layout, margin, names)
     chunk_size = min(int(chunk_size), -(-int(n_saccades) // int(multiple)) * int(multiple))
     return Schedule(len(hi), int(n_saccades), chunk_size, int(margin), hi)
@@ -772,7 +733,7 @@ def explore(
     if states and not envs.state_maps:
         n_pos = float(np.prod(envs.extents[0] - layout.size_px + 1))
         raise ValueError(f"these environments ({type(envs).__name__}) have {n_pos:.3g} retina positions each: they "
-                         f"cannot have a state map; use run.state_map=auto or false.")
+                         f"cannot have a state map; use RunOptions.state_map=None or False.")
     if progress is None:
         progress = Progress(0, 0, sink.init(), 0, 0)
     if states is None:

@@ -38,9 +38,10 @@ from typing import NamedTuple
 import numpy as np
 
 from sensorimotor_jax._checks import check_memory, is_integer, is_real
-from sensorimotor_jax.retina import RetinaLayout, coupled_targets
+from sensorimotor_jax.metrics import feature_group_metrics, feature_match_metrics
+from sensorimotor_jax.retina import DIRECTIONS, RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
-from sensorimotor_jax.streaming import count_table
+from sensorimotor_jax.streaming import BlockRequest, count_table
 
 __all__ = [
     "DIRECTIONS",
@@ -57,8 +58,9 @@ __all__ = [
     "feature_groups",
 ]
 
-DIRECTIONS = ("fine_to_coarse", "coarse_to_fine", "same_resolution")
 REDUCTIONS = ("sample", "mean")
+# What feature_matches reads of a streamed table: each (q, a) and the RF receiving its content.
+KEPT_BLOCKS = BlockRequest(pairs=frozenset({"target"}))
 
 
 class FeatureMatches(NamedTuple):
@@ -296,71 +298,12 @@ def feature_matches(
                        np.int64)
     start = np.concatenate([[0], np.cumsum([n_states[a] for _, a, _ in blocks])[:-1]]).astype(np.int64)
     scored = cat["row_count"] >= min_count
-    summary = _summarise(blocks, layers, direction, cat, scored, np.asarray(n_states))
-    return FeatureMatches(blocks, layers, direction, inverse, start[: len(blocks)], cat["block"], cat["state"],
-                          cat["predicted"], cat["probability"], cat["true"], cat["row_count"],
-                          cat["predicted_distance"], cat["true_distance"], scored, patches, summary)
+    matches = FeatureMatches(blocks, layers, direction, inverse, start[: len(blocks)], cat["block"], cat["state"],
+                             cat["predicted"], cat["probability"], cat["true"], cat["row_count"],
+                             cat["predicted_distance"], cat["true_distance"], scored, patches, None)
+    return matches._replace(summary=feature_match_metrics(matches, n_states))
 
 
-def _permutation_chances(block: np.ndarray, predicted: np.ndarray, true: np.ndarray, n_blocks: int) -> np.ndarray:
-    """:func:`permutation_chance` of every block's rows at once, in O(rows + blocks): (n_blocks,)
-    float64, 0.0 for a block without rows. ``block``, ``predicted``, ``true``: (R,) ints."""
-    m = int(max(predicted.max(initial=0), true.max(initial=0))) + 1
-    n_pred = np.bincount(block * m + predicted, minlength=n_blocks * m).reshape(n_blocks, m)
-    n_true = np.bincount(block * m + true, minlength=n_blocks * m).reshape(n_blocks, m)
-    agree = np.einsum("bj,bj->b", n_pred, n_true)  # int64, exact
-    n = np.bincount(block, minlength=n_blocks)
-    return np.where(n > 0, agree / np.maximum(n, 1).astype(np.float64) ** 2, 0.0)
-
-
-def _summarise(blocks, layers, direction, cat, scored, n_states) -> dict:
-    block_of_row = cat["block"]
-    ok = cat["predicted"] == cat["true"]
-    chance_block = _permutation_chances(block_of_row[scored], cat["predicted"][scored], cat["true"][scored],
-                                        len(blocks))
-    inv_n_b = 1.0 / n_states[blocks[:, 2]]
-
-    def stats(block_mask: np.ndarray) -> dict:
-        in_blocks = block_mask[block_of_row] if len(blocks) else np.zeros(0, bool)
-        r = in_blocks & scored
-        n = int(r.sum())
-        w = cat["row_count"][r].astype(np.float64)
-        mean = (lambda x: float(np.mean(x))) if n else (lambda x: None)
-        return {
-            "n_blocks": int(block_mask.sum()),
-            "n_states": n,
-            "n_unscored": int((in_blocks & ~scored).sum()),
-            "accuracy": mean(ok[r]),
-            "accuracy_visit_weighted": float((ok[r] * w).sum() / w.sum()) if n else None,
-            "chance_permutation": mean(chance_block[block_of_row[r]]),
-            "chance_uniform": mean(inv_n_b[block_of_row[r]]),
-            "rms_predicted": mean(cat["predicted_distance"][r]),
-            "rms_true": mean(cat["true_distance"][r]),
-        }
-
-    everything = stats(np.ones(len(blocks), bool))
-    summary = {
-        "feature_match_accuracy": everything["accuracy"],
-        "feature_match_accuracy_visit_weighted": everything["accuracy_visit_weighted"],
-        "feature_match_chance": everything["chance_permutation"],
-        "feature_match_chance_uniform": everything["chance_uniform"],
-        "feature_match_n_blocks": everything["n_blocks"],
-        "feature_match_n_states": everything["n_states"],
-        "feature_match_n_unscored": everything["n_unscored"],
-    }
-    for d, name in enumerate(DIRECTIONS):
-        st = stats(direction == d)
-        summary[f"feature_match_accuracy_{name}"] = st["accuracy"]
-        summary[f"feature_match_accuracy_visit_weighted_{name}"] = st["accuracy_visit_weighted"]
-        summary[f"feature_match_chance_{name}"] = st["chance_permutation"]
-        summary[f"feature_match_chance_uniform_{name}"] = st["chance_uniform"]
-        summary[f"feature_match_n_states_{name}"] = st["n_states"]
-    table = []
-    for la, lb in sorted({(int(x), int(y)) for x, y in layers}):
-        mask = (layers[:, 0] == la) & (layers[:, 1] == lb)
-        table.append({"layer_a": la, "layer_b": lb, "direction": DIRECTIONS[int(direction[mask][0])], **stats(mask)})
-    summary["per_layer_pair"] = table
-    return summary
 
 
 # --------------------------------------------------------------------------- groups
@@ -426,21 +369,10 @@ def feature_labels(patches: tuple[np.ndarray, ...], layout: RetinaLayout, *, lev
     side = layout.rf_size // k
     if side * side > 62:
         raise ValueError(f"the coarsest RF keeps {side}x{side} pixels, too many bits for an integer label "
-                         f"(at most 62); raise the coarsest retina.decimation.")
+                         f"(at most 62); raise the coarsest RetinaLayout.decimation.")
     weights = 2 ** np.arange(side * side, dtype=np.int64)
     return np.concatenate([(reduce_patches(p, k, how).reshape(len(p), -1) > level).astype(np.int64) @ weights
                            for p in patches])
-
-
-def _purity(group: np.ndarray, label: np.ndarray) -> float | None:
-    """Size-weighted mean over groups of the fraction of members carrying the group's commonest label."""
-    if group.size == 0:
-        return None
-    _, g = np.unique(group, return_inverse=True)
-    _, lab = np.unique(label, return_inverse=True)
-    table = np.zeros((g.max() + 1, lab.max() + 1), np.int64)
-    np.add.at(table, (g.reshape(-1), lab.reshape(-1)), 1)
-    return float(table.max(axis=1).sum() / table.sum())
 
 
 def feature_groups(
@@ -517,20 +449,6 @@ def feature_groups(
     edges = np.unique(np.sort(edges, axis=1), axis=0).reshape(-1, 2)  # a mutual link comes from both of its blocks
     group = connected_components(layout.total_states, edges)
     label = feature_labels(matches.patches, layout, level=level, how=how)
-    size = np.bincount(group)
-    linked = size[group] >= 2
-    rng = np.random.default_rng(seed)
-    shuffled = [_purity(group[linked], rng.permutation(label[linked])) for _ in range(n_shuffles)] \
-        if linked.any() else []
-    summary = {
-        "feature_group_purity": _purity(group[linked], label[linked]),
-        "feature_group_purity_chance": float(np.mean(shuffled)) if shuffled else None,
-        "feature_groups_n": int((size >= 2).sum()),
-        "feature_groups_n_singletons": int((size == 1).sum()),
-        "feature_groups_largest": int(size.max()),
-        "feature_groups_n_links": int(len(edges)),
-        "feature_groups_link_accuracy": float(np.mean(matches.predicted[keep] == matches.true[keep]))
-        if keep.any() else None,
-        "feature_groups_n_labels": int(len(np.unique(label))),
-    }
+    summary = feature_group_metrics(group, label, edges, matches.predicted[keep] == matches.true[keep],
+                                    n_shuffles=n_shuffles, seed=seed)
     return FeatureGroups(group, label, edges, summary)

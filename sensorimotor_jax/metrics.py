@@ -1,15 +1,17 @@
-"""Scalar summaries of a learned model against the ground truth of the layout."""
+"""Scalar summaries of a learned model against the ground truth of the layout: every metric
+of a run's ``results.json`` comes from here (:func:`run_metrics` assembles them)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from sensorimotor_jax._checks import check_array, is_real
-from sensorimotor_jax.retina import RetinaLayout, coupled_targets
+from sensorimotor_jax.retina import DIRECTIONS, RetinaLayout, coupled_targets
 from sensorimotor_jax.search import SearchTrials
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli_cutoff
 
-__all__ = ["structure_metrics", "search_metrics", "coupling_metrics"]
+__all__ = ["structure_metrics", "search_metrics", "coupling_metrics", "feature_match_metrics", "feature_group_metrics",
+           "map_metrics", "exploration_metrics", "run_metrics"]
 
 
 def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, saccades: np.ndarray) -> dict:
@@ -203,3 +205,187 @@ def _recoveries(name: str, best: np.ndarray, layout: RetinaLayout, q, a, b) -> d
     for suffix, mask in (("", slice(None)), ("_same_resolution", same), ("_cross_resolution", ~same)):
         out[name + suffix] = float(hit[mask].mean()) if hit[mask].size else 0.0
     return out
+
+
+# --------------------------------------------------------------------------- features
+def _permutation_chances(block: np.ndarray, predicted: np.ndarray, true: np.ndarray, n_blocks: int) -> np.ndarray:
+    """:func:`permutation_chance` of every block's rows at once, in O(rows + blocks): (n_blocks,)
+    float64, 0.0 for a block without rows. ``block``, ``predicted``, ``true``: (R,) ints."""
+    m = int(max(predicted.max(initial=0), true.max(initial=0))) + 1
+    n_pred = np.bincount(block * m + predicted, minlength=n_blocks * m).reshape(n_blocks, m)
+    n_true = np.bincount(block * m + true, minlength=n_blocks * m).reshape(n_blocks, m)
+    agree = np.einsum("bj,bj->b", n_pred, n_true)  # int64, exact
+    n = np.bincount(block, minlength=n_blocks)
+    return np.where(n > 0, agree / np.maximum(n, 1).astype(np.float64) ** 2, 0.0)
+
+
+def feature_match_metrics(matches, n_states) -> dict:
+    """The summary of :func:`~sensorimotor_jax.features.feature_matches` (see its Returns).
+
+    Args:
+      matches: a :class:`~sensorimotor_jax.features.FeatureMatches` (its row and block arrays).
+      n_states: (A,) states per RF (``layout.rf_n_states``).
+    """
+    blocks, layers, direction, scored = matches.blocks, matches.block_layers, matches.block_direction, matches.scored
+    n_states = np.asarray(n_states)
+    cat = {"block": matches.block, "predicted": matches.predicted, "true": matches.true,
+           "row_count": matches.row_count, "predicted_distance": matches.predicted_distance,
+           "true_distance": matches.true_distance}
+    block_of_row = cat["block"]
+    ok = cat["predicted"] == cat["true"]
+    chance_block = _permutation_chances(block_of_row[scored], cat["predicted"][scored], cat["true"][scored],
+                                        len(blocks))
+    inv_n_b = 1.0 / n_states[blocks[:, 2]]
+
+    def stats(block_mask: np.ndarray) -> dict:
+        in_blocks = block_mask[block_of_row] if len(blocks) else np.zeros(0, bool)
+        r = in_blocks & scored
+        n = int(r.sum())
+        w = cat["row_count"][r].astype(np.float64)
+        mean = (lambda x: float(np.mean(x))) if n else (lambda x: None)
+        return {
+            "n_blocks": int(block_mask.sum()),
+            "n_states": n,
+            "n_unscored": int((in_blocks & ~scored).sum()),
+            "accuracy": mean(ok[r]),
+            "accuracy_visit_weighted": float((ok[r] * w).sum() / w.sum()) if n else None,
+            "chance_permutation": mean(chance_block[block_of_row[r]]),
+            "chance_uniform": mean(inv_n_b[block_of_row[r]]),
+            "rms_predicted": mean(cat["predicted_distance"][r]),
+            "rms_true": mean(cat["true_distance"][r]),
+        }
+
+    everything = stats(np.ones(len(blocks), bool))
+    summary = {
+        "feature_match_accuracy": everything["accuracy"],
+        "feature_match_accuracy_visit_weighted": everything["accuracy_visit_weighted"],
+        "feature_match_chance": everything["chance_permutation"],
+        "feature_match_chance_uniform": everything["chance_uniform"],
+        "feature_match_n_blocks": everything["n_blocks"],
+        "feature_match_n_states": everything["n_states"],
+        "feature_match_n_unscored": everything["n_unscored"],
+    }
+    for d, name in enumerate(DIRECTIONS):
+        st = stats(direction == d)
+        summary[f"feature_match_accuracy_{name}"] = st["accuracy"]
+        summary[f"feature_match_accuracy_visit_weighted_{name}"] = st["accuracy_visit_weighted"]
+        summary[f"feature_match_chance_{name}"] = st["chance_permutation"]
+        summary[f"feature_match_chance_uniform_{name}"] = st["chance_uniform"]
+        summary[f"feature_match_n_states_{name}"] = st["n_states"]
+    table = []
+    for la, lb in sorted({(int(x), int(y)) for x, y in layers}):
+        mask = (layers[:, 0] == la) & (layers[:, 1] == lb)
+        table.append({"layer_a": la, "layer_b": lb, "direction": DIRECTIONS[int(direction[mask][0])], **stats(mask)})
+    summary["per_layer_pair"] = table
+    return summary
+
+
+def _purity(group: np.ndarray, label: np.ndarray) -> float | None:
+    """Size-weighted mean over groups of the fraction of members carrying the group's commonest label."""
+    if group.size == 0:
+        return None
+    _, g = np.unique(group, return_inverse=True)
+    _, lab = np.unique(label, return_inverse=True)
+    table = np.zeros((g.max() + 1, lab.max() + 1), np.int64)
+    np.add.at(table, (g.reshape(-1), lab.reshape(-1)), 1)
+    return float(table.max(axis=1).sum() / table.sum())
+
+
+
+def feature_group_metrics(group: np.ndarray, label: np.ndarray, edges: np.ndarray, link_correct: np.ndarray, *,
+                          n_shuffles: int, seed: int) -> dict:
+    """The summary of :func:`~sensorimotor_jax.features.feature_groups` (see its Returns).
+
+    Args:
+      group: (S,) component of each state; label: (S,) its decoded feature.
+      edges: (E, 2) distinct linked pairs of states.
+      link_correct: (M,) bool, whether each linking match's predicted state is the true match.
+      n_shuffles, seed: the chance baseline's shuffles of the labels, and their NumPy seed.
+    """
+    size = np.bincount(group)
+    linked = size[group] >= 2
+    rng = np.random.default_rng(seed)
+    shuffled = [_purity(group[linked], rng.permutation(label[linked])) for _ in range(n_shuffles)] \
+        if linked.any() else []
+    return {
+        "feature_group_purity": _purity(group[linked], label[linked]),
+        "feature_group_purity_chance": float(np.mean(shuffled)) if shuffled else None,
+        "feature_groups_n": int((size >= 2).sum()),
+        "feature_groups_n_singletons": int((size == 1).sum()),
+        "feature_groups_largest": int(size.max()),
+        "feature_groups_n_links": int(len(edges)),
+        "feature_groups_link_accuracy": float(np.mean(link_correct)) if len(link_correct) else None,
+        "feature_groups_n_labels": int(len(np.unique(label))),
+    }
+
+
+# --------------------------------------------------------------------------- a run
+def map_metrics(layout: RetinaLayout, structure, continuity) -> dict:
+    """Both maps of the visual field scored against the true RF centres.
+
+    Args:
+      layout: the retina (its ``rf_rowcol`` are the true centres).
+      structure: a :class:`~sensorimotor_jax.visual_field.StructureMap`.
+      continuity: a :class:`~sensorimotor_jax.visual_field.ContinuityMap`.
+
+    Returns:
+      ``map_disparity_<map>`` (Procrustes) for ``structure``, ``continuity`` and
+      ``continuity_init`` (the continuity map before its stress fit), ``map_D_metric_<map>``
+      and ``map_D_topo_<map>`` for the first two, and ``map_continuity_improved``.
+    """
+    from sensorimotor_jax import visual_field
+
+    true = np.asarray(layout.rf_rowcol, np.float64)
+    out = {}
+    for name, positions in (("structure", structure.positions), ("continuity", continuity.positions),
+                            ("continuity_init", continuity.initial_positions)):
+        out[f"map_disparity_{name}"] = visual_field.procrustes_disparity(true, positions)
+        if name != "continuity_init":
+            out[f"map_D_metric_{name}"] = visual_field.d_metric(true, positions)
+            out[f"map_D_topo_{name}"] = visual_field.d_topo(true, positions)
+    out["map_continuity_improved"] = bool(continuity.improved)
+    return out
+
+
+def exploration_metrics(*, n_uniform: int, n_views: int, uniform_views: bool, n_saccades: int, n_environments: int,
+                        n_positions, n_transitions: int) -> dict:
+    """What the exploration saw: ``uniform_view_fraction`` (None when uniform views are
+    counted), ``view_repeat_fraction_expected`` (over environments of ``n_positions``
+    pre-saccadic positions each), ``n_transitions`` and ``n_saccades_total``."""
+    from sensorimotor_jax.exploration import expected_repeat_fraction
+
+    return {
+        "uniform_view_fraction": n_uniform / max(n_views, 1) if uniform_views else None,
+        "view_repeat_fraction_expected": float(np.mean([expected_repeat_fraction(n_saccades, int(p))
+                                                        for p in n_positions])),
+        "n_transitions": int(n_transitions),
+        "n_saccades_total": int(n_saccades * n_environments),
+    }
+
+
+def run_metrics(layout: RetinaLayout, saccades: np.ndarray, *, mutual_information: np.ndarray, coupling: dict,
+                search: SearchTrials, feature_matches, feature_groups, structure_map, continuity_map,
+                exploration: dict) -> dict:
+    """Every metric of a run (its ``results.json``), from its stages' outputs.
+
+    Args:
+      layout, saccades: the retina and its (Q, 2) saccades.
+      mutual_information: (Q, A, A) plug-in NMI (:func:`structure_metrics`).
+      coupling: :func:`coupling_metrics` of the block statistics (its ``coupling_graph`` is left out).
+      search: the search's :class:`~sensorimotor_jax.search.SearchTrials` (:func:`search_metrics`).
+      feature_matches, feature_groups: their summaries (less ``per_layer_pair``, a table).
+      structure_map, continuity_map: the maps of the visual field (:func:`map_metrics`).
+      exploration: :func:`exploration_metrics`.
+
+    Returns:
+      A flat dict of scalars (floats, ints, bools, None).
+    """
+    return {
+        **structure_metrics(mutual_information, layout, saccades),
+        **{k: v for k, v in coupling.items() if k != "coupling_graph"},
+        **search_metrics(search),
+        **{k: v for k, v in feature_matches.summary.items() if k != "per_layer_pair"},
+        **feature_groups.summary,
+        **map_metrics(layout, structure_map, continuity_map),
+        **exploration,
+    }

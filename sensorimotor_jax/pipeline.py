@@ -33,31 +33,30 @@ from sensorimotor_jax.distributed import device_mesh
 from sensorimotor_jax.environment import squares_environment
 from sensorimotor_jax.exploration import (
     Progress,
-    expected_repeat_fraction,
     explore,
     fixation_states,
-    position_bounds,
     sample_views,
     use_state_map,
 )
+from sensorimotor_jax.features import KEPT_BLOCKS as FEATURE_BLOCKS
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
-from sensorimotor_jax.metrics import coupling_metrics, search_metrics, structure_metrics
+from sensorimotor_jax.metrics import coupling_metrics, exploration_metrics, run_metrics
 from sensorimotor_jax.program_cache import stage
-from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, saccade_set
+from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, position_bounds, saccade_geometry
 from sensorimotor_jax.run_dir import RunDirLock
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
+from sensorimotor_jax.search import kept_blocks as search_blocks
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
 from sensorimotor_jax.streaming import (
-    KeptBlocks,
     Spool,
-    StreamedCounts,
     blocks_fit_in_memory,
     choose_slab_size,
-    count_slabs,
     is_spooled,
+    narrow_counts,
+    reduce_slabs,
     slab_memory,
 )
 from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_world
@@ -65,9 +64,10 @@ from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_w
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "ExperimentConfig", "RunOptions", "RunResult", "Warmup", "run", "warmup", "check_config", "check_options",
+    "Checked", "ExperimentConfig", "Information", "Keys", "RunOptions", "RunResult", "Setup", "Warmup", "run", "warmup",
+    "check_run", "check_config", "check_options", "set_up", "stage_keys", "host_seed",
     "check_distinct_samples", "check_views", "estimate_memory", "estimate_stage_memory", "memory_budget",
-    "saccade_shifts_px", "explored_images", "explored_environments", "peak_rss_mib", "peak_rss_since_reset_mib",
+    "explored_images", "explored_environments", "peak_rss_mib", "peak_rss_since_reset_mib",
     "reset_peak_rss", "release_free_memory",
 ]
 
@@ -112,6 +112,11 @@ class ExperimentConfig:
     search_trials: int = 1000
     search_max_saccades: int = 1
     n_fixations: int = 10_000
+
+    @property
+    def n_motors(self) -> int:
+        """Q, the number of saccades."""
+        return len(saccade_geometry(self.layout, self.saccades).saccades)
 
     def __post_init__(self):
         if not callable(self.environment):  # images (checked here) or a world object
@@ -177,20 +182,10 @@ class RunResult(NamedTuple):
     stage_peak_rss_mib: dict = None
 
 
-def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
-    """(Q, 2) sensor displacement in pixels: content moves by +d RFs, the sensor by -d."""
-    return (-np.asarray(saccades) * layout.rf_size).astype(np.int32)
-
-
 DEFAULT_N_ENVIRONMENTS = 10  # of a generator (an image world's default is all its images)
 
-# The Hydra key of each integer field, for messages.
-_INT_FIELDS = {
-    "n_environments": "exploration.n_environments", "n_saccades": "exploration.n_saccades",
-    "chunk_size": "exploration.chunk_size", "kmeans_samples": "kmeans.n_samples",
-    "kmeans_max_iter": "kmeans.max_iter", "search_trials": "search.n_trials",
-    "search_max_saccades": "search.max_saccades", "n_fixations": "exploration.n_fixations",
-}
+_INT_FIELDS = ("n_environments", "n_saccades", "chunk_size", "kmeans_samples", "kmeans_max_iter", "search_trials",
+               "search_max_saccades", "n_fixations")
 # Saccade and view indices are int32 inside the programs, and a state-map tally must stay
 # below the counting kernels' per-update bound of 2^30.
 MAX_SACCADES_PER_ENVIRONMENT = (1 << 30) - 1
@@ -207,13 +202,13 @@ def table_rows(config: ExperimentConfig, options: RunOptions | None = None) -> i
     """Saccades per counts table: all Q, or a slab of them when the table would take more
     than ``options.counts_memory_gb`` (the run then streams; :mod:`~sensorimotor_jax.streaming`)."""
     options = RunOptions() if options is None else options
-    q = len(saccade_set(config.layout, config.saccades))
+    q = len(saccade_geometry(config.layout, config.saccades).saccades)
     return choose_slab_size(q, config.layout.total_states, int(options.counts_memory_gb * 2**30))
 
 
 def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
                     options: RunOptions | None = None) -> dict[str, int]:
-    """An upper estimate of a run's largest allocations, in bytes, by the config key that sets each.
+    """An upper estimate of a run's largest allocations, in bytes, by the parameter that sets each.
 
     Calibrated on XLA's memory analysis of the programs (per sensed view at most
     4 (d + K) bytes, with d the sensory dimension and K the prototypes of all RFs).
@@ -224,7 +219,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
       options: how it runs (the counts' memory allowance; default :class:`RunOptions`).
 
     Returns:
-      ``{hydra key: bytes}`` for the environments (and the squares generator's arrays),
+      ``{parameter: bytes}`` for the environments (and the squares generator's arrays),
       the counts table, one exploration chunk, the state maps (two live at a time), the
       K-means samples, the search trials and their per-saccade record.
     """
@@ -234,7 +229,7 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
         env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
     h, w = (int(n) for n in env_shape[:2])
     in_memory = getattr(world, "in_memory", True)  # a lazy folder holds one image at a time
-    q = len(saccade_set(lay, config.saccades))
+    q = len(saccade_geometry(lay, config.saccades).saccades)
     s = lay.total_states
     dims = sum(len(rfs) * lay.layer_dim(l) for l, rfs in enumerate(lay.rfs_of_layer))
     view = 4 * (dims + s)
@@ -244,19 +239,19 @@ def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None 
     rows = table_rows(config, options)  # below Q: the blocks the analyses read are kept too
     trials, k = int(config.search_trials), int(config.search_max_saccades)
     return {
-        "exploration.n_environments": (2 * int(config.n_environments) if in_memory else 4) * h * w,
-        "env.generator.n_squares": _generator_memory(config.environment, int(config.n_environments), h, w),
-        "retina / saccades (the counts table, or its slab: run.counts_memory_gb)":
+        "ExperimentConfig.n_environments": (2 * int(config.n_environments) if in_memory else 4) * h * w,
+        "the environment's n_squares": _generator_memory(config.environment, int(config.n_environments), h, w),
+        "ExperimentConfig.layout / saccades (the counts table, or its slab: RunOptions.counts_memory_gb)":
             slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
-        "exploration.chunk_size": 2 * chunk * view,
-        "exploration.state_map": 0 if not getattr(world, "state_maps", True) else
+        "ExperimentConfig.chunk_size": 2 * chunk * view,
+        "RunOptions.state_map": 0 if not getattr(world, "state_maps", True) else
             8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
-        "kmeans.n_samples": 3 * int(config.kmeans_samples) * view,
-        "exploration.n_fixations": 2 * int(config.n_fixations) * view,
-        "search.n_trials": 4 * trials * view,
+        "ExperimentConfig.kmeans_samples": 3 * int(config.kmeans_samples) * view,
+        "ExperimentConfig.n_fixations": 2 * int(config.n_fixations) * view,
+        "ExperimentConfig.search_trials": 4 * trials * view,
         # (n_trials, K) int32 saccade record: the loop's, the output, its host copy, and the
         # metrics' (K, n_trials) bool masks; two K-long lists of floats in the results.
-        "search.max_saccades": 16 * trials * k + 128 * k,
+        "ExperimentConfig.search_max_saccades": 16 * trials * k + 128 * k,
     }
 
 
@@ -306,7 +301,7 @@ def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] |
         env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
     h, w = (int(n) for n in env_shape[:2])
     n_env, n_rf = int(config.n_environments), lay.n_rf
-    saccades = saccade_set(lay, config.saccades)
+    saccades = saccade_geometry(lay, config.saccades).saccades
     q, s = len(saccades), lay.total_states
     n_states = np.asarray(lay.rf_n_states, np.int64)
     layers = range(lay.n_layers)
@@ -400,42 +395,44 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
       ValueError: with one line saying what to change.
     """
     if config.saccades not in SACCADE_SETS:
-        raise ValueError(f"saccades must be one of {SACCADE_SETS}; got {config.saccades!r}.")
-    for name, key in _INT_FIELDS.items():
-        value = getattr(config, name)
+        raise ValueError(f"ExperimentConfig.saccades must be one of {SACCADE_SETS}; got {config.saccades!r}.")
+    for name in _INT_FIELDS:
+        key, value = f"ExperimentConfig.{name}", getattr(config, name)
         if not is_integer(value):
             raise ValueError(f"{key} must be an integer; got {value!r}.")
         if value < 1:
             raise ValueError(f"{key} must be >= 1; got {value}.")
     if config.kmeans_max_iter > MAX_KMEANS_ITER:
-        raise ValueError(f"kmeans.max_iter = {config.kmeans_max_iter} is past {MAX_KMEANS_ITER}, what the int32 "
-                         f"iteration counter of K-means holds; K-means stops at kmeans.tol long before.")
+        raise ValueError(f"ExperimentConfig.kmeans_max_iter = {config.kmeans_max_iter} is past {MAX_KMEANS_ITER}, what "
+                         f"the int32 iteration counter of K-means holds; K-means stops at ExperimentConfig.kmeans_tol "
+                         f"long before.")
     if config.n_saccades > MAX_SACCADES_PER_ENVIRONMENT:
         raise ValueError(
-            f"exploration.n_saccades = {config.n_saccades} is past the {MAX_SACCADES_PER_ENVIRONMENT} saccades one "
-            f"environment can hold; spread them over more environments (exploration.n_environments)."
+            f"ExperimentConfig.n_saccades = {config.n_saccades} is past the {MAX_SACCADES_PER_ENVIRONMENT} "
+            f"saccades one environment can hold; spread them over more environments (ExperimentConfig.n_environments)."
         )
     if not (isinstance(config.kmeans_tol, int | float) and np.isfinite(config.kmeans_tol) and config.kmeans_tol >= 0):
-        raise ValueError(f"kmeans.tol must be a finite number >= 0; got {config.kmeans_tol!r}.")
+        raise ValueError(f"ExperimentConfig.kmeans_tol must be a finite number >= 0; got {config.kmeans_tol!r}.")
     if config.kmeans_samples < max(config.layout.n_states):
         raise ValueError(
-            f"kmeans.n_samples = {config.kmeans_samples} is fewer than the {max(config.layout.n_states)} states "
+            f"ExperimentConfig.kmeans_samples = {config.kmeans_samples} is fewer than the "
+            f"{max(config.layout.n_states)} states "
             f"of the largest RF: K-means needs at least as many samples as states."
         )
     world = as_world(config.environment)
     n_total = getattr(world, "n", None)
     if n_total is not None and config.n_environments > n_total:
-        raise ValueError(f"exploration.n_environments = {config.n_environments}, but the world has {n_total} images: "
-                         f"use at most {n_total} (each image is one environment; null takes them all).")
+        raise ValueError(f"ExperimentConfig.n_environments = {config.n_environments}, but the world has "
+                         f"{n_total} images: "
+                         f"use at most {n_total} (each image is one environment; None takes them all).")
     sizes = world.sizes(config.n_environments)
-    saccades = saccade_set(config.layout, config.saccades)
-    margin = int(np.abs(saccade_shifts_px(config.layout, saccades)).max())
+    margin = saccade_geometry(config.layout, config.saccades).margin
     position_bounds(sizes.extents, config.layout, margin, sizes.names)
     _check_sizes(config, sizes, position_bounds(sizes.images, config.layout, margin, sizes.names) - margin + 1)
     if not getattr(world, "state_maps", True) and options is not None and options.state_map:
         n_pos = float(np.prod(sizes.extents[0] - config.layout.size_px + 1))
         raise ValueError(f"the {getattr(world, 'name', 'world')} environments have {n_pos:.3g} retina positions each, "
-                         f"too many for a state map: use run.state_map=auto or false.")
+                         f"too many for a state map: use RunOptions.state_map=None or False.")
     need = estimate_memory(config, tuple(int(v) for v in sizes.images.max(axis=0)), options)
     budget = memory_budget()
     if sum(need.values()) > budget:
@@ -459,13 +456,14 @@ def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) 
     if h * w > MAX_ENVIRONMENT_PIXELS:
         raise ValueError(
             f"an image of {h}x{w} px holds {h * w:.3g} pixels, past the {MAX_ENVIRONMENT_PIXELS} that int32 "
-            f"indices address: use smaller images (env.generator.size)."
+            f"indices address: use smaller images."
         )
     n_search = int(np.prod(sizes.images - lay.size_px + 1, axis=1).min())
     if config.search_max_saccades > n_search:
         side = "x".join(str(int(v)) for v in sizes.images[np.argmin(np.prod(sizes.images, axis=1))])
         raise ValueError(
-            f"search.max_saccades = {config.search_max_saccades} is past the {n_search} retina positions of a "
+            f"ExperimentConfig.search_max_saccades = {config.search_max_saccades} is past the {n_search} "
+            f"retina positions of a "
             f"{side} px environment: a trial's path is deterministic, so by then it has visited every "
             f"position it ever will, and more saccades change nothing; use at most {n_search}."
         )
@@ -480,9 +478,9 @@ def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) 
             why = (f"the {n_env} environments allow only {n_env} x {n_positions} retina positions"
                    if distinct == n_views else f"{d} pixels of 8 bits show at most {distinct} patterns")
             raise ValueError(
-                f"retina.n_states[{layer}] = {k}, but an RF of layer {layer} can see at most {distinct} distinct "
-                f"sensory vectors ({why}): lower retina.n_states[{layer}], or use more or larger environments "
-                f"(exploration.n_environments, env.generator.size)."
+                f"RetinaLayout.n_states[{layer}] = {k}, but an RF of layer {layer} can see at most {distinct} distinct "
+                f"sensory vectors ({why}): lower RetinaLayout.n_states[{layer}], or use more or larger environments "
+                f"(ExperimentConfig.n_environments, or the environment's size)."
             )
 
 
@@ -511,8 +509,9 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
                 where = f" (the environment allows only {n_positions} retina positions)" if n_positions else ""
                 raise ValueError(
                     f"RF {layout.paper_number(rf)} (layer {layer}) saw only {n_distinct} distinct sensory vectors in "
-                    f"{x.shape[1]} samples{where}, fewer than its {k} states: lower retina.n_states[{layer}], raise "
-                    f"kmeans.n_samples, or use a larger or richer environment (env.generator.size)."
+                    f"{x.shape[1]} samples{where}, fewer than its {k} states: lower "
+                    f"RetinaLayout.n_states[{layer}], raise "
+                    f"ExperimentConfig.kmeans_samples, or use a larger or richer environment."
                 )
 
 
@@ -542,8 +541,7 @@ def _check_distinct_views(layout: RetinaLayout, envs: Environments, readout, lo:
                 raise ValueError(
                     f"RF {layout.paper_number(rf)} (layer {layer}) sees only {n} distinct sensory vectors at the "
                     f"{len(grids[0])} retina positions of each of the {envs.n} environments, fewer than its {k} "
-                    f"states: lower retina.n_states[{layer}], or use a larger or richer environment "
-                    f"(env.generator.size)."
+                    f"states: lower RetinaLayout.n_states[{layer}], or use a larger or richer environment."
                 )
 
 
@@ -565,7 +563,7 @@ def check_views(config: ExperimentConfig, envs: Environments | np.ndarray) -> No
     layout = config.layout
     if not hasattr(envs, "image"):  # an (E, H, W) array
         envs = ImageStack(np.asarray(envs))
-    margin = int(np.abs(saccade_shifts_px(layout, saccade_set(layout, config.saccades))).max())
+    margin = saccade_geometry(layout, config.saccades).margin
     his = position_bounds(envs.shapes, layout, margin, envs.names)
     if int(np.prod(his - margin + 1, axis=1).sum()) > config.kmeans_samples:
         return
@@ -592,7 +590,8 @@ class RunOptions:
     devices: local devices to split exploration and counting over (0: all of them;
       1: no sharding). Under ``jax.distributed`` this spans every host's devices.
     state_map: look the exploration's states up in a per-environment map of every
-      retina position (True), sense every view (False), or whichever is cheaper (None).
+      retina position (True), sense every view (False), or whichever is cheaper (None, or
+      ``"auto"``).
     counts_memory_gb: GiB the counts table may take. When the whole (Q, S, S) table
       needs more (:func:`~sensorimotor_jax.streaming.slab_memory`), the run streams:
       the exploration spools its transitions to disk and they are counted one slab of
@@ -619,6 +618,32 @@ class RunOptions:
     work_dir: str | None = None
     stage_peaks: bool = False
 
+    def __post_init__(self):
+        if isinstance(self.state_map, str) and self.state_map == "auto":  # as a config file says None
+            object.__setattr__(self, "state_map", None)
+        if isinstance(self.devices, float) and self.devices.is_integer():  # 1.0 from a config file
+            object.__setattr__(self, "devices", int(self.devices))
+
+
+class Checked(NamedTuple):
+    """Proof that :func:`check_run` accepted ``config`` under ``options``, on ``n_devices`` devices."""
+
+    config: ExperimentConfig
+    options: RunOptions
+    n_devices: int
+
+
+def check_run(config: ExperimentConfig, options: RunOptions | None = None) -> Checked:
+    """:func:`check_options` and :func:`check_config`, once: pass the result to :func:`run`.
+
+    Raises:
+      ValueError: with one line saying what to change.
+    """
+    options = RunOptions() if options is None else options
+    n_devices = check_options(options)
+    check_config(config, options)
+    return Checked(config, options, n_devices)
+
 
 def check_options(options: RunOptions) -> int:
     """Refuse options that cannot run here; return the number of devices they use.
@@ -627,23 +652,24 @@ def check_options(options: RunOptions) -> int:
       ValueError: with one line saying what to change.
     """
     if options.counts_backend not in backend_names():
-        raise ValueError(f"run.counts_backend must be one of {backend_names()}; got {options.counts_backend!r}.")
+        raise ValueError(f"RunOptions.counts_backend must be one of {backend_names()}; got {options.counts_backend!r}.")
     if not is_integer(options.devices) or options.devices < 0:
-        raise ValueError(f"run.devices must be an integer >= 0; got {options.devices!r}.")
+        raise ValueError(f"RunOptions.devices must be an integer >= 0; got {options.devices!r}.")
     if options.state_map not in (None, True, False):
-        raise ValueError(f"run.state_map must be auto, true or false; got {options.state_map!r}.")
+        raise ValueError(f"RunOptions.state_map must be None, True or False; got {options.state_map!r}.")
     if not isinstance(options.stage_peaks, bool | np.bool_):
-        raise ValueError(f"run.stage_peaks must be true or false; got {options.stage_peaks!r}.")
+        raise ValueError(f"RunOptions.stage_peaks must be True or False; got {options.stage_peaks!r}.")
     gb = options.counts_memory_gb
     if isinstance(gb, bool) or not isinstance(gb, int | float) or not np.isfinite(gb) or gb <= 0:
-        raise ValueError(f"run.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
+        raise ValueError(f"RunOptions.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
     n_dev = len(jax.devices()) if options.devices == 0 else options.devices
     if not 1 <= n_dev <= len(jax.devices()):
-        raise ValueError(f"run.devices = {options.devices}, but {len(jax.devices())} devices are available.")
+        raise ValueError(f"RunOptions.devices = {options.devices}, but {len(jax.devices())} devices are available.")
     kind = None if options.counts_backend == "auto" else BACKENDS[options.counts_backend]
     if n_dev > 1 and kind is not None and not kind.shardable:
-        raise ValueError(f"run.counts_backend={kind.name} {'counts on the host and ' if kind.host_only else ''}cannot "
-                         f"be sharded over devices; use auto.")
+        where = "counts on the host and " if kind.host_only else ""
+        raise ValueError(f"RunOptions.counts_backend={kind.name!r} {where}cannot be sharded over devices; use "
+                         f"'auto'.")
     return n_dev
 
 
@@ -768,9 +794,7 @@ def explored_images(config: ExperimentConfig, key: jax.Array) -> np.ndarray:
 def set_up(config: ExperimentConfig, keys: Keys) -> Setup:
     """The sensor, its readout tables, the environments and the saccades."""
     layout = config.layout
-    saccades = saccade_set(layout, config.saccades)
-    shifts = saccade_shifts_px(layout, saccades)
-    margin = int(np.abs(shifts).max())
+    saccades, shifts, margin = saccade_geometry(layout, config.saccades)
     sensor = _init_sensor(keys.sensor, layout=layout)
     readout = _readout_tables(sensor, layout=layout)
     world = as_world(config.environment)
@@ -779,7 +803,7 @@ def set_up(config: ExperimentConfig, keys: Keys) -> Setup:
     fewest = int(np.prod(his - margin + 1, axis=1).min())
     if fewest < 2_000:
         log.warning("the environment allows only %d retina positions: views repeat and every RF pair gains MI; "
-                    "consider larger environments (env.generator.size, or larger images)", fewest)
+                    "consider larger environments", fewest)
     n_positions = np.prod(position_bounds(envs.extents, layout, margin, envs.names) - margin + 1, axis=1)
     sizes = sorted({tuple(int(v) for v in x) for x in envs.extents})
     log.info("retina %s; %d saccades; %d environments (%s) of %s", layout.describe(), len(saccades), envs.n,
@@ -830,96 +854,62 @@ def _explore(config, options, keys, setup, centroids, host_centroids, counts: Co
     return progress
 
 
-def _information(layout: RetinaLayout, counts: Counter, totals) -> tuple[np.ndarray, BlockStatistics, np.ndarray]:
-    """(plug-in NMI, every block's statistics, int64 counts) from the exploration's count totals."""
-    table = counts.total(totals)
-    del totals
-    narrow = _narrow(table)
-    mi = np.asarray(_mutual_information(narrow, n_states=layout.rf_n_states))
-    stats = jax.tree.map(np.asarray, _block_statistics(narrow, n_states=layout.rf_n_states))
-    return mi, stats, table
+class Information(NamedTuple):
+    """The information stage's outputs.
 
-
-def _narrow(table: np.ndarray) -> np.ndarray:
-    """The int64 counts as int32 while no cell has passed 2^30 (a quarter of the float64
-    bytes), else float32: what the information programs read, the same on any kernel or mesh."""
-    dtype = np.int32 if table.max(initial=0) < 2**30 else np.float32
-    return table if table.dtype == dtype else table.astype(dtype)
-
-
-def _head(x, n: int) -> np.ndarray:
-    return np.asarray(x)[:n]
-
-
-def _information_streamed(layout: RetinaLayout, saccades, spool: Spool, spooled, backend: str, store_path: Path,
-                          n_saccades_total: int, progress_bar: bool | None, memory_bytes: int):
-    """(plug-in NMI, statistics, :class:`StreamedCounts`, number of transitions) from the
-    spooled transitions, one slab of saccades at a time.
-
-    Each slab's table is reduced (MI into one preallocated (Q, A, A) float32 array, the
-    statistics into ``statistics.zarr`` beside ``store_path``), its blocks that the search,
-    the feature matches and the figures read are kept (per (q, a): (a, a), (a, its true
-    target), (a, its argmax-MI RF); per a: (a, fovea) of its best saccade), and it is
-    written to the zarr store at ``store_path`` on a background thread. The kept blocks are
-    held in memory when their bound (:func:`~sensorimotor_jax.streaming.kept_blocks_bound`)
-    fits in ``memory_bytes`` beside the slab, else in a temporary file beside the store. The
-    statistics returned are the store's (Q, A, A) zarr arrays, read slab by slab.
+    mutual_information: (Q, A, A) float32 plug-in NMI.
+    statistics: the :class:`~sensorimotor_jax.statistics.BlockStatistics`, (Q, A, A) fields
+      (for a streamed run, its statistics store's zarr arrays).
+    counts: (Q, S, S) int64 counts, or a streamed run's
+      :class:`~sensorimotor_jax.streaming.StreamedCounts`.
+    n_transitions: transitions counted (each saccade's A^2 blocks count one each).
     """
-    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, store_run_id, temporary_store_path
-    from sensorimotor_jax.statistics_store import StatisticsStore
 
-    n_states, fovea = layout.rf_n_states, layout.fovea
-    off = np.concatenate([[0], np.cumsum(n_states)])
-    target = coupled_targets(layout, saccades)
-    dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
-    # Written beside store_path, and moved there once complete: a failure leaves the old store.
-    store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
-    run_id = store_run_id(store)
-    statistics = StatisticsStore(store_path.with_name("statistics.zarr"), len(saccades), layout.n_rf, run_id)
-    mis = np.zeros((len(saccades), layout.n_rf, layout.n_rf), np.float32)
-    fits = blocks_fit_in_memory(n_states, len(saccades), spool.slab_size, memory_bytes)
-    blocks = KeptBlocks(None if fits else store_path.parent)
-    best_mi, into_fovea = np.full(layout.n_rf, -np.inf), {}
-    from tqdm.auto import tqdm
+    mutual_information: np.ndarray
+    statistics: BlockStatistics
+    counts: Any
+    n_transitions: int
 
-    bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting", disable=None if progress_bar is None
-               else not progress_bar)
-    try:
-        with StoreWriter(store, replace=store_path) as writer, bar:
-            for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
-                n = q1 - q0
-                narrow = _narrow(table)
-                mi = mis[q0:q1] = np.asarray(_mutual_information(narrow, n_states=n_states))[:n]
-                statistics.write(q0, jax.tree.map(functools.partial(_head, n=n),
-                                                  _block_statistics(narrow, n_states=n_states)))
-                del narrow
-                table = np.asarray(table[:n], dtype)  # a view when the slab is int32 already
-                for i, q in enumerate(range(q0, q1)):
-                    for a in range(layout.n_rf):
-                        for b in {a, int(target[q, a]), int(np.argmax(mi[i, a]))} - {-1}:
-                            blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]]  # copied
-                # Into the fovea, only the block of each RF's best saccade so far (the search's;
-                # the first on ties, as np.argmax over every saccade).
-                best = np.argmax(mi[:, :, fovea], axis=0)
-                for a in np.flatnonzero(mi[best, np.arange(layout.n_rf), fovea] > best_mi):
-                    best_mi[a] = mi[best[a], a, fovea]
-                    block = table[best[a], off[a] : off[a + 1], off[fovea] : off[fovea + 1]]
-                    into_fovea[a] = (q0 + int(best[a]), block.copy())
-                writer.write(q0, table)
-                del table
-                bar.update(1)
-                if (k + 1) % max(1, spool.n_slabs // 10) == 0 or k + 1 == spool.n_slabs:
-                    log.info("counted saccades %d..%d of %d (slab %d/%d)", q0, q1 - 1, len(saccades), k + 1,
-                             spool.n_slabs)
-        stats = statistics.close(run_id)
-    except BaseException:
-        statistics.discard()
-        raise
-    for a, (q, block) in into_fovea.items():
-        blocks.setdefault((q, a, fovea), block)
-    counts = StreamedCounts(writer.array, n_states, blocks, record=writer.record)
-    # Every saccade adds one count to each of the A^2 blocks.
-    return mis, stats, counts, int(writer.record.totals.sum()) * layout.n_rf**2
+
+def _counters(config: ExperimentConfig, slab: int, work_dir: Path | None, options: RunOptions, mesh):
+    """(the counter, where the exploration's transitions go): the counter itself, or for a
+    streamed run a :class:`~sensorimotor_jax.streaming.Spool` of them (one slab's counter)."""
+    n_states = config.layout.rf_n_states
+    counts = counter(n_states, config.n_motors if work_dir is None else slab, backend=options.counts_backend,
+                     mesh=mesh)
+    if work_dir is None:
+        return counts, counts
+    spool = Spool(work_dir / "spool", n_states, config.n_motors, slab)
+    log.info("streaming the counts: %d slabs of %d saccades (%.3g GiB each) under %s", spool.n_slabs, slab,
+             slab_memory(slab, config.layout.total_states) / 2**30, work_dir)
+    return counts, spool
+
+
+def _information(config: ExperimentConfig, setup: Setup, counts: Counter, sink, totals, work_dir: Path | None,
+                 options: RunOptions, progress_bar: bool | None) -> Information:
+    """The NMI and block statistics of the exploration's counts: of the one table, or slab by
+    slab of the spool (keeping the blocks that the search, the feature matches and the figures
+    read: their :class:`~sensorimotor_jax.streaming.BlockRequest`)."""
+    n_states = config.layout.rf_n_states
+    if work_dir is None:
+        table = counts.total(totals)
+        del totals
+        narrow = narrow_counts(table)
+        mi = np.asarray(_mutual_information(narrow, n_states=n_states))
+        stats = jax.tree.map(np.asarray, _block_statistics(narrow, n_states=n_states))
+        return Information(mi, stats, table, int(table.sum()))
+    from sensorimotor_jax import plots
+
+    keep = FEATURE_BLOCKS | search_blocks(config.layout) | plots.kept_blocks(config.layout)
+    out = reduce_slabs(config.layout, setup.saccades, sink, totals, backend=counts.name,
+                       store_path=work_dir / "counts.zarr", n_saccades_total=config.n_saccades * config.n_environments,
+                       memory_bytes=int(options.counts_memory_gb * 2**30),
+                       mutual_information=functools.partial(_mutual_information, n_states=n_states),
+                       block_statistics=functools.partial(_block_statistics, n_states=n_states), keep=keep,
+                       progress_bar=progress_bar, log=log)
+    sink.remove()
+    return Information(*out)
+
 
 
 def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroids) -> np.ndarray:
@@ -940,36 +930,24 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroi
     return stay.total(state)[0]
 
 
-def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, stay: np.ndarray, graph,
-                       slab: int | None = None):
-    """Both maps of the visual field, and their scores against the true RF centres.
+def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph, slab: int | None = None):
+    """(structure map, continuity map) of the visual field.
 
     The structure map is fitted to the argmax-z coupling of every (q, a) that the coupling
     graph (``graph``, [q, a, b] rows significant under Benjamini-Yekutieli) holds: a (q, a)
     whose content leaves the retina has no partner, and its argmax is noise that the map
-    would otherwise have to trim.
-    Without enough of them for a layout, every argmax coupling is used. ``stats.z`` is read
-    ``slab`` saccades at a time.
+    would otherwise have to trim. Without enough of them for a layout, every argmax
+    coupling is used. ``stats.z`` is read ``slab`` saccades at a time.
     """
     couplings, weights = visual_field.argmax_couplings(stats.z, slab=slab)
     shape = tuple(stats.z.shape)
     keep = np.isin(np.ravel_multi_index(tuple(couplings.T), shape),
                    np.ravel_multi_index(tuple(np.asarray(graph, np.int64).reshape(-1, 3).T), shape))
     try:
-        structure = visual_field.structure_map(couplings[keep], layout.n_rf, len(saccades), weights[keep])
+        structure = visual_field.structure_map(couplings[keep], layout.n_rf, shape[0], weights[keep])
     except ValueError:  # too few significant couplings for a 2-D layout
-        structure = visual_field.structure_map(couplings, layout.n_rf, len(saccades), weights)
-    continuity = visual_field.continuity_map(stay, layout.rf_n_states)
-    true = np.asarray(layout.rf_rowcol, np.float64)
-    metrics = {}
-    for name, positions in (("structure", structure.positions), ("continuity", continuity.positions),
-                            ("continuity_init", continuity.initial_positions)):
-        metrics[f"map_disparity_{name}"] = visual_field.procrustes_disparity(true, positions)
-        if name != "continuity_init":
-            metrics[f"map_D_metric_{name}"] = visual_field.d_metric(true, positions)
-            metrics[f"map_D_topo_{name}"] = visual_field.d_topo(true, positions)
-    metrics["map_continuity_improved"] = bool(continuity.improved)
-    return {"structure_map": structure, "continuity_map": continuity}, metrics
+        structure = visual_field.structure_map(couplings, layout.n_rf, shape[0], weights)
+    return structure, visual_field.continuity_map(stay, layout.rf_n_states)
 
 
 def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, counts) -> SearchTrials:
@@ -1089,6 +1067,7 @@ def run(
     progress_every: int | None = None,
     progress_bar: bool | None = None,
     warm: Warmup | None = None,
+    checked: Checked | None = None,
 ) -> RunResult:
     """Run the whole experiment: the paper's stages, one after the other.
 
@@ -1111,31 +1090,20 @@ def run(
       progress_bar: show the exploration bar (None: only on a terminal).
       warm: a :func:`warmup` started for this run; its times are reported as
         ``timings["warmup_<job>"]`` (they overlap the stages).
+      checked: :func:`check_run` of this ``config`` and ``options`` (the same objects), e.g.
+        by a caller that checked them before starting a warm-up: they are not checked again.
 
     Returns:
       A :class:`RunResult`.
     """
-    n_dev = check_options(options)
-    check_config(config, options)
-    slab = table_rows(config, options)
-    if slab < len(saccade_set(config.layout, config.saccades)):
-        need = slab_memory(len(saccade_set(config.layout, config.saccades)), config.layout.total_states) / 2**30
-        why = f"the (Q, S, S) counts need {need:.3g} GiB, past run.counts_memory_gb = {options.counts_memory_gb}"
-        if n_dev > 1:
-            raise ValueError(f"{why}, so the run streams them, on one device: raise run.counts_memory_gb or use "
-                             f"run.devices=1.")
-        if resume is not None and not is_spooled(resume.counts):
-            raise ValueError(f"{why}, so the run streams them, but the checkpoint holds a table: resume with the "
-                             f"run.counts_memory_gb it was written with, or start again in a new run dir.")
-    elif resume is not None and is_spooled(resume.counts):
-        raise ValueError("the checkpoint is of a streamed run, but this one holds its counts in one table: resume "
-                         "with the run.counts_memory_gb it was written with, or start again in a new run dir.")
+    if checked is None or checked.config is not config or checked.options is not options:
+        checked = check_run(config, options)
+    n_dev = checked.n_devices
+    slab = _check_streaming(config, options, n_dev, resume)
     keys = stage_keys(key)
     mesh = device_mesh(options.devices) if n_dev > 1 else None
-    if config.chunk_size % n_dev:
-        raise ValueError(f"exploration.chunk_size = {config.chunk_size} must be a multiple of the {n_dev} devices.")
-    if slab >= len(saccade_set(config.layout, config.saccades)):
-        return _run(config, key, keys, mesh, slab, None, options, resume, prototypes, on_progress, progress_every,
+    if slab >= config.n_motors:
+        return _run(config, keys, mesh, slab, None, options, resume, prototypes, on_progress, progress_every,
                     progress_bar, warm)
     own = options.work_dir is None
     work_dir = Path(tempfile.mkdtemp(prefix="sensorimotor_jax-") if own else options.work_dir)
@@ -1143,7 +1111,7 @@ def run(
     try:
         lock = RunDirLock(work_dir, name=WORK_LOCK, what="RunOptions.work_dir", hint=WORK_DIR_HINT).acquire()
         check_store_destination(work_dir / "counts.zarr")  # before the exploration, not after it
-        result = _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress,
+        result = _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress,
                       progress_every, progress_bar, warm)
     except BaseException:
         if lock is not None:
@@ -1156,77 +1124,73 @@ def run(
     return result
 
 
+def _check_streaming(config: ExperimentConfig, options: RunOptions, n_dev: int, resume) -> int:
+    """The saccades per counts table (:func:`table_rows`), refusing what a streamed run or one
+    table cannot do: several devices streaming, or a checkpoint of the other kind."""
+    slab, n_motors = table_rows(config, options), config.n_motors
+    if slab < n_motors:
+        need = slab_memory(n_motors, config.layout.total_states) / 2**30
+        why = f"the (Q, S, S) counts need {need:.3g} GiB, past RunOptions.counts_memory_gb = {options.counts_memory_gb}"
+        if n_dev > 1:
+            raise ValueError(f"{why}, so the run streams them, on one device: raise RunOptions.counts_memory_gb or "
+                             f"use RunOptions.devices=1.")
+        if resume is not None and not is_spooled(resume.counts):
+            raise ValueError(f"{why}, so the run streams them, but the checkpoint holds a table: resume with the "
+                             f"RunOptions.counts_memory_gb it was written with, or start again in a new run dir.")
+    elif resume is not None and is_spooled(resume.counts):
+        raise ValueError("the checkpoint is of a streamed run, but this one holds its counts in one table: resume "
+                         "with the RunOptions.counts_memory_gb it was written with, or start again in a new run dir.")
+    if config.chunk_size % n_dev:
+        raise ValueError(f"ExperimentConfig.chunk_size = {config.chunk_size} must be a multiple of the {n_dev} "
+                         f"devices.")
+    return slab
+
+
 WORK_LOCK = "work.lock"
 WORK_DIR_HINT = ("Wait for it to finish, or give each run its own RunOptions.work_dir: a finished streamed run's "
                  "RunResult reads its counts from the store there for as long as it is alive (del it first).")
 
 
-def _run(config, key, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
+def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
          progress_bar, warm) -> RunResult:
-    """:func:`run` after its checks; a streamed run's ``work_dir`` is locked by the caller (None: one table)."""
-    timed = _Timer(options.stage_peaks)
-
+    """:func:`run` after its checks, the paper's stages in order; a streamed run's ``work_dir``
+    is locked by the caller (None: one table)."""
+    layout, timed = config.layout, _Timer(options.stage_peaks)
     with timed("environments"):
         setup = set_up(config, keys)
     with timed("kmeans"):
-        if prototypes is None:
-            centroids = _fit_prototypes(config, keys, setup)
-        else:
-            centroids = tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
+        centroids = _fit_prototypes(config, keys, setup) if prototypes is None else \
+            tuple(jnp.asarray(p, jnp.float32) for p in prototypes)
     host_centroids = functools.cache(lambda: tuple(np.asarray(c) for c in centroids))
     with timed("exploration"):
-        n_motors, n_states = len(setup.saccades), config.layout.rf_n_states
-        # A streamed run counts one slab of saccades at a time: only that table must fit.
-        counts_backend = counter(n_states, n_motors if work_dir is None else slab, backend=options.counts_backend,
-                                 mesh=mesh)
-        sink = counts_backend
-        if work_dir is not None:
-            sink = Spool(work_dir / "spool", n_states, n_motors, slab)
-            log.info("streaming the counts: %d slabs of %d saccades (%.3g GiB each) under %s", sink.n_slabs, slab,
-                     slab_memory(slab, config.layout.total_states) / 2**30, work_dir)
-        progress = _explore(config, options, keys, setup, centroids, host_centroids, sink, resume, on_progress,
+        counts, sink = _counters(config, slab, work_dir, options, mesh)
+        explored = _explore(config, options, keys, setup, centroids, host_centroids, sink, resume, on_progress,
                             progress_every, progress_bar)
-        n_uniform, n_views, totals = progress.n_uniform, progress.n_views, progress.counts
-        del progress
     with timed("information"):
-        if work_dir is None:
-            mi, stats, counts = _information(config.layout, counts_backend, totals)
-            n_transitions = int(counts.sum())
-        else:
-            mi, stats, counts, n_transitions = _information_streamed(
-                config.layout, setup.saccades, sink, totals, counts_backend.name, work_dir / "counts.zarr",
-                config.n_saccades * config.n_environments, progress_bar, int(options.counts_memory_gb * 2**30))
-            sink.remove()
-        del totals
-    log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], n_transitions)
+        info = _information(config, setup, counts, sink, explored.counts, work_dir, options, progress_bar)
+    log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], info.n_transitions)
     with timed("search"):
-        trials = _search(config, keys, setup, centroids, mi, counts)
+        trials = _search(config, keys, setup, centroids, info.mutual_information, info.counts)
     with timed("grounding"):
-        matches = feature_matches(counts, host_centroids(), setup.sensor, config.layout, setup.saccades)
-        groups = feature_groups(matches, config.layout, seed=host_seed(keys.shuffles))
+        matches = feature_matches(info.counts, host_centroids(), setup.sensor, layout, setup.saccades)
+        groups = feature_groups(matches, layout, seed=host_seed(keys.shuffles))
         stay = _stay_counts(config, keys.fixations, setup, centroids)
-        coupling = coupling_metrics(stats, config.layout, setup.saccades, slab=slab)
-        coupling_graph = coupling.pop("coupling_graph")
-        maps, map_metrics = _visual_field_maps(config.layout, setup.saccades, stats, stay, coupling_graph, slab)
+        coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
+        structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
 
-    metrics = {
-        **structure_metrics(mi, config.layout, setup.saccades),
-        **coupling,
-        **search_metrics(trials),
-        **{k: v for k, v in matches.summary.items() if k != "per_layer_pair"},
-        **groups.summary,
-        **map_metrics,
-        "uniform_view_fraction": n_uniform / max(n_views, 1) if setup.envs.uniform_views else None,  # not counted
-        "view_repeat_fraction_expected": float(np.mean([expected_repeat_fraction(config.n_saccades, int(p))
-                                                        for p in setup.n_positions])),
-        "n_transitions": n_transitions,
-        "n_saccades_total": int(config.n_saccades * config.n_environments),
-    }
+    metrics = run_metrics(
+        layout, setup.saccades, mutual_information=info.mutual_information, coupling=coupling, search=trials,
+        feature_matches=matches, feature_groups=groups, structure_map=structure, continuity_map=continuity,
+        exploration=exploration_metrics(n_uniform=explored.n_uniform, n_views=explored.n_views,
+                                        uniform_views=setup.envs.uniform_views, n_saccades=config.n_saccades,
+                                        n_environments=config.n_environments, n_positions=setup.n_positions,
+                                        n_transitions=info.n_transitions))
     log.info("metrics: %s", {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
     timings = timed.timings
     if warm is not None:
         timings.update({f"warmup_{name}": t for name, t in warm.join().items()})
-    return RunResult(config, setup.saccades, setup.sensor, host_centroids(), counts, mi, trials, metrics, timings,
-                     setup.envs, options, stats, coupling_graph,
-                     {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay, **maps},
-                     timed.peak_rss_mib, timed.stage_peak_rss_mib)
+    grounding = {"feature_matches": matches, "feature_groups": groups, "stay_counts": stay,
+                 "structure_map": structure, "continuity_map": continuity}
+    return RunResult(config, setup.saccades, setup.sensor, host_centroids(), info.counts, info.mutual_information,
+                     trials, metrics, timings, setup.envs, options, info.statistics, coupling["coupling_graph"],
+                     grounding, timed.peak_rss_mib, timed.stage_peak_rss_mib)

@@ -28,7 +28,7 @@ from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
-from sensorimotor_jax.streaming import count_table
+from sensorimotor_jax.streaming import BlockRequest, count_table
 
 __all__ = [
     "plot_fig3", "plot_fig4", "plot_mi_comparison", "plot_sweep", "plot_seed_summary", "plot_visual_field_maps",
@@ -41,6 +41,13 @@ _BLOCK_CMAP = "viridis"
 
 
 # --------------------------------------------------------------------------- helpers
+
+def kept_blocks(layout: RetinaLayout) -> BlockRequest:
+    """What the figures read of a streamed table: per (q, a) the blocks (a, a) (the states'
+    frequencies), (a, its content's RF) and (a, its argmax-MI RF); per RF, its block into the
+    fovea of the saccade of the largest MI into the fovea (the ambiguous state)."""
+    return BlockRequest(pairs=frozenset({"diagonal", "target", "argmax"}), best_into=(layout.fovea,))
+
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -12,15 +12,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from functools import cached_property
+from functools import cached_property, lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
 from sensorimotor_jax._checks import is_integer
 
-__all__ = ["RetinaLayout", "SACCADE_SETS", "coupled_targets", "layout_from_lists", "saccade_set"]
+__all__ = ["DIRECTIONS", "RetinaLayout", "SACCADE_SETS", "SaccadeGeometry", "coupled_targets", "layout_from_lists",
+           "position_bounds", "position_range", "saccade_geometry", "saccade_set", "saccade_shifts_px"]
 
 SACCADE_SETS = ("layer1", "all")
+# A block (a, b) between RFs of layers of different decimations: a finer than b, coarser, or the same.
+DIRECTIONS = ("fine_to_coarse", "coarse_to_fine", "same_resolution")
 
 
 def _integer(value, name: str) -> int:
@@ -50,16 +54,17 @@ class RetinaLayout:
         for name in ("decimation", "n_states"):
             values = getattr(self, name)
             if isinstance(values, str | bytes) or not isinstance(values, Sequence | np.ndarray):
-                raise ValueError(f"retina.{name} must be a list of integers, one per layer; got {values!r}.")
-            object.__setattr__(self, name, tuple(_integer(v, f"retina.{name}[{i}]") for i, v in enumerate(values)))
-        object.__setattr__(self, "rf_size", _integer(self.rf_size, "retina.rf_size"))
+                raise ValueError(f"RetinaLayout.{name} must be a list of integers, one per layer; got {values!r}.")
+            values = tuple(_integer(v, f"RetinaLayout.{name}[{i}]") for i, v in enumerate(values))
+            object.__setattr__(self, name, values)
+        object.__setattr__(self, "rf_size", _integer(self.rf_size, "RetinaLayout.rf_size"))
         if not is_integer(self.grid) or self.grid < 1 or self.grid % 2 == 0:
             raise ValueError(
-                f"retina.grid must be a positive odd integer so that the fovea is one central "
+                f"RetinaLayout.grid must be a positive odd integer so that the fovea is one central "
                 f"RF; got {self.grid!r}. Use e.g. 7, 9 or 11."
             )
         if self.rf_size < 1:
-            raise ValueError(f"retina.rf_size must be >= 1; got {self.rf_size}.")
+            raise ValueError(f"RetinaLayout.rf_size must be >= 1; got {self.rf_size}.")
         n_layers = (self.grid + 1) // 2
         for name in ("decimation", "n_states"):
             values = getattr(self, name)
@@ -71,12 +76,12 @@ class RetinaLayout:
         for layer, k in enumerate(self.decimation):
             if k < 1 or k > self.rf_size or self.rf_size % k:
                 raise ValueError(
-                    f"retina.decimation[{layer}] = {k} must divide rf_size = {self.rf_size} "
+                    f"RetinaLayout.decimation[{layer}] = {k} must divide rf_size = {self.rf_size} "
                     f"and be between 1 and rf_size."
                 )
         for layer, n in enumerate(self.n_states):
             if n < 1:
-                raise ValueError(f"retina.n_states[{layer}] = {n}: each RF needs at least 1 state.")
+                raise ValueError(f"RetinaLayout.n_states[{layer}] = {n}: each RF needs at least 1 state.")
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -186,7 +191,7 @@ def saccade_set(layout: RetinaLayout, kind: str = "layer1") -> np.ndarray:
     if kind not in SACCADE_SETS:
         raise ValueError(f"saccades must be one of {SACCADE_SETS}; got {kind!r}.")
     if layout.grid < 3:
-        raise ValueError("a 1x1 retina has no saccades: use retina.grid >= 3.")
+        raise ValueError("a 1x1 retina has no saccades: use RetinaLayout.grid >= 3.")
     reach = 1 if kind == "layer1" else layout.grid // 2
     d = np.arange(-reach, reach + 1)
     dr, dc = (x.ravel() for x in np.meshgrid(d, d, indexing="ij"))
@@ -224,3 +229,70 @@ def layout_from_lists(
 ) -> RetinaLayout:
     """Build a layout from plain lists (as Hydra passes them); values are checked, never truncated."""
     return RetinaLayout(grid, rf_size, decimation, n_states)
+
+
+def saccade_shifts_px(layout: RetinaLayout, saccades: np.ndarray) -> np.ndarray:
+    """(Q, 2) int32 sensor displacement in pixels: content moves by +d RFs, the sensor by -d."""
+    return (-np.asarray(saccades) * layout.rf_size).astype(np.int32)
+
+
+class SaccadeGeometry(NamedTuple):
+    """A retina's saccades in RFs and in pixels.
+
+    saccades: (Q, 2) int32 content displacements (:func:`saccade_set`).
+    shifts: (Q, 2) int32 sensor displacements in pixels (:func:`saccade_shifts_px`).
+    margin: the longest shift in pixels, the retina positions' lower bound (and how far
+      their upper bound stays inside an image: :func:`position_bounds`).
+    """
+
+    saccades: np.ndarray
+    shifts: np.ndarray
+    margin: int
+
+
+@lru_cache(maxsize=64)
+def saccade_geometry(layout: RetinaLayout, kind: str) -> SaccadeGeometry:
+    """The :class:`SaccadeGeometry` of ``saccade_set(layout, kind)``, computed once per
+    (layout, kind); its arrays are read-only."""
+    saccades = saccade_set(layout, kind)
+    shifts = saccade_shifts_px(layout, saccades)
+    for x in (saccades, shifts):
+        x.setflags(write=False)
+    return SaccadeGeometry(saccades, shifts, int(np.abs(shifts).max()))
+
+
+def position_range(env_size: int, layout: RetinaLayout, margin: int) -> tuple[int, int]:
+    """Inclusive range of the retina's top-left coordinate that keeps every saccade inside.
+
+    Raises:
+      ValueError: when the environment is too small for the retina plus a saccade.
+    """
+    lo, hi = margin, env_size - layout.size_px - margin
+    if hi < lo:
+        raise ValueError(
+            f"the environment ({env_size}px) is too small for a {layout.size_px}px retina plus saccades of "
+            f"up to {margin}px each way: it needs at least {layout.size_px + 2 * margin}px per side."
+        )
+    return lo, hi
+
+
+def position_bounds(shapes, layout: RetinaLayout, margin: int, names=None) -> np.ndarray:
+    """(E, 2) int64 inclusive upper bounds (row, col) of the retina's top-left coordinate in
+    images of ``shapes`` (E, 2), the lower bound being ``margin`` (see :func:`position_range`).
+
+    Raises:
+      ValueError: naming the first image (``names[e]``, else its index) too small for the
+        retina plus a saccade, and the size it needs.
+    """
+    shapes = np.asarray(shapes, np.int64).reshape(-1, 2)
+    hi = shapes - layout.size_px - margin
+    small = np.flatnonzero((hi < margin).any(axis=1))
+    if len(small):
+        e = int(small[0])
+        what = names[e] if names is not None else f"environment {e}"
+        need = layout.size_px + 2 * margin
+        raise ValueError(
+            f"{what} ({shapes[e, 0]}x{shapes[e, 1]} px) is too small for a {layout.size_px}px retina plus saccades "
+            f"of up to {margin}px each way: an image needs at least {need}x{need} px"
+            f"{f' ({len(small)} of the {len(shapes)} images are smaller)' if len(small) > 1 else ''}.")
+    return hi

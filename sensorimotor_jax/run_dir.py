@@ -41,7 +41,7 @@ class RunDirLock:
     """
 
     def __init__(self, run_dir: str | os.PathLike, *, name: str = LOCK_NAME, what: str = "run dir",
-                 hint: str = "Wait for it to finish, or use another hydra.run.dir."):
+                 hint: str = "Wait for it to finish, or use another run dir."):
         self.path = Path(run_dir) / name
         self.what, self.hint = what, hint
         self._fd: int | None = None

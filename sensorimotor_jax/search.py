@@ -41,8 +41,9 @@ from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Readout, sense
+from sensorimotor_jax.streaming import BlockRequest
 
-__all__ = ["SearchPolicy", "SearchTrials", "search_policy", "run_search"]
+__all__ = ["SearchPolicy", "SearchTrials", "kept_blocks", "search_policy", "run_search"]
 
 
 class SearchPolicy(NamedTuple):
@@ -82,6 +83,12 @@ class SearchTrials(NamedTuple):
     start: Int[Array, "n 2"]
     steps: Int[Array, " n"]
     chosen_path: Int[Array, "n k"]
+
+
+def kept_blocks(layout: RetinaLayout) -> BlockRequest:
+    """What :func:`search_policy` reads of a streamed table: per RF, the block into the fovea
+    of its saccade of the largest MI into the fovea."""
+    return BlockRequest(best_into=(layout.fovea,))
 
 
 def search_policy(
@@ -174,7 +181,7 @@ def run_search(
     if not (0 <= lo <= hi_rc[0] <= h - layout.size_px and lo <= hi_rc[1] <= w - layout.size_px):
         raise ValueError(f"start range [lo, hi] = [{lo}, {hi}] must lie in [0, {h - layout.size_px}] x "
                          f"[0, {w - layout.size_px}] for a {layout.size_px}px retina on a {h}x{w} environment; use "
-                         f"exploration.position_bounds.")
+                         f"sensorimotor_jax.retina.position_bounds.")
     k_pos, k_rf = jax.random.split(key)
     pos = start = sample_positions(k_pos, n_trials, lo, hi if is_integer(hi) else hi_rc)
     which = jax.random.randint(k_rf, (n_trials,), 0, policy.candidates.shape[0])

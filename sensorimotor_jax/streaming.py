@@ -38,9 +38,11 @@ from sensorimotor_jax.count_checks import (
     validate_transitions,
 )
 from sensorimotor_jax.counts import CountsState, counter
+from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 
 __all__ = [
     "BYTES_PER_CELL",
+    "BlockRequest",
     "CountTable",
     "DenseCounts",
     "KeptBlocks",
@@ -51,8 +53,10 @@ __all__ = [
     "choose_slab_size",
     "count_slabs",
     "count_table",
+    "reduce_slabs",
     "is_spooled",
     "kept_blocks_bound",
+    "narrow_counts",
     "slab_memory",
 ]
 
@@ -284,7 +288,7 @@ class Spool:
         rows, weight = (np.asarray(x, np.int64) for x in saved)
         if rows.shape != (self.n_slabs,) or weight.shape != (self.n_slabs,):
             raise ValueError(f"the checkpoint's spool has {rows.shape[0]} slabs; this run's has {self.n_slabs} "
-                             f"(slab_size = {self.slab_size}): resume with the same run.counts_memory_gb.")
+                             f"(slab_size = {self.slab_size}): resume with the same RunOptions.counts_memory_gb.")
         size = self.record.itemsize
         for k in range(self.n_slabs):
             path = self.path(k)
@@ -536,3 +540,117 @@ class StreamedCounts:
         block = self[q, off[a] : off[a + 1], off[b] : off[b + 1]]
         check_count_values(block[None], (q, int(off[a]), int(off[b])))
         return block
+
+
+class BlockRequest(NamedTuple):
+    """The blocks of a streamed table that a reader reads, kept as each slab is reduced
+    (:func:`reduce_slabs`), so that reading them does not decompress a store chunk.
+
+    pairs: per (q, a), which b: any of ``"diagonal"`` (b = a), ``"target"`` (b the RF that
+      receives a's content, :func:`~sensorimotor_jax.retina.coupled_targets`) and
+      ``"argmax"`` (b = argmax of the MI row of (q, a)).
+    best_into: RFs r; per a, the block (q*, a, r) of the saccade q* of the largest MI from a
+      to r (the first on ties, as ``np.argmax`` over every saccade).
+    """
+
+    pairs: frozenset = frozenset()
+    best_into: tuple[int, ...] = ()
+
+    def __or__(self, other: BlockRequest) -> BlockRequest:
+        return BlockRequest(frozenset(self.pairs) | frozenset(other.pairs),
+                            tuple(sorted(set(self.best_into) | set(other.best_into))))
+
+
+def narrow_counts(table: np.ndarray) -> np.ndarray:
+    """The counts as int32 while no cell has passed 2^30, else float32: what the information
+    programs read, the same on any kernel or mesh."""
+    dtype = np.int32 if table.max(initial=0) < 2**30 else np.float32
+    return table if table.dtype == dtype else table.astype(dtype)
+
+
+def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backend: str, store_path: Path,
+                 n_saccades_total: int, memory_bytes: int, mutual_information, block_statistics,
+                 keep: BlockRequest, progress_bar: bool | None = None, log=None):
+    """Count the spooled transitions one slab of saccades at a time and reduce each slab.
+
+    Each slab's table gives its (slab, A, A) MI (into one (Q, A, A) float32 array) and its
+    block statistics (into ``statistics.zarr`` beside ``store_path``); the blocks ``keep``
+    asks for are kept, and the table goes to the zarr store at ``store_path`` on a background
+    thread. The kept blocks are held in memory when their bound (:func:`kept_blocks_bound`)
+    fits in ``memory_bytes`` beside the slab, else in a temporary file beside the store.
+
+    Args:
+      layout, saccades: the retina and its (Q, 2) saccades.
+      spool, spooled: the :class:`Spool` and its state at the exploration's end.
+      backend: the counting kernel (:func:`count_slabs`).
+      store_path: where the counts store goes (written beside it, then moved there).
+      n_saccades_total: saccades over every environment (no cell holds more).
+      memory_bytes: what the counts may take.
+      mutual_information, block_statistics: ``table -> (slab, A, A) NMI`` and ``table ->
+        BlockStatistics`` of an int32 or float32 (slab, S, S) table.
+      keep: the union of the readers' :class:`BlockRequest`.
+      progress_bar: show the bar (None: only on a terminal).
+      log: a logger for a line every tenth of the slabs.
+
+    Returns:
+      ((Q, A, A) float32 NMI, the statistics store's (Q, A, A) zarr fields,
+      :class:`StreamedCounts`, number of transitions).
+    """
+    from tqdm.auto import tqdm
+
+    from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, store_run_id, temporary_store_path
+    from sensorimotor_jax.statistics_store import StatisticsStore
+
+    n_states, n_rf = layout.rf_n_states, layout.n_rf
+    off = np.concatenate([[0], np.cumsum(n_states)])
+    target = coupled_targets(layout, saccades)
+    dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
+    store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
+    run_id = store_run_id(store)
+    statistics = StatisticsStore(store_path.with_name("statistics.zarr"), len(saccades), n_rf, run_id)
+    mis = np.zeros((len(saccades), n_rf, n_rf), np.float32)
+    fits = blocks_fit_in_memory(n_states, len(saccades), spool.slab_size, memory_bytes)
+    blocks = KeptBlocks(None if fits else store_path.parent)
+    best_mi = {r: np.full(n_rf, -np.inf) for r in keep.best_into}
+    best_block: dict = {}
+    bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting",
+               disable=None if progress_bar is None else not progress_bar)
+    try:
+        with StoreWriter(store, replace=store_path) as writer, bar:
+            for k, (q0, q1, table) in enumerate(count_slabs(spool, spooled, backend=backend)):
+                n = q1 - q0
+                narrow = narrow_counts(table)
+                mi = mis[q0:q1] = np.asarray(mutual_information(narrow))[:n]
+                statistics.write(q0, jax.tree.map(lambda x, n=n: np.asarray(x)[:n], block_statistics(narrow)))
+                del narrow
+                table = np.asarray(table[:n], dtype)  # a view when the slab is int32 already
+                for i, q in enumerate(range(q0, q1)):
+                    for a in range(n_rf):
+                        wanted = {a} if "diagonal" in keep.pairs else set()
+                        if "target" in keep.pairs and target[q, a] >= 0:
+                            wanted.add(int(target[q, a]))
+                        if "argmax" in keep.pairs:
+                            wanted.add(int(np.argmax(mi[i, a])))
+                        for b in wanted:
+                            blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]]  # copied
+                for r in keep.best_into:  # the best saccade so far into r, per a
+                    best = np.argmax(mi[:, :, r], axis=0)
+                    for a in np.flatnonzero(mi[best, np.arange(n_rf), r] > best_mi[r]):
+                        best_mi[r][a] = mi[best[a], a, r]
+                        block = table[best[a], off[a] : off[a + 1], off[r] : off[r + 1]]
+                        best_block[a, r] = (q0 + int(best[a]), block.copy())
+                writer.write(q0, table)
+                del table
+                bar.update(1)
+                if log is not None and ((k + 1) % max(1, spool.n_slabs // 10) == 0 or k + 1 == spool.n_slabs):
+                    log.info("counted saccades %d..%d of %d (slab %d/%d)", q0, q1 - 1, len(saccades), k + 1,
+                             spool.n_slabs)
+        stats = statistics.close(run_id)
+    except BaseException:
+        statistics.discard()
+        raise
+    for (a, r), (q, block) in best_block.items():
+        blocks.setdefault((q, a, r), block)
+    counts = StreamedCounts(writer.array, n_states, blocks, record=writer.record)
+    # Every saccade adds one count to each of the A^2 blocks.
+    return mis, stats, counts, int(writer.record.totals.sum()) * n_rf**2

@@ -18,16 +18,9 @@ from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, saccade_set
 from sensorimotor_jax.counts import counter
 from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, NoiseFields, field_pixels, field_view_pixels
-from sensorimotor_jax.exploration import (
-    _draws,
-    _tiled,
-    expected_repeat_fraction,
-    explore,
-    explore_chunk,
-    position_range,
-    run_to_end,
-)
-from sensorimotor_jax.pipeline import RunOptions, check_config, saccade_shifts_px
+from sensorimotor_jax.exploration import _draws, _tiled, expected_repeat_fraction, explore, explore_chunk, run_to_end
+from sensorimotor_jax.pipeline import RunOptions, check_config
+from sensorimotor_jax.retina import position_range, saccade_shifts_px
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import image_pixels
 

@@ -14,8 +14,7 @@ from hypothesis import strategies as st
 
 import sensorimotor_jax
 from sensorimotor_jax import exploration, program_cache
-from sensorimotor_jax.exploration import position_range
-from sensorimotor_jax.retina import RetinaLayout
+from sensorimotor_jax.retina import RetinaLayout, position_range
 
 # Kernels the library and its users call jitted; each must be staged exactly once.
 STAGED = {

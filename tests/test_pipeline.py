@@ -8,6 +8,7 @@ import pytest
 
 from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, squares_environment
 from sensorimotor_jax.pipeline import RunOptions, check_config, check_options
+from sensorimotor_jax.retina import position_range, saccade_shifts_px
 
 TINY = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
 
@@ -272,8 +273,8 @@ def test_stay_counts_are_the_joint_states_of_the_fixations(tiny_result):
     the fixations' states, symmetric, with diagonal self-blocks."""
     import jax.numpy as jnp
 
-    from sensorimotor_jax.exploration import fixation_states, position_range
-    from sensorimotor_jax.pipeline import _STAY_STREAM, saccade_shifts_px
+    from sensorimotor_jax.exploration import fixation_states
+    from sensorimotor_jax.pipeline import _STAY_STREAM
     from sensorimotor_jax.sensor import readout_tables
 
     r, config = tiny_result, tiny_result.config

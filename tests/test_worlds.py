@@ -13,17 +13,10 @@ from PIL import Image
 from sensorimotor_jax import program_cache
 from sensorimotor_jax.counts import counter
 from sensorimotor_jax.environment import squares_environment
-from sensorimotor_jax.exploration import (
-    _draws,
-    explore,
-    position_bounds,
-    run_to_end,
-    sample_sensory_vectors,
-    sample_views,
-)
+from sensorimotor_jax.exploration import _draws, explore, run_to_end, sample_sensory_vectors, sample_views
 from sensorimotor_jax.images import load_images
 from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, check_config, explored_environments, run
-from sensorimotor_jax.retina import RetinaLayout, saccade_set
+from sensorimotor_jax.retina import RetinaLayout, position_bounds, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import Environments, ImageStack, as_world, sample_indices
 

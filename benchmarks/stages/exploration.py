@@ -18,15 +18,8 @@ from benchmarks.context import Context
 from benchmarks.timing import StageTimer, from_loop, scaled, timed
 from sensorimotor_jax.counts import counter
 from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, field_view_pixels
-from sensorimotor_jax.exploration import (
-    _draws,
-    explore,
-    explore_chunk,
-    position_range,
-    quantise,
-    run_to_end,
-    state_map,
-)
+from sensorimotor_jax.exploration import _draws, explore, explore_chunk, quantise, run_to_end, state_map
+from sensorimotor_jax.retina import position_range
 from sensorimotor_jax.sensor import sense
 
 
