@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.features import (
     DIRECTIONS,
-    _permutation_chances,
     coarse_distances,
     connected_components,
     decoded_patches,
@@ -24,6 +23,7 @@ from sensorimotor_jax.features import (
     permutation_chance,
     reduce_patches,
 )
+from sensorimotor_jax.metrics import _permutation_chances
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import Sensor
 

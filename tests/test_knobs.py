@@ -15,7 +15,14 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from sensorimotor_jax import environment, pipeline, search
 from sensorimotor_jax.app import _int, experiment_config, run_options, run_seed
-from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, check_config, estimate_memory, memory_budget
+from sensorimotor_jax.pipeline import (
+    ExperimentConfig,
+    RunOptions,
+    check_config,
+    check_run,
+    estimate_memory,
+    memory_budget,
+)
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import ImageStack
@@ -96,7 +103,8 @@ def _int_leaves(node, prefix=""):
     """(knob, index or None) of every integer in the config (list elements as ``key[]``)."""
     items = node.items() if isinstance(node, DictConfig) else enumerate(node)
     for k, v in items:
-        if isinstance(node, DictConfig) and (str(k).startswith("_") or (not prefix and k in ("science", "hydra"))):
+        built = not prefix and k in ("science", "options", "hydra")  # built from the other keys
+        if isinstance(node, DictConfig) and (str(k).startswith("_") or built):
             continue
         key = f"{prefix}{k}" if isinstance(node, DictConfig) else prefix[:-1]
         if isinstance(v, DictConfig | ListConfig):
@@ -122,7 +130,7 @@ def _start(cfg) -> tuple[ExperimentConfig, RunOptions]:
     config, options = experiment_config(cfg), run_options(cfg)
     run_seed(cfg)
     _int(cfg, "run.checkpoint_every", lo=-1)
-    check_config(config, options)
+    check_run(config, options)
     return config, options
 
 
@@ -214,7 +222,7 @@ def test_a_chunk_past_the_saccades_fits_the_estimate_of_the_saccades(configs):
         for chunk in (n + 1, 2**63, 10**30):
             started = _outcome(_with(cfg, "exploration.chunk_size", None, chunk))
             assert not isinstance(started, str), (overrides, chunk, started)
-            key = "exploration.chunk_size"
+            key = "ExperimentConfig.chunk_size"
             assert estimate_memory(started[0], (_side(cfg),) * 2, started[1])[key] == \
                 estimate_memory(at_n[0], (_side(cfg),) * 2, at_n[1])[key]
 
@@ -241,7 +249,7 @@ def test_the_search_estimate_bounds_what_xla_allocates_for_many_saccades():
                                 hi=92, max_saccades=k).compile().memory_analysis()
     xla = m.temp_size_in_bytes + m.output_size_in_bytes
     assert xla > 4 * n * k  # the record dominates at this K
-    assert need["search.n_trials"] + need["search.max_saccades"] >= xla, (need, m)
+    assert need["ExperimentConfig.search_trials"] + need["ExperimentConfig.search_max_saccades"] >= xla, (need, m)
 
 
 def test_search_max_saccades_past_the_positions_is_refused():
@@ -251,7 +259,7 @@ def test_search_max_saccades_past_the_positions_is_refused():
     n_positions = (128 - TINY.size_px + 1) ** 2
     check_config(dataclasses.replace(config, search_max_saccades=n_positions))
     for k in (n_positions + 1, 10**9):
-        with pytest.raises(ValueError, match=r"search\.max_saccades"):
+        with pytest.raises(ValueError, match=r"ExperimentConfig\.search_max_saccades"):
             check_config(dataclasses.replace(config, search_max_saccades=k))
 
 
@@ -265,13 +273,13 @@ def test_the_generator_estimate_bounds_what_xla_allocates(texture):
     m = jax.jit(environment.make_environments, static_argnames=("make_one", "n")).lower(
         jax.random.key(0), make_one=make_one, n=3).compile().memory_analysis()
     xla = m.temp_size_in_bytes + m.output_size_in_bytes
-    assert need["env.generator.n_squares"] + need["exploration.n_environments"] >= xla, (need, m)
+    assert need["the environment's n_squares"] + need["ExperimentConfig.n_environments"] >= xla, (need, m)
     if texture != "none":
         assert xla > 3 * 3000 * 128 * 128 / 2  # the coverage dominates
     big = dataclasses.replace(config, environment=functools.partial(make_one, n_squares=200_000),
                               n_environments=10)
     got = estimate_memory(big, (128, 128))
-    assert got["env.generator.n_squares"] > (4 * 2**30 if texture != "none" else 0), (got, big.environment)
+    assert got["the environment's n_squares"] > (4 * 2**30 if texture != "none" else 0), (got, big.environment)
 
 
 # --------------------------------------------------------------------------- too few distinct views
@@ -283,7 +291,7 @@ def test_more_states_than_the_views_an_rf_can_see_is_refused_by_check_config():
     layout = RetinaLayout(5, 6, (1, 2, 3), (19, 6, 4))
     config = ExperimentConfig(layout=layout, environment=env, n_environments=2, n_saccades=100, chunk_size=100,
                               kmeans_samples=2000, search_trials=10, n_fixations=10)
-    with pytest.raises(ValueError, match=r"retina\.n_states\[0\] = 19.*at most 18"):
+    with pytest.raises(ValueError, match=r"RetinaLayout\.n_states\[0\] = 19.*at most 18"):
         check_config(config)
     check_config(dataclasses.replace(config, layout=RetinaLayout(5, 6, (1, 2, 3), (18, 6, 4))))
 
