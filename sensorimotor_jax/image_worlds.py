@@ -1,5 +1,5 @@
-"""Worlds of image files and of scikit-image's bundled images, for the app's ``env=folder``,
-``env=natural`` and ``env=textures`` (the factories their ``env.generator`` nodes name).
+"""Worlds of image files and of scikit-image's bundled images: the factories that the app's
+``folder``, ``natural`` and ``textures`` environments name.
 """
 
 from __future__ import annotations

@@ -1,15 +1,22 @@
 """A whole experiment as one function: ``run(config, key) -> RunResult``.
 
-Stages: sensor and environments, K-means prototypes, exploration and counts, mutual
-information, visual search in a fresh environment, metrics. A run touches the disk only
-when it streams its counts (its spool and ``counts.zarr`` go to ``RunOptions.work_dir``);
-the Hydra app (:mod:`sensorimotor_jax.app`) saves and plots the result.
+The paper's stages, in order (:func:`run`): the sensor and the environments
+(:func:`set_up`), K-means prototypes, the exploration and its counts, the mutual
+information and block statistics, visual search in a fresh environment, and the
+grounding (feature matches and groups, the coupling graph, both maps of the visual
+field); then every metric (:func:`~sensorimotor_jax.metrics.run_metrics`). The run's key
+is split once (:func:`stage_keys`). What it computes and how are
+:mod:`~sensorimotor_jax.config`'s; its checks are :mod:`~sensorimotor_jax.run_checks`'s,
+its memory estimates and measurements :mod:`~sensorimotor_jax.memory`'s (all re-exported here).
+
+On disk, a run writes only a streamed run's spool, counts store and kept blocks
+(``RunOptions.work_dir``), and the program caches when they are enabled
+(:mod:`~sensorimotor_jax.program_cache`); the Hydra app (:mod:`sensorimotor_jax.app`)
+saves and plots the result.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import functools
 import logging
 import shutil
@@ -25,26 +32,43 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensorimotor_jax import _checks, visual_field
-from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.counts import BACKENDS, Counter, backend_names, counter
+from sensorimotor_jax import visual_field
+from sensorimotor_jax.config import ExperimentConfig, RunOptions
+from sensorimotor_jax.counts import BACKENDS, Counter, counter
 from sensorimotor_jax.counts_store import check_store_destination
 from sensorimotor_jax.distributed import device_mesh
-from sensorimotor_jax.environment import squares_environment
 from sensorimotor_jax.exploration import (
     Progress,
     explore,
     fixation_states,
     sample_views,
-    use_state_map,
 )
 from sensorimotor_jax.features import KEPT_BLOCKS as FEATURE_BLOCKS
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
+from sensorimotor_jax.memory import (
+    StageTimer,
+    estimate_memory,
+    estimate_stage_memory,
+    memory_budget,
+    peak_rss_mib,
+    peak_rss_since_reset_mib,
+    release_free_memory,
+    reset_peak_rss,
+    table_rows,
+)
 from sensorimotor_jax.metrics import coupling_metrics, exploration_metrics, run_metrics
 from sensorimotor_jax.program_cache import stage
-from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, position_bounds, saccade_geometry
+from sensorimotor_jax.retina import RetinaLayout, position_bounds, saccade_geometry
+from sensorimotor_jax.run_checks import (
+    Checked,
+    check_config,
+    check_distinct_samples,
+    check_options,
+    check_run,
+    check_views,
+)
 from sensorimotor_jax.run_dir import RunDirLock
 from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.search import kept_blocks as search_blocks
@@ -52,14 +76,12 @@ from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
 from sensorimotor_jax.streaming import (
     Spool,
-    blocks_fit_in_memory,
-    choose_slab_size,
     is_spooled,
     narrow_counts,
     reduce_slabs,
     slab_memory,
 )
-from sensorimotor_jax.worlds import Environments, ImageStack, Sizes, World, as_world
+from sensorimotor_jax.worlds import Environments, as_world
 
 log = logging.getLogger(__name__)
 
@@ -72,63 +94,6 @@ __all__ = [
 ]
 
 
-@dataclasses.dataclass(frozen=True)
-class ExperimentConfig:
-    """Everything a run needs besides its key.
-
-    layout: the retina.
-    environment: the world explored (:mod:`sensorimotor_jax.worlds`): a generator
-      ``key -> (H, W) uint8`` (e.g. a partial of
-      :func:`~sensorimotor_jax.environment.squares_environment`), images (an (E, H, W) array
-      or a list of 2-D arrays of any sizes: uint8, uint16, bool or float in [0, 1]; made an
-      :class:`~sensorimotor_jax.worlds.ImageStack`), a folder's
-      (:func:`~sensorimotor_jax.images.load_images`), or any world object.
-    saccades: ``"layer1"`` (the paper's 8) or ``"all"`` (Q = A - 1).
-    n_environments: environments explored, one after the other; for images, a seeded
-      sample of that many without replacement. None (the default): every image of an
-      image world, 10 of a generator.
-    n_saccades: saccades per environment.
-    chunk_size: saccades per jitted exploration chunk.
-    kmeans_samples: sensory vectors collected for K-means (shared by all RFs).
-    kmeans_max_iter, kmeans_tol: Lloyd iteration limit and tolerance.
-    search_trials: visual-search trials in a fresh environment.
-    search_max_saccades: saccades a search trial may make, looking again after each (1:
-      the paper's one-saccade search).
-    n_fixations: fixations per environment whose RF states are counted against each
-      other (the "stay" block, for the map of the visual field from continuity).
-
-    How the run executes (backend, devices, state maps) is a :class:`RunOptions`.
-    """
-
-    layout: RetinaLayout = RetinaLayout()
-    environment: Callable[[Any], Any] | World | Any = squares_environment
-    saccades: str = "layer1"
-    n_environments: int | None = None
-    n_saccades: int = 100_000
-    chunk_size: int = 20_000
-    kmeans_samples: int = 25_000
-    kmeans_max_iter: int = 100
-    kmeans_tol: float = 1e-4
-    search_trials: int = 1000
-    search_max_saccades: int = 1
-    n_fixations: int = 10_000
-
-    @property
-    def n_motors(self) -> int:
-        """Q, the number of saccades."""
-        return len(saccade_geometry(self.layout, self.saccades).saccades)
-
-    def __post_init__(self):
-        if not callable(self.environment):  # images (checked here) or a world object
-            object.__setattr__(self, "environment", as_world(self.environment))
-        if self.n_environments is None:
-            object.__setattr__(self, "n_environments", int(getattr(self.environment, "n", DEFAULT_N_ENVIRONMENTS)))
-        for name in _INT_FIELDS:  # 1e5 from a config file is an integer; 2.5 is refused by check_config
-            value = getattr(self, name)
-            if isinstance(value, float) and value.is_integer():
-                object.__setattr__(self, name, int(value))
-
-
 class RunResult(NamedTuple):
     """What a run learned and measured.
 
@@ -136,11 +101,11 @@ class RunResult(NamedTuple):
     saccades: (Q, 2) content displacements.
     sensor: the :class:`~sensorimotor_jax.sensor.Sensor`.
     prototypes: per layer, (A_l, N_l, d_l) K-means centres.
-    counts: (Q, S, S) int64 transition counts; for a streamed run a lazy
+    counts: (Q, S, S) int64 transition counts (host NumPy); for a streamed run a lazy
       :class:`~sensorimotor_jax.streaming.StreamedCounts` of its store (``np.asarray`` reads it whole).
     mutual_information: (Q, A, A) float32.
     search: the :class:`~sensorimotor_jax.search.SearchTrials`.
-    metrics: scalar metrics (see README).
+    metrics: scalar metrics (:func:`~sensorimotor_jax.metrics.run_metrics`).
     timings: seconds per stage (they do not overlap), and ``warmup_<job>`` for the
       programs a :func:`warmup` prepared meanwhile.
     envs: the :class:`~sensorimotor_jax.worlds.Environments` explored (``envs.image(e)``: an
@@ -182,396 +147,6 @@ class RunResult(NamedTuple):
     stage_peak_rss_mib: dict = None
 
 
-DEFAULT_N_ENVIRONMENTS = 10  # of a generator (an image world's default is all its images)
-
-_INT_FIELDS = ("n_environments", "n_saccades", "chunk_size", "kmeans_samples", "kmeans_max_iter", "search_trials",
-               "search_max_saccades", "n_fixations")
-# Saccade and view indices are int32 inside the programs, and a state-map tally must stay
-# below the counting kernels' per-update bound of 2^30.
-MAX_SACCADES_PER_ENVIRONMENT = (1 << 30) - 1
-MAX_KMEANS_ITER = 2**31 - 1
-
-
-def memory_budget() -> int:
-    """Bytes a run may use: the device's memory limit off the CPU, else the host's RAM (or
-    the cgroup limit, when lower)."""
-    return _checks.memory_budget()
-
-
-def table_rows(config: ExperimentConfig, options: RunOptions | None = None) -> int:
-    """Saccades per counts table: all Q, or a slab of them when the table would take more
-    than ``options.counts_memory_gb`` (the run then streams; :mod:`~sensorimotor_jax.streaming`)."""
-    options = RunOptions() if options is None else options
-    q = len(saccade_geometry(config.layout, config.saccades).saccades)
-    return choose_slab_size(q, config.layout.total_states, int(options.counts_memory_gb * 2**30))
-
-
-def estimate_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
-                    options: RunOptions | None = None) -> dict[str, int]:
-    """An upper estimate of a run's largest allocations, in bytes, by the parameter that sets each.
-
-    Calibrated on XLA's memory analysis of the programs (per sensed view at most
-    4 (d + K) bytes, with d the sensory dimension and K the prototypes of all RFs).
-
-    Args:
-      config: the run.
-      env_shape: (H, W) of one environment (default: traced from ``config.environment``).
-      options: how it runs (the counts' memory allowance; default :class:`RunOptions`).
-
-    Returns:
-      ``{parameter: bytes}`` for the environments (and the squares generator's arrays),
-      the counts table, one exploration chunk, the state maps (two live at a time), the
-      K-means samples, the search trials and their per-saccade record.
-    """
-    lay = config.layout
-    world = as_world(config.environment)
-    if env_shape is None:
-        env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
-    h, w = (int(n) for n in env_shape[:2])
-    in_memory = getattr(world, "in_memory", True)  # a lazy folder holds one image at a time
-    q = len(saccade_geometry(lay, config.saccades).saccades)
-    s = lay.total_states
-    dims = sum(len(rfs) * lay.layer_dim(l) for l, rfs in enumerate(lay.rfs_of_layer))
-    view = 4 * (dims + s)
-    n_dev = 1 if options is None or not is_integer(options.devices) or options.devices < 0 else \
-        options.devices or jax.device_count()
-    chunk = min(int(config.chunk_size), -(-int(config.n_saccades) // n_dev) * n_dev)  # as exploration.schedule
-    rows = table_rows(config, options)  # below Q: the blocks the analyses read are kept too
-    trials, k = int(config.search_trials), int(config.search_max_saccades)
-    return {
-        "ExperimentConfig.n_environments": (2 * int(config.n_environments) if in_memory else 4) * h * w,
-        "the environment's n_squares": _generator_memory(config.environment, int(config.n_environments), h, w),
-        "ExperimentConfig.layout / saccades (the counts table, or its slab: RunOptions.counts_memory_gb)":
-            slab_memory(rows, s) + (8 * q * s * max(lay.rf_n_states) * 3 if rows < q else 0),
-        "ExperimentConfig.chunk_size": 2 * chunk * view,
-        "RunOptions.state_map": 0 if not getattr(world, "state_maps", True) else
-            8 * max(h - lay.size_px + 1, 0) * max(w - lay.size_px + 1, 0) * lay.n_rf,
-        "ExperimentConfig.kmeans_samples": 3 * int(config.kmeans_samples) * view,
-        "ExperimentConfig.n_fixations": 2 * int(config.n_fixations) * view,
-        "ExperimentConfig.search_trials": 4 * trials * view,
-        # (n_trials, K) int32 saccade record: the loop's, the output, its host copy, and the
-        # metrics' (K, n_trials) bool masks; two K-long lists of floats in the results.
-        "ExperimentConfig.search_max_saccades": 16 * trials * k + 128 * k,
-    }
-
-
-# Calibrated: the bytes per byte of sensed view (4 (d + S), as in estimate_memory) that a stage's
-# sensing program holds at its peak, and the counting's bytes per cell of a slab: the slopes of
-# the stages' measured peaks (stage_peak_rss_mib, MALLOC_MMAP_THRESHOLD_=65536) between two streamed
-# 7x7 runs with every saccade (10k and 30k K-means samples, chunks of 10k and 20k, 500 and 5000
-# trials, 5k and 15k fixations, slabs of 2 and 4 saccades).
-# The sensing driver's ("sensed") is the rest above its arrays, fitted to one run (7x7, chunks of 15k).
-_VIEW_FACTOR = {"state_map": 0.56, "sensed": 0.017, "search": 0.82, "fixations": 0.82}
-# Per slab cell: the counter's int32 low words (its high words stay unwritten), the int32 copy that
-# count_slabs yields, the store writer's copy of the last slab in flight, the MI and statistics
-# programs' temporaries: 28 measured (streaming.BYTES_PER_CELL, 32, bounds it).
-_SLAB_BYTES_PER_CELL = 28
-
-
-def estimate_stage_memory(config: ExperimentConfig, env_shape: tuple[int, int] | None = None,
-                          options: RunOptions | None = None) -> dict[str, int]:
-    """A prediction of each stage's peak resident memory, in bytes ABOVE the process's resident
-    memory when the run starts (its programs already compiled: compiling is not counted), by
-    stage name as in ``RunResult.timings`` and ``RunResult.stage_peak_rss_mib``.
-
-    Every term comes from the shapes: A RFs, Q saccades, S states, the sensory dimension d
-    (a sensed view costs ``4 (d + S)`` bytes, as in :func:`estimate_memory`), the slab's rows
-    (:func:`table_rows`), the chunk, the K-means samples, the trials, the fixations and the
-    environments' size. What a stage keeps for the later ones (the (Q, A, A) float32 NMI and,
-    streamed, the kept int32 blocks; for one table, the int64 counts and the nine (Q, A, A)
-    statistics fields) is counted in every stage from the one that makes it. The sensing
-    programs' bytes per view and the counting's bytes per slab cell are calibrated
-    (``_VIEW_FACTOR``, ``_SLAB_BYTES_PER_CELL``); the rest is counted array by array. Unlike
-    :func:`estimate_memory` (an upper bound of the largest allocations, to refuse a run that
-    cannot fit), this is a prediction: tests/test_stage_memory.py checks it within 25% of the
-    measured peaks of a streamed run and of one table (with state maps; the sensing driver's
-    views are fitted to one run).
-
-    Args:
-      config, env_shape, options: as :func:`estimate_memory` (one device).
-
-    Returns:
-      ``{stage: bytes}`` for ``environments``, ``kmeans``, ``exploration``, ``information``,
-      ``search`` and ``grounding``.
-    """
-    lay = config.layout
-    options = RunOptions() if options is None else options
-    world = as_world(config.environment)
-    if env_shape is None:
-        env_shape = tuple(int(v) for v in world.sizes(config.n_environments).images.max(axis=0))
-    h, w = (int(n) for n in env_shape[:2])
-    n_env, n_rf = int(config.n_environments), lay.n_rf
-    saccades = saccade_geometry(lay, config.saccades).saccades
-    q, s = len(saccades), lay.total_states
-    n_states = np.asarray(lay.rf_n_states, np.int64)
-    layers = range(lay.n_layers)
-    a_l = [len(lay.rfs_of_layer[layer]) for layer in layers]
-    d_l = [lay.layer_dim(layer) for layer in layers]
-    dims = sum(a * d for a, d in zip(a_l, d_l))
-    view = 4 * (dims + s)
-    chunk = min(int(config.chunk_size), int(config.n_saccades))
-    rows = table_rows(config, options)
-
-    environments = (n_env if getattr(world, "in_memory", True) else 2) * h * w + \
-        _generator_memory(config.environment, n_env, h, w)
-    # K-means: the float32 samples; beside them, while K-means computes (one RF at a time: its
-    # samples' and distances' float32 temporaries), the samples check's float64 copy of a layer
-    # with its (A_l, n) float64 projection and sorted copy (check_distinct_samples).
-    n = int(config.kmeans_samples)
-    kmeans = n * (4 * dims + max(8 * a * d + 16 * a for a, d in zip(a_l, d_l))
-                  + 4 * max(d + k for d, k in zip(d_l, lay.n_states)))
-    # Exploration with state maps: a block of sensed views (the map's positions in equal blocks
-    # of at most chunk_size), the (ph, pw, A) int32 map and its int16 copy, the previous
-    # environment's map, the (Q, ph, pw) int32 histogram, and its distinct (saccade, position)
-    # pairs' int16 states and spool records. Sensing: two chunks in flight (one counted, one
-    # computing), each its (T, A) int32 pre and post states; the spool's reordered int32 copies,
-    # records and int64 indices; and the programs' views.
-    ph, pw = max(h - lay.size_px + 1, 0), max(w - lay.size_px + 1, 0)
-    mapped = options.state_map if options.state_map is not None else \
-        getattr(world, "state_maps", True) and use_state_map(int(config.n_saccades), (h, w), lay)
-    if mapped:
-        n_pos = ph * pw
-        block = -(-n_pos // -(-n_pos // chunk)) if n_pos else 0
-        pairs = min(int(config.n_saccades), q * n_pos)
-        exploration = _VIEW_FACTOR["state_map"] * block * view + (4 + 2 + 2) * n_pos * n_rf + 4 * q * n_pos + \
-            pairs * (2 * 2 * n_rf + 4 * 8 + 2 * n_rf + 8)
-    else:
-        exploration = _VIEW_FACTOR["sensed"] * 2 * 2 * chunk * view + chunk * (16 * n_rf + 8 * n_rf) + \
-            chunk * (2 * n_rf + 8 + 6 * 8)
-    # What the information stage keeps: the (Q, A, A) float32 NMI and, streamed, per (q, a) the
-    # int32 (a, a), (a, target) and (a, argmax-MI) blocks (unless they go to a file): the argmax
-    # taken as the target where the content stays on the retina, else as an RF of the mean
-    # number of states.
-    mi = 4 * q * n_rf**2
-    if rows < q:
-        target = coupled_targets(lay, saccades)
-        on = (target >= 0) & (target != np.arange(n_rf))
-        partner = np.where(on, n_states[np.maximum(target, 0)], n_states.mean())
-        in_memory = blocks_fit_in_memory(n_states, q, rows, int(options.counts_memory_gb * 2**30))
-        kept = mi + 4 * (q * np.sum(n_states**2) + np.sum(n_states * partner)) * in_memory
-        information = kept + _SLAB_BYTES_PER_CELL * rows * s**2
-        search_table = 0
-    else:
-        # One table: the counter's int32 low words from the exploration on (its high words stay
-        # unwritten); kept, the int64 total and the nine (Q, A, A) statistics fields; at the
-        # information's peak the table's 32 bytes a cell (streaming.BYTES_PER_CELL: 32.4 measured)
-        # of which the int64 total is kept; in the search, an int32 copy of the table (measured).
-        exploration += 4 * q * s**2
-        kept = mi + 9 * 4 * q * n_rf**2 + 8 * q * s**2
-        information = kept + slab_memory(q, s) - 8 * q * s**2
-        search_table = 4 * q * s**2
-    search = kept + search_table + _VIEW_FACTOR["search"] * int(config.search_trials) * view
-    # Grounding: the fixations' sensed views, the stay counter's int32 low words and int64 total.
-    grounding = kept + _VIEW_FACTOR["fixations"] * int(config.n_fixations) * view + 12 * s**2
-    stages = {"environments": environments, "kmeans": kmeans, "exploration": exploration,
-              "information": information, "search": search, "grounding": grounding}
-    return {k: int(v) for k, v in stages.items()}
-
-
-def _generator_memory(environment, n_environments: int, h: int, w: int) -> int:
-    """Bytes the squares generator's arrays take for ``n_environments`` images at once (0
-    for other worlds): (n_squares, H) masks and, with a texture, (n_squares, H, W)
-    coverage (XLA's memory analysis: about 9 and 1 bytes per cell)."""
-    keywords = {}
-    while isinstance(environment, functools.partial):  # partials of partials too
-        keywords = {**environment.keywords, **keywords}
-        environment = environment.func
-    if environment is not squares_environment:
-        return 0
-    n = keywords.get("n_squares", 24)
-    if not is_integer(n) or n < 0:
-        return 0  # refused by the generator
-    textured = keywords.get("texture", "none") != "none"
-    return n_environments * int(n) * (16 * (h + w) + (2 * h * w if textured else 0))
-
-
-def check_config(config: ExperimentConfig, options: RunOptions | None = None) -> None:
-    """Fail fast, before any heavy work, on a configuration that cannot run.
-
-    Refuses non-integer sizes, values out of range, and runs whose estimated memory
-    (:func:`estimate_memory`) exceeds :func:`memory_budget`.
-
-    Raises:
-      ValueError: with one line saying what to change.
-    """
-    if config.saccades not in SACCADE_SETS:
-        raise ValueError(f"ExperimentConfig.saccades must be one of {SACCADE_SETS}; got {config.saccades!r}.")
-    for name in _INT_FIELDS:
-        key, value = f"ExperimentConfig.{name}", getattr(config, name)
-        if not is_integer(value):
-            raise ValueError(f"{key} must be an integer; got {value!r}.")
-        if value < 1:
-            raise ValueError(f"{key} must be >= 1; got {value}.")
-    if config.kmeans_max_iter > MAX_KMEANS_ITER:
-        raise ValueError(f"ExperimentConfig.kmeans_max_iter = {config.kmeans_max_iter} is past {MAX_KMEANS_ITER}, what "
-                         f"the int32 iteration counter of K-means holds; K-means stops at ExperimentConfig.kmeans_tol "
-                         f"long before.")
-    if config.n_saccades > MAX_SACCADES_PER_ENVIRONMENT:
-        raise ValueError(
-            f"ExperimentConfig.n_saccades = {config.n_saccades} is past the {MAX_SACCADES_PER_ENVIRONMENT} "
-            f"saccades one environment can hold; spread them over more environments (ExperimentConfig.n_environments)."
-        )
-    if not (isinstance(config.kmeans_tol, int | float) and np.isfinite(config.kmeans_tol) and config.kmeans_tol >= 0):
-        raise ValueError(f"ExperimentConfig.kmeans_tol must be a finite number >= 0; got {config.kmeans_tol!r}.")
-    if config.kmeans_samples < max(config.layout.n_states):
-        raise ValueError(
-            f"ExperimentConfig.kmeans_samples = {config.kmeans_samples} is fewer than the "
-            f"{max(config.layout.n_states)} states "
-            f"of the largest RF: K-means needs at least as many samples as states."
-        )
-    world = as_world(config.environment)
-    n_total = getattr(world, "n", None)
-    if n_total is not None and config.n_environments > n_total:
-        raise ValueError(f"ExperimentConfig.n_environments = {config.n_environments}, but the world has "
-                         f"{n_total} images: "
-                         f"use at most {n_total} (each image is one environment; None takes them all).")
-    sizes = world.sizes(config.n_environments)
-    margin = saccade_geometry(config.layout, config.saccades).margin
-    position_bounds(sizes.extents, config.layout, margin, sizes.names)
-    _check_sizes(config, sizes, position_bounds(sizes.images, config.layout, margin, sizes.names) - margin + 1)
-    if not getattr(world, "state_maps", True) and options is not None and options.state_map:
-        n_pos = float(np.prod(sizes.extents[0] - config.layout.size_px + 1))
-        raise ValueError(f"the {getattr(world, 'name', 'world')} environments have {n_pos:.3g} retina positions each, "
-                         f"too many for a state map: use RunOptions.state_map=None or False.")
-    need = estimate_memory(config, tuple(int(v) for v in sizes.images.max(axis=0)), options)
-    budget = memory_budget()
-    if sum(need.values()) > budget:
-        key, top = max(need.items(), key=lambda kv: kv[1])
-        raise ValueError(
-            f"this run needs about {sum(need.values()) / 2**30:.3g} GiB, more than the {budget / 2**30:.3g} GiB "
-            f"here; most of it ({top / 2**30:.3g} GiB) is set by {key}: lower it."
-        )
-
-
-# Pixels of all environments together: the sensor's flat gather indexes them in int32.
-MAX_ENVIRONMENT_PIXELS = 2**31 - 1
-
-
-def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) -> None:
-    """The bounds that do not depend on the memory: an image's pixels, the search's saccades,
-    and the states an RF can take in the views K-means samples from (``positions``: (K, 2)
-    the rows and columns of retina positions in each image)."""
-    lay, n_env = config.layout, int(config.n_environments)
-    h, w = (int(v) for v in sizes.images.max(axis=0))
-    if h * w > MAX_ENVIRONMENT_PIXELS:
-        raise ValueError(
-            f"an image of {h}x{w} px holds {h * w:.3g} pixels, past the {MAX_ENVIRONMENT_PIXELS} that int32 "
-            f"indices address: use smaller images."
-        )
-    n_search = int(np.prod(sizes.images - lay.size_px + 1, axis=1).min())
-    if config.search_max_saccades > n_search:
-        side = "x".join(str(int(v)) for v in sizes.images[np.argmin(np.prod(sizes.images, axis=1))])
-        raise ValueError(
-            f"ExperimentConfig.search_max_saccades = {config.search_max_saccades} is past the {n_search} "
-            f"retina positions of a "
-            f"{side} px environment: a trial's path is deterministic, so by then it has visited every "
-            f"position it ever will, and more saccades change nothing; use at most {n_search}."
-        )
-    per_image = np.prod(positions, axis=1)
-    # the fewest views a sample of n_env images can have (one row: n_env of that size)
-    n_views = int(np.sort(per_image)[:n_env].sum()) + max(n_env - len(per_image), 0) * int(per_image.min())
-    n_positions = int(per_image.min())
-    for layer, k in enumerate(lay.n_states):
-        d = lay.layer_dim(layer)
-        distinct = min(n_views, 256 ** min(d, 8))  # (environment, position) pairs; 8-bit patterns
-        if k > distinct:
-            why = (f"the {n_env} environments allow only {n_env} x {n_positions} retina positions"
-                   if distinct == n_views else f"{d} pixels of 8 bits show at most {distinct} patterns")
-            raise ValueError(
-                f"RetinaLayout.n_states[{layer}] = {k}, but an RF of layer {layer} can see at most {distinct} distinct "
-                f"sensory vectors ({why}): lower RetinaLayout.n_states[{layer}], or use more or larger environments "
-                f"(ExperimentConfig.n_environments, or the environment's size)."
-            )
-
-
-def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | None = None) -> None:
-    """Refuse K-means when an RF saw fewer distinct sensory vectors than it has states.
-
-    Args:
-      samples: per layer, (A_l, n, d_l) sensory vectors.
-      layout: the retina.
-      n_positions: distinct retina positions the environment allows (for the message).
-
-    Raises:
-      ValueError: naming the first such RF (paper numbering) and what to change.
-    """
-    rng = np.random.default_rng(0)
-    for layer, x in enumerate(samples):
-        k = layout.n_states[layer]
-        x = np.asarray(x, np.float64)
-        # Distinct rows via a random projection (collisions have probability ~0), confirmed exactly if low.
-        h = np.sort(x @ rng.standard_normal(x.shape[-1]), axis=1)
-        n_hashed = 1 + np.count_nonzero(np.diff(h, axis=1), axis=1)
-        for pos in np.flatnonzero(n_hashed < k):
-            n_distinct = len(np.unique(x[pos], axis=0))
-            if n_distinct < k:
-                rf = layout.rfs_of_layer[layer][pos]
-                where = f" (the environment allows only {n_positions} retina positions)" if n_positions else ""
-                raise ValueError(
-                    f"RF {layout.paper_number(rf)} (layer {layer}) saw only {n_distinct} distinct sensory vectors in "
-                    f"{x.shape[1]} samples{where}, fewer than its {k} states: lower "
-                    f"RetinaLayout.n_states[{layer}], raise "
-                    f"ExperimentConfig.kmeans_samples, or use a larger or richer environment."
-                )
-
-
-def _check_distinct_views(layout: RetinaLayout, envs: Environments, readout, lo: int, his: np.ndarray) -> None:
-    """Refuse, before K-means samples, an RF that sees fewer distinct pixel patterns at
-    every retina position of every environment (``[lo, his[e, 0]] x [lo, his[e, 1]]``) than it
-    has states (so would any sample of them; the sensor maps distinct patterns to distinct
-    vectors).
-
-    Costs (E, P, d) bytes per RF: for runs whose positions are few (see :func:`run`).
-
-    Raises:
-      ValueError: naming the first such RF (paper numbering) and what to change.
-    """
-    grids = [np.stack(np.meshgrid(np.arange(lo, hr + 1), np.arange(lo, hc + 1), indexing="ij"), -1).reshape(-1, 2)
-             for hr, hc in his]
-    for layer, (rows, cols) in enumerate(zip(readout.rows, readout.cols)):
-        k = layout.n_states[layer]
-        rows, cols = np.asarray(rows), np.asarray(cols)
-        for i in range(rows.shape[0]):
-            pix = np.concatenate([np.asarray(envs.image(e))[pos[:, :1] + rows[i], pos[:, 1:] + cols[i]]
-                                  for e, pos in enumerate(grids)]).reshape(-1, rows.shape[1])
-            pix = np.ascontiguousarray(pix)
-            n = len(np.unique(pix.view(np.dtype((np.void, pix.shape[1])))))
-            if n < k:
-                rf = layout.rfs_of_layer[layer][i]
-                raise ValueError(
-                    f"RF {layout.paper_number(rf)} (layer {layer}) sees only {n} distinct sensory vectors at the "
-                    f"{len(grids[0])} retina positions of each of the {envs.n} environments, fewer than its {k} "
-                    f"states: lower RetinaLayout.n_states[{layer}], or use a larger or richer environment."
-                )
-
-
-def check_views(config: ExperimentConfig, envs: Environments | np.ndarray) -> None:
-    """Refuse a run whose RFs cannot see as many distinct views as they have states, when
-    that can be known before K-means: when the environments' retina positions are no more
-    than ``config.kmeans_samples`` (otherwise the samples are checked, by
-    :func:`check_distinct_samples`). :func:`run` calls it; the app calls it before it
-    starts the warm-up, so that the error does not wait for a compile.
-
-    Args:
-      config: the run.
-      envs: the :class:`~sensorimotor_jax.worlds.Environments` it explores
-        (:func:`explored_environments`), or their (E, H, W) images.
-
-    Raises:
-      ValueError: naming the first such RF (paper numbering) and what to change.
-    """
-    layout = config.layout
-    if not hasattr(envs, "image"):  # an (E, H, W) array
-        envs = ImageStack(np.asarray(envs))
-    margin = saccade_geometry(layout, config.saccades).margin
-    his = position_bounds(envs.shapes, layout, margin, envs.names)
-    if int(np.prod(his - margin + 1, axis=1).sum()) > config.kmeans_samples:
-        return
-    # Which pixels each RF reads; their order (the sensor's permutation) does not change the count.
-    readout = _readout_tables(_init_sensor(jax.random.key(0), layout=layout), layout=layout)
-    _check_distinct_views(layout, envs, readout, margin, his)
-
-
 # The driver decides where jit goes: one program per stage instead of op-by-op dispatch.
 _init_sensor = stage(init_sensor, static_argnames=("layout",))
 _readout_tables = stage(readout_tables, static_argnames=("layout",))
@@ -579,98 +154,6 @@ _fit = stage(fit_prototypes, static_argnames=("layout", "max_iter"))
 _mutual_information = stage(normalized_mutual_information, static_argnames=("n_states",))
 _block_statistics = stage(block_statistics, static_argnames=("n_states",))
 _run_search = run_search  # staged where it is defined
-
-
-@dataclasses.dataclass(frozen=True)
-class RunOptions:
-    """How a run executes. None of it changes a result: counts, MI and metrics are the same
-    under any of these (the tests check it).
-
-    counts_backend: one of :func:`~sensorimotor_jax.counts.backend_names`.
-    devices: local devices to split exploration and counting over (0: all of them;
-      1: no sharding). Under ``jax.distributed`` this spans every host's devices.
-    state_map: look the exploration's states up in a per-environment map of every
-      retina position (True), sense every view (False), or whichever is cheaper (None, or
-      ``"auto"``).
-    counts_memory_gb: GiB the counts table may take. When the whole (Q, S, S) table
-      needs more (:func:`~sensorimotor_jax.streaming.slab_memory`), the run streams:
-      the exploration spools its transitions to disk and they are counted one slab of
-      saccades at a time (:mod:`~sensorimotor_jax.streaming`), the counts going to a
-      zarr store.
-    work_dir: where a streamed run puts its spool (deleted once counted) and its counts
-      store ``counts.zarr`` (kept: ``RunResult.counts`` reads it). None: a new
-      temporary directory (deleted if the run fails). A streamed run locks its work dir
-      (``work.lock``, :class:`~sensorimotor_jax.run_dir.RunDirLock`) for its life, and its
-      result keeps a shared lock on it for as long as ``RunResult.counts`` is alive: another
-      run in that dir, in this process or another, is refused with a ``RunDirBusy``
-      (a ValueError) instead of overwriting a store that a live result reads. Give each
-      run its own work dir, or drop the earlier result first.
-    stage_peaks: measure each stage's own peak memory (``RunResult.stage_peak_rss_mib``) by
-      resetting the process's high-water mark at each stage's start (Linux). Off by default:
-      after a reset the kernel's mark (``getrusage``, ``VmHWM``, a parent's ``RUSAGE_CHILDREN``,
-      ``/usr/bin/time``) holds only the peak since it; :func:`peak_rss_mib` keeps the whole one.
-    """
-
-    counts_backend: str = "auto"
-    devices: int = 1
-    state_map: bool | None = None
-    counts_memory_gb: float = 1.0
-    work_dir: str | None = None
-    stage_peaks: bool = False
-
-    def __post_init__(self):
-        if isinstance(self.state_map, str) and self.state_map == "auto":  # as a config file says None
-            object.__setattr__(self, "state_map", None)
-        if isinstance(self.devices, float) and self.devices.is_integer():  # 1.0 from a config file
-            object.__setattr__(self, "devices", int(self.devices))
-
-
-class Checked(NamedTuple):
-    """Proof that :func:`check_run` accepted ``config`` under ``options``, on ``n_devices`` devices."""
-
-    config: ExperimentConfig
-    options: RunOptions
-    n_devices: int
-
-
-def check_run(config: ExperimentConfig, options: RunOptions | None = None) -> Checked:
-    """:func:`check_options` and :func:`check_config`, once: pass the result to :func:`run`.
-
-    Raises:
-      ValueError: with one line saying what to change.
-    """
-    options = RunOptions() if options is None else options
-    n_devices = check_options(options)
-    check_config(config, options)
-    return Checked(config, options, n_devices)
-
-
-def check_options(options: RunOptions) -> int:
-    """Refuse options that cannot run here; return the number of devices they use.
-
-    Raises:
-      ValueError: with one line saying what to change.
-    """
-    if options.counts_backend not in backend_names():
-        raise ValueError(f"RunOptions.counts_backend must be one of {backend_names()}; got {options.counts_backend!r}.")
-    if not is_integer(options.devices) or options.devices < 0:
-        raise ValueError(f"RunOptions.devices must be an integer >= 0; got {options.devices!r}.")
-    if options.state_map not in (None, True, False):
-        raise ValueError(f"RunOptions.state_map must be None, True or False; got {options.state_map!r}.")
-    if not isinstance(options.stage_peaks, bool | np.bool_):
-        raise ValueError(f"RunOptions.stage_peaks must be True or False; got {options.stage_peaks!r}.")
-    gb = options.counts_memory_gb
-    if isinstance(gb, bool) or not isinstance(gb, int | float) or not np.isfinite(gb) or gb <= 0:
-        raise ValueError(f"RunOptions.counts_memory_gb must be a number of GiB > 0; got {gb!r}.")
-    n_dev = len(jax.devices()) if options.devices == 0 else options.devices
-    if not 1 <= n_dev <= len(jax.devices()):
-        raise ValueError(f"RunOptions.devices = {options.devices}, but {len(jax.devices())} devices are available.")
-    kind = None if options.counts_backend == "auto" else BACKENDS[options.counts_backend]
-    if n_dev > 1 and kind is not None and not kind.shardable:
-        where = "counts on the host and " if kind.host_only else ""
-        raise ValueError(f"RunOptions.counts_backend={kind.name!r} {where}cannot be sharded over devices; use "
-                         f"'auto'.")
-    return n_dev
 
 
 class Warmup:
@@ -962,100 +445,6 @@ def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, c
     return jax.tree.map(np.asarray, trials)
 
 
-class _Timer:
-    """``with timer("stage"):`` records the stage's wall time and the process's peak memory so far
-    (``peak_rss_mib``); with ``stage_peaks``, also the stage's own peak (``stage_peak_rss_mib``:
-    the high-water mark is reset at the stage's start, see :func:`reset_peak_rss`). Stages never
-    overlap."""
-
-    def __init__(self, stage_peaks: bool = False):
-        self.timings: dict[str, float] = {}
-        self.peak_rss_mib: dict[str, float] = {}
-        self.stage_peak_rss_mib: dict[str, float] | None = {} if stage_peaks else None
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        exact = self.stage_peak_rss_mib is not None and reset_peak_rss()
-        t0 = time.perf_counter()
-        yield
-        self.timings[name] = time.perf_counter() - t0
-        if self.stage_peak_rss_mib is not None:
-            # Without a reset (off Linux) only the peak so far is known: an upper bound of the stage's.
-            self.stage_peak_rss_mib[name] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
-        self.peak_rss_mib[name] = peak_rss_mib()  # read after: never below the stage's own
-        release_free_memory()
-
-
-def release_free_memory() -> None:
-    """Hand the heap's free pages back to the OS (glibc's ``malloc_trim``; nothing elsewhere).
-
-    Memory a stage freed, on the main thread or a warm-up thread's arena, otherwise stays
-    in this process's resident set, under the next stages' peaks."""
-    global _malloc_trim
-    if _malloc_trim is None:
-        import ctypes
-        import ctypes.util
-
-        try:
-            _malloc_trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-        except (OSError, AttributeError):  # not glibc
-            _malloc_trim = False
-    if _malloc_trim:
-        _malloc_trim(0)
-
-
-_malloc_trim = None
-# The highest peak_rss_mib so far: it keeps the peaks before a reset_peak_rss, and the kernel's mark
-# can also fall a little without one (RSS handed back by madvise is not always recorded in it first).
-_highest_mib = 0.0
-
-
-def peak_rss_since_reset_mib() -> float:
-    """The high-water mark of this process's resident set since it was last reset (MiB):
-    ``VmHWM`` on Linux (``getrusage`` also keeps the peaks of threads that have exited),
-    else ``getrusage``."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 2**10  # kB
-    except (OSError, ValueError, IndexError):
-        pass
-    return _rusage_peak_mib()
-
-
-def _rusage_peak_mib() -> float:
-    import resource
-    import sys
-
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
-
-
-def peak_rss_mib() -> float:
-    """This process's peak resident memory so far, in MiB (``getrusage``: KiB on Linux, bytes
-    on macOS; and ``VmHWM``), including the peaks before any :func:`reset_peak_rss`; it never falls."""
-    global _highest_mib
-    _highest_mib = max(_rusage_peak_mib(), peak_rss_since_reset_mib(), _highest_mib)
-    return _highest_mib
-
-
-def reset_peak_rss() -> bool:
-    """Reset the kernel's high-water mark of this process's resident set to its current size
-    (Linux: "5" into ``/proc/self/clear_refs``), remembering the peak so far for
-    :func:`peak_rss_mib`; whether it could (False elsewhere: nothing changes).
-
-    The kernel's mark (``VmHWM``, ``getrusage``'s ``ru_maxrss``, also what a parent reads of
-    this process with ``RUSAGE_CHILDREN``) then holds only the peak since the reset."""
-    peak_rss_mib()  # remembered in _highest_mib
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        return False
-    return True
-
-
 def run(
     config: ExperimentConfig,
     key: jax.Array,
@@ -1155,7 +544,7 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
          progress_bar, warm) -> RunResult:
     """:func:`run` after its checks, the paper's stages in order; a streamed run's ``work_dir``
     is locked by the caller (None: one table)."""
-    layout, timed = config.layout, _Timer(options.stage_peaks)
+    layout, timed = config.layout, StageTimer(options.stage_peaks)
     with timed("environments"):
         setup = set_up(config, keys)
     with timed("kmeans"):

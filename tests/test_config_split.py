@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from sensorimotor_jax.app import experiment_config, run_options, science_fingerprint
+from sensorimotor_jax.app import experiment_config, hydra_message, run_options, science_fingerprint
 from sensorimotor_jax.model_file import load_model
-from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions
+from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, check_run
 
 TINY = ["+experiment=tiny", "env=squares_small", "run.figures=false", "search.n_trials=20"]
 
@@ -36,8 +36,10 @@ def test_run_options(compose_cfg):
     assert run_options(cfg) == RunOptions("scatter", 1, False)
     # Every option is a key, but work_dir: the app sets it to the run dir.
     assert set(OmegaConf.to_container(cfg.run)) >= set(RunOptions.__dataclass_fields__) - {"work_dir"}
-    with pytest.raises(ValueError, match=r"run\.devices"):
-        run_options(compose_cfg(["run.devices=1.5"]))
+    bad = compose_cfg(["run.devices=1.5"])
+    with pytest.raises(ValueError, match=r"RunOptions\.devices") as e:  # checked once, by check_run
+        check_run(experiment_config(bad), run_options(bad))
+    assert hydra_message(str(e.value)).startswith("run.devices must be an integer")
 
 
 @pytest.mark.parametrize("override", ["run.counts_backend=scatter", "run.devices=0", "run.state_map=true",

@@ -231,10 +231,10 @@ def test_a_rerun_failing_after_its_counting_leaves_a_model_that_refuses_the_new_
 
 
 def test_a_rerun_failing_while_counting_leaves_the_old_store(streamed, tmp_path, monkeypatch):
-    from sensorimotor_jax import pipeline, run
+    from sensorimotor_jax import run, streaming
 
     path = _copy(streamed, tmp_path)
-    count_slabs = pipeline.count_slabs
+    count_slabs = streaming.count_slabs
 
     def fail_after_one(*args, **kwargs):
         for i, slab in enumerate(count_slabs(*args, **kwargs)):
@@ -242,7 +242,7 @@ def test_a_rerun_failing_while_counting_leaves_the_old_store(streamed, tmp_path,
                 raise _Stop
             yield slab
 
-    monkeypatch.setattr(pipeline, "count_slabs", fail_after_one)
+    monkeypatch.setattr(streaming, "count_slabs", fail_after_one)  # reduce_slabs counts with it
     with pytest.raises(_Stop):
         run(_config(), jax.random.key(1), options=_options(tmp_path), prototypes=streamed.model.prototypes,
             progress_bar=False)
