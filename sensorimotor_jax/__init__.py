@@ -11,13 +11,15 @@ from sensorimotor_jax.environment import make_environments, noise_environment, s
 from sensorimotor_jax.exploration import explore, explore_chunk, quantise
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
 from sensorimotor_jax.kmeans import KMeansState, fit_prototypes, kmeans_fit, kmeans_init, kmeans_update
+from sensorimotor_jax.map_continuity import continuity_map
+from sensorimotor_jax.map_scores import procrustes_disparity
+from sensorimotor_jax.map_structure import structure_map
 from sensorimotor_jax.metrics import coupling_metrics, search_metrics, structure_metrics
 from sensorimotor_jax.pipeline import ExperimentConfig, RunOptions, RunResult, run, warmup
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set
 from sensorimotor_jax.search import SearchPolicy, SearchTrials, run_search, search_policy
 from sensorimotor_jax.sensor import Readout, Sensor, decode_vector, init_sensor, readout_tables, sense, sense_views
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
-from sensorimotor_jax.visual_field import continuity_map, procrustes_disparity, structure_map
 
 __version__ = "0.1.0"
 

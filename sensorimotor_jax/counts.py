@@ -59,6 +59,7 @@ from sensorimotor_jax.count_checks import (
     validate_transitions,
 )
 from sensorimotor_jax.distributed import device_mesh, host_array
+from sensorimotor_jax.program_cache import stage
 
 __all__ = [
     "BACKENDS",
@@ -193,7 +194,7 @@ def _valid_states(x, n_states):
     return (x >= 0) & (x < jnp.asarray(n_states, jnp.int32)[None, :])
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors"), donate_argnums=0)
+@functools.partial(stage, static_argnames=("n_states", "n_motors"), donate_argnames="low")
 def _scatter_add(low, pre, post, motor, weight, *, n_states, n_motors):
     """low + (weighted) counts of the batch, by plain scatter-add in blocks of saccades.
 
@@ -262,7 +263,7 @@ def _onehot_step(weighted: bool) -> int:
     return _ONEHOT_MAX_T >> 8 if weighted else _ONEHOT_MAX_T
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "n_digits"), donate_argnums=0)
+@functools.partial(stage, static_argnames=("n_states", "n_motors", "n_digits"), donate_argnames="low")
 def _onehot_add(low, pre, post, motor, weight=None, *, n_states, n_motors, n_digits=1):
     """low + counts of the batch, as Q multi-hot matrix products (bf16 in, f32 out).
 
@@ -291,8 +292,7 @@ def _onehot_add(low, pre, post, motor, weight=None, *, n_states, n_motors, n_dig
     return low
 
 
-@functools.partial(jax.jit, static_argnames=("n_states", "n_motors", "local", "mesh", "n_digits"),
-                   donate_argnums=0)
+@functools.partial(stage, static_argnames=("n_states", "n_motors", "local", "mesh", "n_digits"), donate_argnames="low")
 def _sharded_add(low, pre, post, motor, weight, *, n_states, n_motors, local, mesh, n_digits):
     """low + counts, each device counting its slice of saccades with ``local`` (a counter's
     ``_local_add``), then a psum."""

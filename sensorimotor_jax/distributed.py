@@ -226,7 +226,7 @@ def place(tree, sharding: jax.sharding.Sharding):
             if x.sharding.is_equivalent_to(sharding, x.ndim):
                 return x
             if not x.is_fully_addressable:  # another global layout: let XLA move it
-                return jax.jit(lambda v: v, out_shardings=sharding)(x)
+                return jax.device_put(x, sharding)  # a reshard across processes (XLA moves it)
             if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
                 x = np.asarray(x)  # slices of it are then host copies, not device ops
         else:

@@ -41,6 +41,7 @@ from sensorimotor_jax._checks import check_memory, is_integer, is_real
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
 from sensorimotor_jax.streaming import count_table
+from sensorimotor_jax.union_find import components
 
 __all__ = [
     "DIRECTIONS",
@@ -365,7 +366,7 @@ def _summarise(blocks, layers, direction, cat, scored, n_states) -> dict:
 
 # --------------------------------------------------------------------------- groups
 def connected_components(n_nodes: int, edges) -> np.ndarray:
-    """(n_nodes,) int component of each node of an undirected graph, by union-find.
+    """(n_nodes,) int component of each node of an undirected graph (:func:`~sensorimotor_jax.union_find.components`).
 
     Components are numbered 0.. in order of their smallest node.
 
@@ -390,19 +391,7 @@ def connected_components(n_nodes: int, edges) -> np.ndarray:
     if edges.size and (edges.min() < 0 or edges.max() >= n_nodes):
         raise ValueError(f"edges must hold node indices in [0, {n_nodes}); got values in "
                          f"[{edges.min()}, {edges.max()}].")
-    parent = np.arange(n_nodes)
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]  # path halving
-            x = parent[x]
-        return x
-
-    for u, v in edges.tolist():
-        ru, rv = find(u), find(v)
-        if ru != rv:
-            parent[max(ru, rv)] = min(ru, rv)  # each root is its component's smallest node
-    roots = np.array([find(x) for x in range(n_nodes)], np.int64)
+    roots = components(n_nodes, edges[:, 0], edges[:, 1])
     return np.unique(roots, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from sensorimotor_jax.count_checks import as_int, as_sizes, check_count_values
+from sensorimotor_jax.program_cache import stage
 
 __all__ = [
     "normalized_mutual_information",
@@ -89,7 +90,7 @@ def normalized_mutual_information(
     return _nmi(counts.astype(jnp.float32), n_states=n_states)
 
 
-@functools.partial(jax.jit, static_argnames="n_states")
+@functools.partial(stage, static_argnames="n_states")
 def _nmi(n, *, n_states):
     """normalized_mutual_information of checked float32 counts (one program per shape)."""
     member = jnp.asarray(membership(n_states))  # (S, A)
@@ -131,7 +132,7 @@ def predictive_model(counts: Int[Array, "q s s"], *, n_states: Sequence[int]) ->
     return _predictive(counts.astype(jnp.float32), n_states=n_states)
 
 
-@functools.partial(jax.jit, static_argnames="n_states")
+@functools.partial(stage, static_argnames="n_states")
 def _predictive(n, *, n_states):
     """predictive_model of checked float32 counts."""
     row = jnp.sum(n[:, :, : n_states[0]], axis=2, keepdims=True)  # (Q, S, 1)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensorimotor_jax import _checks, visual_field
+from sensorimotor_jax import _checks, map_scores
 from sensorimotor_jax._checks import is_integer
 from sensorimotor_jax.counts import BACKENDS, Counter, backend_names, counter
 from sensorimotor_jax.counts_store import check_store_destination
@@ -43,6 +43,8 @@ from sensorimotor_jax.exploration import (
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
+from sensorimotor_jax.map_continuity import continuity_map
+from sensorimotor_jax.map_structure import argmax_couplings, structure_map
 from sensorimotor_jax.metrics import coupling_metrics, search_metrics, structure_metrics
 from sensorimotor_jax.program_cache import stage
 from sensorimotor_jax.retina import SACCADE_SETS, RetinaLayout, coupled_targets, saccade_set
@@ -150,7 +152,7 @@ class RunResult(NamedTuple):
       ``stay_counts``, the (S, S) joint counts of every pair of RFs' states at the same
       instant over ``n_fixations`` fixations of each environment, and the two maps of the
       visual field, ``structure_map`` and ``continuity_map`` (see
-      :mod:`~sensorimotor_jax.visual_field`).
+      :mod:`~sensorimotor_jax.map_structure` and :mod:`~sensorimotor_jax.map_continuity`).
     peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
       the stage where it grows is where the run's peak was.
     stage_peak_rss_mib: with ``RunOptions.stage_peaks``, per stage, the process's peak resident
@@ -934,23 +936,23 @@ def _visual_field_maps(layout: RetinaLayout, saccades, stats: BlockStatistics, s
     Without enough of them for a layout, every argmax coupling is used. ``stats.z`` is read
     ``slab`` saccades at a time.
     """
-    couplings, weights = visual_field.argmax_couplings(stats.z, slab=slab)
+    couplings, weights = argmax_couplings(stats.z, slab=slab)
     shape = tuple(stats.z.shape)
     keep = np.isin(np.ravel_multi_index(tuple(couplings.T), shape),
                    np.ravel_multi_index(tuple(np.asarray(graph, np.int64).reshape(-1, 3).T), shape))
     try:
-        structure = visual_field.structure_map(couplings[keep], layout.n_rf, len(saccades), weights[keep])
+        structure = structure_map(couplings[keep], layout.n_rf, len(saccades), weights[keep])
     except ValueError:  # too few significant couplings for a 2-D layout
-        structure = visual_field.structure_map(couplings, layout.n_rf, len(saccades), weights)
-    continuity = visual_field.continuity_map(stay, layout.rf_n_states)
+        structure = structure_map(couplings, layout.n_rf, len(saccades), weights)
+    continuity = continuity_map(stay, layout.rf_n_states)
     true = np.asarray(layout.rf_rowcol, np.float64)
     metrics = {}
     for name, positions in (("structure", structure.positions), ("continuity", continuity.positions),
                             ("continuity_init", continuity.initial_positions)):
-        metrics[f"map_disparity_{name}"] = visual_field.procrustes_disparity(true, positions)
+        metrics[f"map_disparity_{name}"] = map_scores.procrustes_disparity(true, positions)
         if name != "continuity_init":
-            metrics[f"map_D_metric_{name}"] = visual_field.d_metric(true, positions)
-            metrics[f"map_D_topo_{name}"] = visual_field.d_topo(true, positions)
+            metrics[f"map_D_metric_{name}"] = map_scores.d_metric(true, positions)
+            metrics[f"map_D_topo_{name}"] = map_scores.d_topo(true, positions)
     metrics["map_continuity_improved"] = bool(continuity.improved)
     return {"structure_map": structure, "continuity_map": continuity}, metrics
 

@@ -767,7 +767,7 @@ def plot_visual_field_maps(result, path: str | os.PathLike) -> Path:
     Returns:
       ``path`` as a :class:`~pathlib.Path`.
     """
-    from sensorimotor_jax.visual_field import procrustes_align, procrustes_disparity
+    from sensorimotor_jax.map_scores import procrustes_align, procrustes_disparity
 
     layout = result.config.layout
     true = np.asarray(layout.rf_rowcol, np.float64)[:, ::-1] * [1.0, -1.0]  # (x, y) on screen, row 0 on top

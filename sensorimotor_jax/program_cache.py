@@ -1,5 +1,9 @@
 """Traced programs kept on disk, so a new process skips tracing and lowering.
 
+The rule: every program of the library is compiled through :func:`stage` (a module-level
+``stage(fun, ...)`` or ``@functools.partial(stage, ...)``), and no module but this one calls
+``jax.jit`` (tests/test_import_graph.py checks it).
+
 JAX's persistent compilation cache skips XLA compilation, but every process still traces
 and lowers each program first: a large part of a run's start-up, K-means most of all. A
 :func:`stage` is ``jax.jit`` plus, once :func:`enable` has named a directory, a
@@ -155,7 +159,8 @@ def stage(
     where any array may be a ``jax.ShapeDtypeStruct``; it loads (or traces) and compiles that
     program and keeps it, so that the matching call only runs it. A call that arrives while its
     program is being prepared (on another thread) waits for it instead of compiling it twice.
-    ``lower`` is ``jax.jit``'s, and ``__wrapped__`` is ``fun``.
+    ``lower`` and ``_cache_size`` are ``jax.jit``'s, ``clear_cache`` drops every program it holds
+    (``jax.jit``'s and those loaded or prepared), and ``__wrapped__`` is ``fun``.
 
     Args:
       fun: a plain function; a callable from ``stage`` is staged again from its plain function.
@@ -248,8 +253,15 @@ def stage(
         program(key, args, kwargs, statics, compile_now=True)
         _STATS["prepared"] += 1
 
+    def clear_cache() -> None:
+        jitted.clear_cache()
+        with lock:
+            programs.clear()
+
     call.prepare = prepare
     call.lower = jitted.lower
+    call._cache_size = jitted._cache_size
+    call.clear_cache = clear_cache
     call._stage_plain = fun
     return call
 

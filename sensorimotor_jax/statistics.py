@@ -5,15 +5,14 @@ is the contingency table of RF a's state before saccade q against RF b's state a
 :func:`block_statistics` returns, for all ``Q * A * A`` blocks at once (no loop over
 blocks; jittable with ``n_states`` static):
 
-* the plug-in mutual information and its normalised form ``I(a; b) / H(b)`` (the
-  paper's estimator, as :func:`sensorimotor_jax.normalized_mutual_information`);
-* their Miller-Madow bias-corrected forms;
+* the plug-in mutual information (its normalised form ``I(a; b) / H(b)``, the paper's
+  estimator, is :func:`sensorimotor_jax.normalized_mutual_information`'s, computed once a run);
+* the Miller-Madow bias-corrected mutual information and its normalised form;
 * the G (log-likelihood ratio) test of independence: ``G = 2 N I``, its degrees of
   freedom, p-value, log p-value and normal score.
 
 Every statistic uses the block's own marginals and total, so any non-negative table
-works; on a table from ``transition_counts`` (same marginals for every block of one
-saccade) ``nmi`` equals ``normalized_mutual_information`` to float32 rounding.
+works.
 
 Notation for one block: ``n_ij`` its cells, ``n_i`` / ``n_j`` its row / column sums,
 ``N`` its total, ``K_a`` / ``K_b`` the numbers of non-zero rows / columns (states of a /
@@ -37,6 +36,7 @@ from jax.scipy.special import gammaln, log_ndtr, ndtri
 from jaxtyping import Array, Bool, Float, Int
 
 from sensorimotor_jax.information import _check_counts, membership
+from sensorimotor_jax.program_cache import stage
 
 __all__ = ["BlockStatistics", "benjamini_yekutieli", "benjamini_yekutieli_cutoff", "block_statistics"]
 
@@ -49,7 +49,6 @@ class BlockStatistics(NamedTuple):
     Blocks of a saccade never performed (N = 0) are 0, with p = 1.
     """
 
-    nmi: Float[Array, "q rf rf"]  # plug-in I / H(b) in [0, 1]; 0 where K_b <= 1 (the paper's estimator)
     nmi_miller_madow: Float[Array, "q rf rf"]  # mi_miller_madow / H_MM(b), in [-1, 1]; 0 where K_b <= 1
     mi: Float[Array, "q rf rf"]  # plug-in I(a; b) in nats, = g / (2 N)
     mi_miller_madow: Float[Array, "q rf rf"]  # mi + (K_a + K_b - K_ab - 1) / (2 N); may be < 0
@@ -66,14 +65,12 @@ def block_statistics(counts: Int[Array, "q s s"], n_states: Sequence[int]) -> Bl
     Definitions (per block; ``N > 0``, else every field is 0 and ``p_value`` is 1):
 
     * ``mi = sum_ij (n_ij / N) log(n_ij N / (n_i n_j))``; ``g = 2 N mi``.
-    * ``nmi = mi / H(b)``, ``H(b) = -sum_j (n_j / N) log(n_j / N)``, clipped to [0, 1];
-      0 where ``K_b <= 1``.
     * Miller-Madow: each plug-in entropy gains ``(K - 1) / (2N)``, with K its number of
       observed values, so ``mi_miller_madow = H_MM(a) + H_MM(b) - H_MM(a, b) = mi +
       (K_a + K_b - K_ab - 1) / (2N)`` (not clipped: it is about 0 on average for
       independent states, and can be negative); ``nmi_miller_madow = mi_miller_madow /
       (H(b) + (K_b - 1) / (2N))``, at most 1 by construction, clipped below at -1; 0 where
-      ``K_b <= 1``.
+      ``K_b <= 1``, with ``H(b) = -sum_j (n_j / N) log(n_j / N)``.
     * ``dof = (K_a - 1)(K_b - 1)``, from the states observed in the block (as
       ``scipy.stats.chi2_contingency`` on the table without its empty rows and columns).
     * ``p_value = P(chi2_dof >= g) = Q(dof / 2, g / 2)``, the regularised upper incomplete
@@ -109,7 +106,7 @@ def block_statistics(counts: Int[Array, "q s s"], n_states: Sequence[int]) -> Bl
     return _block_statistics(counts.astype(jnp.float32), n_states=tuple(int(n) for n in n_states))
 
 
-@functools.partial(jax.jit, static_argnames="n_states")
+@functools.partial(stage, static_argnames="n_states")
 def _block_statistics(n, *, n_states):
     """block_statistics of checked float32 counts."""
     member = jnp.asarray(membership(n_states))  # (S, A)
@@ -141,12 +138,11 @@ def _block_statistics(n, *, n_states):
     h_terms = jnp.where(col > 0, -p_col * jnp.log(jnp.where(col > 0, p_col, one)), 0.0)
     h_b = jnp.einsum("qat,tb->qab", h_terms, member, precision=_HI)
     varies = k_b > 1  # H(b) > 0 exactly; the float sum can leave ~1e-7 where K_b = 1
-    nmi = jnp.clip(jnp.where(varies, mi / jnp.where(varies, h_b, one), 0.0), 0.0, 1.0)
     mi_mm = jnp.where(has, mi + (k_a + k_b - k_ab - one) / two_n, 0.0)
     h_b_mm = h_b + (k_b - one) / two_n
     nmi_mm = jnp.clip(jnp.where(varies, mi_mm / jnp.where(varies, h_b_mm, one), 0.0), -1.0, 1.0)
     p, log_p, z = _chi2_test(g, dof)
-    return BlockStatistics(nmi, nmi_mm, mi, mi_mm, g, dof.astype(jnp.int32), p, log_p, z)
+    return BlockStatistics(nmi_mm, mi, mi_mm, g, dof.astype(jnp.int32), p, log_p, z)
 
 
 # ----------------------------------------------------------------- special functions
@@ -388,7 +384,7 @@ def _harmonic(m: int, block: int = 1 << 22) -> float:
                      for i in range(1, m + 1, block)))
 
 
-@jax.jit
+@stage
 def _by(p, keep, alpha):
     """benjamini_yekutieli of checked flat arrays."""
     if not p.size:

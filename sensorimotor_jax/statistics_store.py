@@ -2,9 +2,13 @@
 
 Every field of :class:`~sensorimotor_jax.BlockStatistics` is a (Q, A, A) array of the
 group, one zstd-compressed chunk per saccade, so a (q0:q1) slice reads those saccades
-only. The group's ``attributes["sensorimotor_jax"]`` hold ``{"format_version": 1,
+only. The group's ``attributes["sensorimotor_jax"]`` hold ``{"format_version": 2,
 "kind": "block_statistics", "counts_run_id": ...}``: the run id of the counts store the
 statistics were computed from, which :func:`open_statistics_store` checks.
+
+Format 2 (this library writes and reads it) has no ``nmi`` field: the plug-in NMI is the
+run's ``mi`` (:func:`~sensorimotor_jax.normalized_mutual_information`), computed once. A
+format 1 group (with ``nmi``) is refused with a ``CountsStoreError``: run again to rewrite it.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from sensorimotor_jax.statistics import BlockStatistics
 
 __all__ = ["StatisticsStore", "open_statistics_store"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _ATTR = "sensorimotor_jax"
 _KIND = "block_statistics"
 
@@ -97,6 +101,10 @@ def open_statistics_store(path: str | os.PathLike, *, counts_run_id: str | None 
         fields = {name: group[name] for name in BlockStatistics._fields}
     except (FileNotFoundError, KeyError, ValueError, TypeError) as e:
         raise CountsStoreError(f"{path}: not a statistics store of this library ({type(e).__name__}: {e}).") from None
+    if isinstance(meta, dict) and meta.get("kind") == _KIND and meta.get("format_version") == 1:
+        raise CountsStoreError(f"{path}: a statistics store of format 1, written by an older version of this library "
+                               f"(it has an nmi field); this version reads format {FORMAT_VERSION}: run again to "
+                               "rewrite it.")
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION or meta.get("kind") != _KIND:
         raise CountsStoreError(f"{path}: not a statistics store of format {FORMAT_VERSION} ({meta!r}).")
     if counts_run_id is not None and meta.get("counts_run_id") != counts_run_id:

@@ -125,7 +125,7 @@ A = LAYOUT.n_rf
 
 def hand_stats(p, z, nmi_mm, dof):
     zeros = np.zeros((len(SACCADES), A, A), np.float32)
-    return BlockStatistics(zeros, np.asarray(nmi_mm, np.float32), zeros, zeros, zeros, np.asarray(dof, np.int32),
+    return BlockStatistics(np.asarray(nmi_mm, np.float32), zeros, zeros, zeros, np.asarray(dof, np.int32),
                            np.asarray(p, np.float32), np.log(np.asarray(p, np.float32)), np.asarray(z, np.float32))
 
 

@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 
 from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
+from sensorimotor_jax.map_scores import procrustes_disparity
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
-from sensorimotor_jax.visual_field import procrustes_disparity
 from tests.test_input_validation import random_sensor
 
 BACKENDS = ("numba", "scatter", "onehot")
@@ -455,8 +455,6 @@ def test_block_statistics_is_exact_or_refuses(table):
     dof, g = ref_block_g(counts, n_states)
     np.testing.assert_array_equal(np.asarray(out.dof), dof)
     np.testing.assert_allclose(np.asarray(out.g, np.float64), g, rtol=1e-4, atol=1e-3)
-    np.testing.assert_allclose(np.asarray(out.nmi, np.float64), ref_nmi(counts.astype(np.float64), n_states),
-                               atol=2e-5, rtol=0)
     want_p = np.where(dof > 0, scipy.stats.chi2.sf(np.asarray(out.g, np.float64), np.maximum(dof, 1)), 1.0)
     np.testing.assert_allclose(np.asarray(out.p_value, np.float64), want_p, rtol=1e-4, atol=1e-6)
     for field in out:
@@ -675,8 +673,9 @@ def test_coupled_targets_is_exact_or_refuses(data):
 def test_structure_map_is_exact_or_refuses(data):
     """All true couplings of a grid: positions exactly an affine image of it. Other valid couplings:
     a map or a ValueError (they may fix no layout). Malformed input: a ValueError."""
+    from sensorimotor_jax.map_scores import affine_disparity
+    from sensorimotor_jax.map_structure import structure_map
     from sensorimotor_jax.retina import coupled_targets, saccade_set
-    from sensorimotor_jax.visual_field import affine_disparity, structure_map
 
     lay = _fm_layout()
     sac = saccade_set(lay)
@@ -1403,7 +1402,7 @@ def ref_information_distance(c, n_states):
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_continuity_map_is_exact_or_refuses(data):
-    from sensorimotor_jax.visual_field import continuity_map
+    from sensorimotor_jax.map_continuity import continuity_map
 
     rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
     n_states = (2, 3, 2, 2)

@@ -1,6 +1,10 @@
-"""No library module imports a module that imports it back (directly or through others)."""
+"""No library module imports a module that imports it back (directly or through others); each module's
+imports fit its one job; no module but program_cache jits."""
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent / "sensorimotor_jax"
@@ -120,3 +124,53 @@ def test_no_library_module_dispatches_on_a_backend_name():
             if isinstance(node, ast.Compare):
                 consts = {n.value for n in ast.walk(node) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
                 assert not consts & names, (path.name, node.lineno, consts & names)
+
+
+# --------------------------------------------------------------------- one module per job
+def _loads_optax(code: str) -> bool:
+    env = {**os.environ, "PYTHONPATH": str(ROOT.parent), "JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg"}
+    out = subprocess.run([sys.executable, "-c", f"import sys\n{code}\nprint('optax' in sys.modules)"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.split()[-1] == "True"
+
+
+def test_the_scores_and_the_plots_do_not_load_optax():
+    """Only the continuity map's stress fit uses optax; the package, its scores and plots load without it."""
+    assert not _loads_optax("import sensorimotor_jax.map_scores, sensorimotor_jax.plots")
+    assert _loads_optax("import numpy as np\nfrom sensorimotor_jax.map_continuity import embed_distance\n"
+                        "embed_distance(1.0 - np.eye(3), steps=1)")
+
+
+def test_the_plots_import_the_scores_not_the_maps():
+    deps = _imports()
+    assert f"{PACKAGE}.map_scores" in deps[f"{PACKAGE}.plots"]
+    assert not deps[f"{PACKAGE}.plots"] & {f"{PACKAGE}.map_structure", f"{PACKAGE}.map_continuity"}
+    assert not deps[f"{PACKAGE}.map_scores"]  # NumPy alone
+
+
+# --------------------------------------------------------------------- the jit rule
+def _jit_calls(source: str) -> list[int]:
+    """Lines that use ``jax.jit`` or a ``jit`` imported from jax (as a call, decorator or partial's argument)."""
+    tree = ast.parse(source)
+    names = {a.asname or a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+             and (node.module or "").split(".")[0] == "jax" for a in node.names if a.name == "jit"}
+    return sorted(node.lineno for node in ast.walk(tree)
+                  if (isinstance(node, ast.Attribute) and node.attr == "jit" and isinstance(node.value, ast.Name)
+                      and node.value.id == "jax") or (isinstance(node, ast.Name) and node.id in names))
+
+
+def test_no_module_but_program_cache_jits():
+    """Every program is compiled through program_cache.stage: no other module uses jax.jit."""
+    bad = {path.name: lines for path in ROOT.rglob("*.py") if path.name != "program_cache.py"
+           and (lines := _jit_calls(path.read_text()))}
+    assert not bad, bad
+    assert _jit_calls((ROOT / "program_cache.py").read_text())  # the detector sees the one place that does
+
+
+def test_the_jit_detector_finds_each_form():
+    assert _jit_calls("import jax\n@jax.jit\ndef f(x): ...") == [2]
+    partial = "import functools, jax\n@functools.partial(jax.jit, static_argnames='n')\ndef f(x, n): ..."
+    assert _jit_calls(partial) == [2]
+    assert _jit_calls("from jax import jit as j\ny = j(f)(1)") == [2]
+    assert _jit_calls("import jax\ny = jax.device_put(x)\n# jax.jit in a comment\ns = 'jax.jit'") == []

@@ -107,7 +107,7 @@ def test_counts_past_the_memory_are_one_value_error_giving_the_size(backend):
 
 @pytest.mark.parametrize("sizes", [(10**12, 8), (49, 10**12)])
 def test_structure_map_past_the_memory_is_a_value_error_giving_the_size(sizes):
-    from sensorimotor_jax.visual_field import coupling_support, structure_map
+    from sensorimotor_jax.map_structure import coupling_support, structure_map
 
     n_rf, n_motors = sizes
     cp = np.array([[0, 0, 1], [1, 1, 2], [0, 2, 3], [1, 0, 2]])
@@ -126,7 +126,7 @@ def test_connected_components_past_the_memory_is_a_value_error_giving_the_size()
 
 # --------------------------------------------------------------------- item 21: bad values refused
 def test_argmax_couplings_refuses_a_min_score_that_is_not_a_finite_number():
-    from sensorimotor_jax.visual_field import argmax_couplings
+    from sensorimotor_jax.map_structure import argmax_couplings
 
     score = np.random.default_rng(0).random((2, 3, 3))
     for bad in (np.nan, np.inf, -np.inf, "0.1", True):
@@ -139,7 +139,7 @@ def test_argmax_couplings_refuses_a_min_score_that_is_not_a_finite_number():
 
 @pytest.mark.parametrize("bad", [0, -1, 2.0, True, None])
 def test_structure_map_refuses_max_rounds_below_one(bad):
-    from sensorimotor_jax.visual_field import structure_map
+    from sensorimotor_jax.map_structure import structure_map
 
     cp = np.array([[0, 0, 1], [1, 1, 2], [0, 2, 3], [1, 0, 2]])
     with pytest.raises(ValueError, match="max_rounds must be an integer >= 1"):

@@ -301,12 +301,12 @@ def test_stay_counts_are_the_joint_states_of_the_fixations(tiny_result):
 
 def test_maps_of_the_visual_field_reach_the_result(tiny_result):
     """The run's map scores are those of its own maps against the true RF centres."""
-    from sensorimotor_jax import visual_field
+    from sensorimotor_jax import map_scores
 
     r = tiny_result
     true = np.asarray(r.config.layout.rf_rowcol, np.float64)
     for name in ("structure", "continuity"):
         positions = r.grounding[f"{name}_map"].positions
-        assert r.metrics[f"map_disparity_{name}"] == visual_field.procrustes_disparity(true, positions)
+        assert r.metrics[f"map_disparity_{name}"] == map_scores.procrustes_disparity(true, positions)
     assert r.metrics["map_disparity_structure"] < 1e-3
     assert isinstance(r.metrics["map_continuity_improved"], bool)

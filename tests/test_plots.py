@@ -339,8 +339,8 @@ def test_visual_field_maps_figure(tmp_path):
     import matplotlib.image as mpimg
 
     from sensorimotor_jax import RetinaLayout
+    from sensorimotor_jax.map_scores import procrustes_align
     from sensorimotor_jax.plots import plot_visual_field_maps
-    from sensorimotor_jax.visual_field import procrustes_align
 
     layout = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
     true = np.asarray(layout.rf_rowcol, np.float64)

@@ -10,7 +10,7 @@ import pytest
 import scipy.spatial
 from scipy.spatial.distance import pdist
 
-from sensorimotor_jax.visual_field import affine_disparity, d_metric, d_topo, procrustes_disparity
+from sensorimotor_jax.map_scores import affine_disparity, d_metric, d_topo, procrustes_disparity
 
 SCALES = [1e-300, 1e-200, 1e-160, 1e-100, 1e-20, 1e-12, 1e-3, 1.0, 7.5, 1e3, 1e12, 1e20, 1e100, 1e160, 1e200, 1e300]
 

@@ -110,7 +110,7 @@ def sparse_table():
 
 
 def as_np(stats_):
-    return {k: np.asarray(getattr(stats_, k), np.float64) for k in FIELDS}
+    return {k: np.asarray(getattr(stats_, k), np.float64) for k in stats_._fields}
 
 
 # --------------------------------------------------------------------- against scipy / float64
@@ -135,7 +135,7 @@ def test_g_test_matches_scipy_chi2_contingency(sparse_table):
 
 def test_every_field_matches_float64_loop(sparse_table):
     got, ref = as_np(block_statistics(sparse_table, N_STATES)), ref_loop(sparse_table)
-    for k in ("nmi", "nmi_miller_madow", "mi", "mi_miller_madow"):
+    for k in ("nmi_miller_madow", "mi", "mi_miller_madow"):
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-5, atol=1e-7, err_msg=k)
     np.testing.assert_array_equal(got["dof"], ref["dof"])
     np.testing.assert_allclose(got["log_p"], ref["log_p"], rtol=1e-5, atol=1e-7)
@@ -143,12 +143,13 @@ def test_every_field_matches_float64_loop(sparse_table):
     assert (ref["mi_miller_madow"] < 0).any()  # the case that must not be clipped
 
 
-def test_nmi_equals_normalized_mutual_information_on_transition_counts(rng):
+def test_the_runs_nmi_is_the_textbook_one_on_transition_counts(rng):
+    """The plug-in NMI is normalized_mutual_information's alone (block_statistics has none)."""
     counts = transitions_table(rng, 3000)
-    got = block_statistics(counts, N_STATES)
-    np.testing.assert_allclose(got.nmi, normalized_mutual_information(counts, n_states=N_STATES), atol=2e-6)
-    np.testing.assert_allclose(got.nmi, ref_loop(counts)["nmi"], atol=1e-6)
-    assert float(jnp.max(got.nmi)) > 0.2  # the coupled blocks are there
+    nmi = normalized_mutual_information(counts, n_states=N_STATES)
+    np.testing.assert_allclose(nmi, ref_loop(counts)["nmi"], atol=1e-6)
+    assert float(jnp.max(nmi)) > 0.2  # the coupled blocks are there
+    assert set(block_statistics(counts, N_STATES)._fields) == set(FIELDS) - {"nmi"}
 
 
 def test_float32_keeps_g_at_a_billion_transitions():
@@ -171,7 +172,6 @@ def test_float32_keeps_g_at_a_billion_transitions():
     np.testing.assert_allclose(got["p_value"], ref["p_value"], atol=5e-3)  # dp/dG is large at small G, dof 1
     upper = ref["z"] > 0  # where detection happens z is well conditioned in G
     np.testing.assert_allclose(got["z"][upper], ref["z"][upper], rtol=1e-6, atol=2e-3)
-    np.testing.assert_allclose(got["nmi"], ref["nmi"], rtol=1e-5, atol=1e-11)
     assert ref["g"][0, 1, 3] > 1e8 and ref["g"][1].max() < 200  # both regimes are covered
 
 
@@ -265,7 +265,7 @@ def test_calibrated_on_independent_states():
 # --------------------------------------------------------------------- edges, input, jit
 def test_no_data_constant_rf_and_input_forms(sparse_table):
     res = block_statistics(sparse_table, N_STATES)
-    for k in FIELDS:
+    for k in res._fields:
         v = np.asarray(getattr(res, k))
         assert v.shape == (Q, 4, 4) and np.isfinite(v).all(), k
         expect = 1.0 if k == "p_value" else 0.0
@@ -274,7 +274,7 @@ def test_no_data_constant_rf_and_input_forms(sparse_table):
     assert res.dof.dtype == jnp.int32 and res.g.dtype == jnp.float32
     as_float = block_statistics(sparse_table.astype(np.float32), N_STATES)
     as_jax = block_statistics(jnp.asarray(sparse_table, jnp.int32), n_states=list(N_STATES))
-    for k in FIELDS:
+    for k in res._fields:
         np.testing.assert_array_equal(getattr(as_float, k), getattr(res, k), err_msg=k)
         np.testing.assert_array_equal(getattr(as_jax, k), getattr(res, k), err_msg=k)
 
@@ -319,21 +319,21 @@ def test_random_tables_float64_loop_and_invariants(seed, scale, density):
     counts = (rng.integers(0, scale + 1, (Q, S, S)) * (rng.random((Q, S, S)) < density)).astype(np.int64)
     res = as_np(block_statistics(counts, N_STATES))
     ref = ref_loop(counts)
-    for k in FIELDS:
+    for k in res:
         assert np.isfinite(res[k]).all(), k
     np.testing.assert_array_equal(res["dof"], ref["dof"])
     np.testing.assert_allclose(res["g"], ref["g"], rtol=2e-5, atol=1e-4)
-    for k in ("nmi", "nmi_miller_madow", "mi", "mi_miller_madow"):
+    for k in ("nmi_miller_madow", "mi", "mi_miller_madow"):
         np.testing.assert_allclose(res[k], ref[k], rtol=2e-5, atol=2e-6, err_msg=k)
     np.testing.assert_allclose(res["log_p"], ref["log_p"], rtol=2e-5, atol=1e-6)
     upper = ref["z"] > 0  # z of G << dof is ill-conditioned in G (G = 1e-13 or 0 at dof 1: z = -5 or -inf)
     np.testing.assert_allclose(res["z"][upper], ref["z"][upper], rtol=2e-5, atol=1e-5)
-    assert (0 <= res["nmi"]).all() and (res["nmi"] <= 1).all() and (np.abs(res["nmi_miller_madow"]) <= 1).all()
+    assert (np.abs(res["nmi_miller_madow"]) <= 1).all()
     assert (res["g"] >= 0).all() and (0 <= res["p_value"]).all() and (res["p_value"] <= 1).all()
     # Relabelling the states of every RF changes no statistic.
     perm = np.concatenate([e + rng.permutation(n) for e, n in zip(EDGES[:-1], N_STATES, strict=True)])
     shuffled = as_np(block_statistics(counts[:, perm][:, :, perm], N_STATES))
-    for k in FIELDS:
+    for k in res:
         np.testing.assert_allclose(shuffled[k], res[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 

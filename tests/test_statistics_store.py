@@ -48,3 +48,18 @@ def test_incomplete_or_foreign_stores_are_refused(tmp_path):
         open_statistics_store(tmp_path / "s.zarr", counts_run_id="run-2")
     with pytest.raises(CountsStoreError, match="not a statistics store"):
         open_statistics_store(tmp_path / "missing.zarr")
+
+
+def test_a_format_1_store_is_refused_with_what_to_do(tmp_path):
+    """Format 1 had an nmi field (the run's mi, computed a second time); this version writes format 2."""
+    import zarr
+
+    store = StatisticsStore(tmp_path / "s.zarr", 3, 2, "run-1")
+    store.write(0, _random_stats(np.random.default_rng(2), 3, 2))
+    store.close("run-1")
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="r+")
+    assert "nmi" not in group
+    group.create_array("nmi", shape=(3, 2, 2), dtype=np.float32, fill_value=0)
+    group.attrs["sensorimotor_jax"] = {**group.attrs["sensorimotor_jax"], "format_version": 1}
+    with pytest.raises(CountsStoreError, match="format 1.*older version.*run again"):
+        open_statistics_store(tmp_path / "s.zarr", counts_run_id="run-1")

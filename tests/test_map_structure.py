@@ -1,19 +1,13 @@
-"""Maps of the visual field: each score against a hand-built case or an independent reference,
-the structure map on perfect and corrupted couplings, the continuity map on synthetic fields."""
+"""The structure map on perfect and corrupted couplings, and its parts against loops."""
 
-import itertools
 import math
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-from scipy.sparse.csgraph import shortest_path
-from scipy.spatial import procrustes
-from scipy.spatial.distance import pdist
-from sklearn.linear_model import LinearRegression
 
-from sensorimotor_jax import visual_field as vf
+from sensorimotor_jax import map_scores, map_structure
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets, saccade_set
 
 GRID7 = np.stack(np.divmod(np.arange(49), 7), axis=1).astype(float)
@@ -39,97 +33,17 @@ def true_degree(cp, wrong, n_rf):
     return np.bincount(cp[ok, 1], minlength=n_rf) + np.bincount(cp[ok, 2], minlength=n_rf)
 
 
-# --------------------------------------------------------------------------- procrustes / affine
-@pytest.mark.parametrize("n, k", [(2, 1), (5, 2), (49, 2), (30, 3)])
-def test_procrustes_disparity_matches_scipy(rng, n, k):
-    for _ in range(5):
-        a, b = rng.normal(size=(n, k)), rng.normal(size=(n, k))
-        assert vf.procrustes_disparity(a, b) == pytest.approx(procrustes(a, b)[2], abs=1e-12)
-
-
-def test_procrustes_disparity_of_a_similarity_is_zero(rng):
-    angle = 0.7
-    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    moved = 3.5 * GRID7 @ rot.T * np.array([1.0, -1.0]) + np.array([4.0, -2.0])  # rotation, reflection, scale
-    assert vf.procrustes_disparity(GRID7, moved) < 1e-24
-    assert vf.procrustes_disparity(GRID7, rng.normal(size=(49, 2))) > 0.5
-
-
-def test_affine_disparity_is_one_minus_r2_and_zero_for_affine_images(rng):
-    for _ in range(5):
-        t, e = rng.normal(size=(20, 2)), rng.normal(size=(20, 3))
-        a = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0))
-        fit = LinearRegression().fit(e, a).predict(e)
-        assert vf.affine_disparity(t, e) == pytest.approx(np.sum((a - fit) ** 2), abs=1e-12)
-        assert vf.affine_disparity(t, e[:, :2]) <= vf.procrustes_disparity(t, e[:, :2]) + 1e-12
-    sheared = GRID7 @ np.array([[2.0, 0.7], [0.0, 0.4]]) + 5.0
-    assert vf.affine_disparity(GRID7, sheared) < 1e-24
-    assert vf.procrustes_disparity(GRID7, sheared) > 0.1
-
-
-@pytest.mark.parametrize("fn", [vf.procrustes_disparity, vf.affine_disparity, vf.d_metric, vf.d_topo])
-def test_scores_refuse_bad_input(fn):
-    with pytest.raises(ValueError, match="rows|shape"):
-        fn(GRID7, GRID7[:10])
-    with pytest.raises(ValueError, match="n >= 2"):
-        fn(GRID7[:1], GRID7[:1])
-    with pytest.raises(ValueError, match="NaN"):
-        fn(GRID7, np.full((49, 2), np.nan))
-    with pytest.raises(ValueError, match="distinct"):
-        fn(np.ones((5, 2)), GRID7[:5])
-
-
-# --------------------------------------------------------------------------- D_metric / D_topo
-def test_d_metric_hand_built():
-    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
-    # constant representation: the projection is the centroid, every projected distance 0
-    assert vf.d_metric(line, np.zeros((3, 2))) == pytest.approx((1 + 1 + 2) / 3 / 2)
-    # 4 points at x = 0..3, h = [0, 0, 1, 1]: x~ = 0.5 + 2h; |d~ - d| over the 6 pairs = 1,0,1,1,0,1
-    four = np.stack([np.arange(4.0), np.zeros(4)], axis=1)
-    assert vf.d_metric(four, np.array([[0.0], [0.0], [1.0], [1.0]])) == pytest.approx((4 / 6) / 3)
-    # any affine image of the positions
-    assert vf.d_metric(GRID7, GRID7 @ np.array([[1.0, 2.0, 0.5], [-3.0, 0.1, 0.0]]) + 7.0) < 1e-12
-
-
-def test_d_topo_hand_built():
-    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
-    # pairs (0,1), (0,2), (1,2): normalised distances 1/2, 1, 1/2 in both spaces
-    assert vf.d_topo(line, line, alpha=1.0) == pytest.approx((math.exp(-0.5) + math.exp(-1.0)) / 3)
-    assert vf.d_topo(line, line) == pytest.approx((math.exp(-25.0) + math.exp(-50.0)) / 3)
-    assert vf.d_topo(line, line, alpha=0.0) == pytest.approx(2 / 3)
-    # a similarity of the representation leaves it unchanged; a scrambled map is worse
-    assert vf.d_topo(GRID7, -4.0 * GRID7[:, ::-1] + 1.0) == pytest.approx(vf.d_topo(GRID7, GRID7), rel=1e-12)
-    scrambled = GRID7[np.random.default_rng(1).permutation(49)]
-    assert vf.d_topo(GRID7, scrambled) > 3 * vf.d_topo(GRID7, GRID7)
-    with pytest.raises(ValueError, match="alpha"):
-        vf.d_topo(line, line, alpha=-1.0)
-
-
-@settings(max_examples=20, deadline=None)
-@given(n=st.integers(3, 12), m=st.integers(1, 3), seed=st.integers(0, 2**32 - 1))
-def test_d_metric_and_d_topo_match_the_authors_recipe(n, m, seed):
-    """Against the recipe of the authors' code: sklearn's LinearRegression and scipy's pdist, a float64 loop."""
-    rng = np.random.default_rng(seed)
-    p, h = rng.normal(size=(n, 2)), rng.normal(size=(n, m))
-    fitted = LinearRegression(fit_intercept=True).fit(h, p).predict(h)
-    d_p, d_fit, d_h = pdist(p), pdist(fitted), pdist(h)
-    assert vf.d_metric(p, h) == pytest.approx(np.mean(np.abs(d_fit - d_p) / d_p.max()), rel=1e-9, abs=1e-12)
-    loop = [np.linalg.norm(h[i] - h[j]) / d_h.max() * math.exp(-50.0 * np.linalg.norm(p[i] - p[j]) / d_p.max())
-            for i, j in itertools.combinations(range(n), 2)]
-    assert vf.d_topo(p, h) == pytest.approx(np.mean(loop), rel=1e-9, abs=1e-300)
-
-
 # --------------------------------------------------------------------------- couplings
 def test_argmax_couplings_matches_a_loop(rng):
     score = rng.normal(size=(3, 5, 5))
-    cp, w = vf.argmax_couplings(score)
+    cp, w = map_structure.argmax_couplings(score)
     rows = [(q, a, int(np.argmax(score[q, a]))) for q in range(3) for a in range(5)]
     assert cp.tolist() == [list(r) for r in rows]
     np.testing.assert_array_equal(w, [max(score[q, a].max(), 0.0) for q in range(3) for a in range(5)])
-    cp, w = vf.argmax_couplings(score, min_score=1.0)
+    cp, w = map_structure.argmax_couplings(score, min_score=1.0)
     assert (score[cp[:, 0], cp[:, 1], cp[:, 2]] > 1.0).all() and (w > 1.0).all()
     with pytest.raises(ValueError, match="shape"):
-        vf.argmax_couplings(score[0])
+        map_structure.argmax_couplings(score[0])
 
 
 @settings(max_examples=50, deadline=None)
@@ -138,11 +52,11 @@ def test_argmax_couplings_matches_a_loop(rng):
 def test_coupling_support_matches_brute_force(seed, n_rf, n_motors, k, block_rows, one_target):
     # block_rows: the couplings' squares are found a block at a time (bounded memory at 21 x 21).
     # one_target: each (q, a) has at most one target (argmax couplings), which a table lookup serves.
-    vf._SUPPORT_ROWS, saved = block_rows, vf._SUPPORT_ROWS
+    map_structure._SUPPORT_ROWS, saved = block_rows, map_structure._SUPPORT_ROWS
     try:
         _check_support(seed, n_rf, n_motors, k, one_target)
     finally:
-        vf._SUPPORT_ROWS = saved
+        map_structure._SUPPORT_ROWS = saved
 
 
 def _check_support(seed, n_rf, n_motors, k, one_target=False):
@@ -158,13 +72,13 @@ def _check_support(seed, n_rf, n_motors, k, one_target=False):
 
     want = [sum(any(c in targets(qp, b) for d in targets(qp, a) for c in targets(q, d))
                 for qp in range(n_motors) if qp != q) for q, a, b in cp.tolist()]
-    np.testing.assert_array_equal(vf.coupling_support(cp.reshape(-1, 3), n_rf, n_motors), want)
+    np.testing.assert_array_equal(map_structure.coupling_support(cp.reshape(-1, 3), n_rf, n_motors), want)
 
 
 def test_coupling_support_of_true_couplings_counts_the_squares_inside_the_retina():
     layout = RetinaLayout(grid=5, rf_size=2, decimation=(1, 1, 1), n_states=(2, 2, 2))
     cp, sac = true_couplings(layout)
-    support = vf.coupling_support(cp, layout.n_rf, len(sac))
+    support = map_structure.coupling_support(cp, layout.n_rf, len(sac))
     inside = lambda rc: (0 <= rc[0] < 5) and (0 <= rc[1] < 5)  # noqa: E731
     for (q, a, _), s in zip(cp.tolist(), support.tolist()):
         start = layout.rf_rowcol[a]
@@ -177,24 +91,24 @@ def test_coupling_support_of_true_couplings_counts_the_squares_inside_the_retina
 def test_structure_map_from_perfect_couplings_is_exact():
     layout = RetinaLayout()
     cp, sac = true_couplings(layout)
-    m = vf.structure_map(cp, layout.n_rf, len(sac))
+    m = map_structure.structure_map(cp, layout.n_rf, len(sac))
     true = layout.rf_rowcol.astype(float)
-    assert vf.procrustes_disparity(true, m.positions) < 1e-9
+    assert map_scores.procrustes_disparity(true, m.positions) < 1e-9
     assert m.inliers.all() and m.placed.all()
     np.testing.assert_allclose(m.positions.mean(0), 0.0, atol=1e-12)
     np.testing.assert_allclose(np.cov(m.positions.T, bias=True), np.eye(2), atol=1e-12)
     np.testing.assert_allclose(m.positions[cp[:, 2]] - m.positions[cp[:, 1]], m.saccade_vectors[cp[:, 0]], atol=1e-9)
     # positions and saccade vectors share one frame: the same similarity maps both onto the truth
     both_true = np.concatenate([true - true.mean(0), sac.astype(float)])
-    assert vf.procrustes_disparity(both_true, np.concatenate([m.positions, m.saccade_vectors])) < 1e-9
+    assert map_scores.procrustes_disparity(both_true, np.concatenate([m.positions, m.saccade_vectors])) < 1e-9
 
 
 @pytest.mark.parametrize("grid, kind", [(5, "all"), (9, "layer1")])
 def test_structure_map_other_retinas(grid, kind):
     layout = RetinaLayout(grid=grid, rf_size=1, decimation=(1,) * ((grid + 1) // 2), n_states=(2,) * ((grid + 1) // 2))
     cp, sac = true_couplings(layout, kind)
-    m = vf.structure_map(cp, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
+    m = map_structure.structure_map(cp, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
 
 
 def test_structure_map_with_30_percent_wrong_couplings_is_exact():
@@ -202,13 +116,13 @@ def test_structure_map_with_30_percent_wrong_couplings_is_exact():
     cp, sac = true_couplings(layout)
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
     assert 0.25 < wrong.mean() < 0.35 and true_degree(cp, wrong, 49).min() >= 2
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
     np.testing.assert_array_equal(m.inliers, ~wrong)  # exactly the true couplings agree
     assert m.placed.all()
     # least squares on every coupling, without the robust rounds, is far off
-    plain = vf._spectral_fit(bad, np.ones(len(bad)), np.ones(49, bool), len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, plain) > 0.05
+    plain = map_structure._spectral_fit(bad, np.ones(len(bad)), np.ones(49, bool), len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, plain) > 0.05
 
 
 @settings(max_examples=40, deadline=None)
@@ -229,7 +143,7 @@ def test_reduced_form_from_sums_is_the_dense_form(seed, n_rf, n_motors, k):
             mean = (w[rows, None] * d[rows]).sum(axis=0) / w[rows].sum()
             for i in np.flatnonzero(rows):
                 want += w[i] * np.outer(d[i] - mean, d[i] - mean)
-    got = vf._reduced_form(a, b, q, w, n_rf, n_motors)
+    got = map_structure._reduced_form(a, b, q, w, n_rf, n_motors)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * max(1.0, np.abs(want).max()))
 
 
@@ -239,13 +153,13 @@ def test_structure_map_from_the_summed_form_is_exact_too(monkeypatch):
     layout = RetinaLayout()
     cp, sac = true_couplings(layout)
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
-    monkeypatch.setattr(vf, "_DENSE_FORM_BYTES", 0)
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    monkeypatch.setattr(map_structure, "_DENSE_FORM_BYTES", 0)
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
     np.testing.assert_array_equal(m.inliers, ~wrong)
     cp5, sac5 = true_couplings(RetinaLayout(grid=5, rf_size=1, decimation=(1, 1, 1), n_states=(2, 2, 2)), "all")
-    m5 = vf.structure_map(cp5, 25, len(sac5))
-    assert vf.procrustes_disparity(RetinaLayout(grid=5, rf_size=1, decimation=(1, 1, 1),
+    m5 = map_structure.structure_map(cp5, 25, len(sac5))
+    assert map_scores.procrustes_disparity(RetinaLayout(grid=5, rf_size=1, decimation=(1, 1, 1),
                                                 n_states=(2, 2, 2)).rf_rowcol, m5.positions) < 1e-9
 
 
@@ -257,12 +171,12 @@ def test_structure_map_refits_a_few_times_however_many_outliers(monkeypatch):
     cp, sac = true_couplings(layout, "all")
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
     calls = []
-    pinv = vf._gram_pinv  # one call per refit
-    monkeypatch.setattr(vf, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    pinv = map_structure._gram_pinv  # one call per refit
+    monkeypatch.setattr(map_structure, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
     assert len(calls) < 60, f"{len(calls)} refits for {wrong.sum()} wrong couplings"
     np.testing.assert_array_equal(m.inliers, ~wrong)
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-9
 
 
 def _best_site_loop(pos, wc, p, occupied, tau):
@@ -296,7 +210,7 @@ def test_best_site_matches_a_loop(seed, k, n_sites, spread):
     pos = pos + spread * rng.standard_normal(pos.shape)
     p = np.concatenate([sites[:2], rng.integers(0, 4, (6 - len(sites[:2]), 2))]).astype(float)
     occupied = rng.random(6) < 0.5
-    got, want = vf._best_site(pos, wc, p, occupied, 0.6), _best_site_loop(pos, wc, p, occupied, 0.6)
+    got, want = map_structure._best_site(pos, wc, p, occupied, 0.6), _best_site_loop(pos, wc, p, occupied, 0.6)
     if want is None:
         assert got is None
     else:
@@ -326,11 +240,11 @@ def test_structure_map_with_every_saccade_drops_near_misses_at_once(grid, monkey
     bad, wrong = near_miss(cp, layout, 0.3, np.random.default_rng(grid))
     assert 0.2 < wrong.mean() < 0.3
     calls = []
-    pinv = vf._gram_pinv  # one call per refit
-    monkeypatch.setattr(vf, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    pinv = map_structure._gram_pinv  # one call per refit
+    monkeypatch.setattr(map_structure, "_gram_pinv", lambda *a, **k: calls.append(1) or pinv(*a, **k))
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
     np.testing.assert_array_equal(m.inliers, ~wrong)
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-20
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-20
     assert len(calls) <= 8, f"{len(calls)} refits"
 
 
@@ -341,8 +255,8 @@ def test_structure_map_recovers_the_layout_whenever_two_true_couplings_per_rf_su
     cp, sac = true_couplings(layout)
     bad, wrong = corrupt(cp, layout.n_rf, frac, np.random.default_rng(seed))
     assume(true_degree(cp, wrong, 49).min() >= 2)  # else an RF is ambiguous from the couplings alone
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
 
 
 def test_structure_map_ignores_a_hub_of_wrong_couplings():
@@ -353,8 +267,8 @@ def test_structure_map_ignores_a_hub_of_wrong_couplings():
     bad = cp.copy()
     hub = rng.random(len(cp)) < 0.35
     bad[hub, 2] = layout.fovea
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
 
 
 @pytest.mark.parametrize("score", ["z", "nmi"])
@@ -369,8 +283,8 @@ def test_structure_map_on_the_argmax_couplings_of_a_noise_run(score):
     layout = RetinaLayout()
     correct = coupled_targets(layout, saccade_set(layout))[cp[:, 0], cp[:, 1]] == cp[:, 2]
     assert 0.5 < correct.mean() < 0.62
-    m = vf.structure_map(cp, 49, 8)
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(cp, 49, 8)
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
     assert not (m.inliers & ~correct).any()
 
 
@@ -379,12 +293,13 @@ def test_structure_map_weights_decide_and_zero_weight_is_ignored(rng):
     cp, sac = true_couplings(layout)
     bad, wrong = corrupt(cp, layout.n_rf, 0.45, np.random.default_rng(11))
     w = np.where(wrong, rng.uniform(0.0, 0.3, len(cp)), rng.uniform(0.5, 1.0, len(cp)))
-    m = vf.structure_map(bad, layout.n_rf, len(sac), w)
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac), w)
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
     # garbage at weight 0 changes nothing
     junk = np.stack([rng.integers(0, 8, 50), rng.integers(0, 49, 50), rng.integers(0, 49, 50)], axis=1)
-    again = vf.structure_map(np.concatenate([cp, junk]), 49, 8, np.concatenate([np.ones(len(cp)), np.zeros(50)]))
-    exact = vf.structure_map(cp, 49, 8)
+    again = map_structure.structure_map(np.concatenate([cp, junk]), 49, 8,
+                                        np.concatenate([np.ones(len(cp)), np.zeros(50)]))
+    exact = map_structure.structure_map(cp, 49, 8)
     np.testing.assert_allclose(again.positions, exact.positions, atol=1e-9)
     assert not again.inliers[len(cp):].any()
 
@@ -394,8 +309,8 @@ def test_structure_map_counts_a_repeated_coupling_once():
     cp, sac = true_couplings(layout)
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
     twice = np.concatenate([bad, bad[:100]])
-    m = vf.structure_map(twice, layout.n_rf, len(sac))
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
+    m = map_structure.structure_map(twice, layout.n_rf, len(sac))
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 1e-3
     np.testing.assert_array_equal(m.inliers, np.concatenate([~wrong, ~wrong[:100]]))
 
 
@@ -407,150 +322,28 @@ def test_structure_map_fixes_an_anisotropic_layout_only_up_to_an_affine_map():
     sac = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
     cp = [(q, a, index[(r + dr, c + dc)]) for q, (dr, dc) in enumerate(sac) for a, (r, c) in enumerate(rc.tolist())
           if (r + dr, c + dc) in index]
-    m = vf.structure_map(np.array(cp), 27, len(sac))
-    assert vf.affine_disparity(rc, m.positions) < 1e-9
-    assert vf.procrustes_disparity(rc, m.positions) > 0.1
+    m = map_structure.structure_map(np.array(cp), 27, len(sac))
+    assert map_scores.affine_disparity(rc, m.positions) < 1e-9
+    assert map_scores.procrustes_disparity(rc, m.positions) > 0.1
 
 
 def test_structure_map_refuses_bad_input():
     cp, _ = true_couplings(RetinaLayout())
     with pytest.raises(ValueError, match=r"\(K, 3\)"):
-        vf.structure_map(cp[:, :2], 49, 8)
+        map_structure.structure_map(cp[:, :2], 49, 8)
     with pytest.raises(ValueError, match="column 1"):
-        vf.structure_map(np.array([[0, 49, 1], [0, 1, 2]]), 49, 8)
+        map_structure.structure_map(np.array([[0, 49, 1], [0, 1, 2]]), 49, 8)
     with pytest.raises(ValueError, match="integers"):
-        vf.structure_map(cp + 0.5, 49, 8)
+        map_structure.structure_map(cp + 0.5, 49, 8)
     with pytest.raises(ValueError, match="weights"):
-        vf.structure_map(cp, 49, 8, -np.ones(len(cp)))
+        map_structure.structure_map(cp, 49, 8, -np.ones(len(cp)))
     with pytest.raises(ValueError, match="weights must have shape"):
-        vf.structure_map(cp, 49, 8, np.ones(3))
+        map_structure.structure_map(cp, 49, 8, np.ones(3))
     with pytest.raises(ValueError, match="n_rf"):
-        vf.structure_map(cp, 0, 8)
+        map_structure.structure_map(cp, 0, 8)
     chain = np.array([[0, a, a + 1] for a in range(9)])  # one saccade along a line of RFs
     with pytest.raises(ValueError, match="2-D"):
-        vf.structure_map(chain, 10, 1)
-
-
-# --------------------------------------------------------------------------- distances and embeddings
-def _one_hot_stay_counts(states, n_levels):
-    t, a = states.shape
-    x = np.zeros((t, a * n_levels), np.float32)
-    x[np.arange(t)[:, None], np.arange(a)[None, :] * n_levels + states] = 1.0
-    return (x.T @ x).astype(np.float64)
-
-
-def _entropy(p):
-    p = p[p > 0]
-    return float(-np.sum(p * np.log(p)))
-
-
-def test_information_distance_matches_a_loop(rng):
-    sizes = (2, 3, 4, 1)
-    s = sum(sizes)
-    states = np.stack([rng.integers(0, n, 500) for n in sizes], axis=1)
-    states[:, 2] = np.where(rng.random(500) < 0.7, states[:, 1], states[:, 2])  # a dependent pair
-    off = np.concatenate([[0], np.cumsum(sizes)])
-    counts = np.zeros((s, s))
-    for row in states:
-        g = off[:-1] + row
-        counts[np.ix_(g, g)] += 1
-    d = vf.information_distance(counts, sizes)
-    for a, b in itertools.product(range(4), repeat=2):
-        joint = np.zeros((sizes[a], sizes[b]))
-        np.add.at(joint, (states[:, a], states[:, b]), 1.0)
-        p = joint / joint.sum()
-        h_ab = _entropy(p.ravel())
-        want = 0.0 if a == b else (1.0 - (_entropy(p.sum(1)) + _entropy(p.sum(0)) - h_ab) / h_ab if h_ab > 0 else 1.0)
-        assert d[a, b] == pytest.approx(want, abs=1e-12), (a, b)
-    assert d[1, 2] < 0.8 and d[0, 1] > 0.95
-
-
-def test_information_distance_extremes():
-    sizes = (3, 3)
-    same = np.zeros((6, 6))
-    for i in range(3):
-        for b in (0, 3):
-            for c in (0, 3):
-                same[b + i, c + i] = 10
-    assert vf.information_distance(same, sizes)[0, 1] == pytest.approx(0.0, abs=1e-12)
-    p = np.array([1.0, 2.0, 3.0])
-    indep = np.zeros((6, 6))
-    indep[:3, 3:] = np.outer(p, p)
-    indep[3:, :3] = np.outer(p, p)
-    indep[:3, :3] = np.diag(p * 6)
-    indep[3:, 3:] = np.diag(p * 6)
-    assert vf.information_distance(indep, sizes)[0, 1] == pytest.approx(1.0, abs=1e-12)
-    with pytest.raises(ValueError, match=r"\(S, S\)"):
-        vf.information_distance(np.zeros((5, 5)), sizes)
-    with pytest.raises(ValueError, match=">= 0"):
-        vf.information_distance(-indep, sizes)
-
-
-def test_classical_mds_is_exact_for_euclidean_distances(rng):
-    x = rng.normal(size=(30, 2))
-    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-    assert vf.procrustes_disparity(x, vf.classical_mds(d)) < 1e-20
-    with pytest.raises(ValueError, match="symmetric"):
-        vf.classical_mds(d + np.triu(np.ones_like(d)))
-
-
-def test_isomap_distance_matches_scipy_shortest_paths(rng):
-    x = rng.normal(size=(25, 2))
-    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-    k = 5
-    order = np.argsort(d + np.diag(np.full(25, np.inf)), axis=1, kind="stable")[:, :k]
-    graph = np.zeros_like(d)
-    rows = np.repeat(np.arange(25), k)
-    graph[rows, order.ravel()] = d[rows, order.ravel()]
-    graph = np.maximum(graph, graph.T)
-    want = shortest_path(graph, directed=False)
-    if np.isfinite(want).all():
-        np.testing.assert_allclose(vf.isomap_distance(d, k), want, rtol=1e-12)
-    line = np.abs(np.arange(8.0)[:, None] - np.arange(8.0)[None, :])
-    np.testing.assert_allclose(vf.isomap_distance(line, 1), line)  # a chain of nearest neighbours
-
-
-def test_embed_distance_recovers_a_grid_from_a_saturating_distance():
-    true_d = np.linalg.norm(GRID7[:, None] - GRID7[None], axis=-1)
-    exact = vf.embed_distance(true_d)
-    assert vf.procrustes_disparity(GRID7, exact.positions) < 1e-4
-    saturating = 1.0 - np.exp(-true_d / 1.5)  # monotone, saturates like an information distance
-    m = vf.embed_distance(saturating, init="mds")
-    assert vf.procrustes_disparity(GRID7, m.positions) < 1e-3
-    assert vf.procrustes_disparity(GRID7, m.positions) < vf.procrustes_disparity(GRID7, m.initial_positions)
-    assert m.improved and m.stress < m.initial_stress and m.init == "mds"
-    np.testing.assert_allclose(np.mean(np.sum(m.positions**2, axis=1)), 1.0, rtol=1e-9)
-    with pytest.raises(ValueError, match="init"):
-        vf.embed_distance(true_d, init="pca")
-
-
-def test_embed_distance_compiles_once_per_size_and_takes_three_points():
-    d = np.linalg.norm(GRID7[:, None] - GRID7[None], axis=-1)
-    vf.embed_distance(d, steps=50)
-    before = vf._stress_fit._cache_size()
-    vf.embed_distance(d * 2.0, steps=50)
-    assert vf._stress_fit._cache_size() == before
-    tri = np.array([[0.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 0.0]])
-    m = vf.embed_distance(tri, steps=200)
-    assert vf.procrustes_disparity(vf.classical_mds(tri), m.positions) < 1e-3
-
-
-def _smooth_field_states(rng, t, length, n_levels=6):
-    """States of a 7x7 grid of RFs seeing a Gaussian random field of correlation length ``length`` (RF units)."""
-    d2 = np.sum((GRID7[:, None] - GRID7[None]) ** 2, axis=-1)
-    cov = np.exp(-d2 / (2 * length**2)) if length > 0 else np.eye(49)
-    values = rng.standard_normal((t, 49)) @ np.linalg.cholesky(cov + 1e-9 * np.eye(49)).T
-    return np.digitize(values, np.quantile(values, np.linspace(0, 1, n_levels + 1)[1:-1]))
-
-
-def test_continuity_map_recovers_the_layout_of_a_smooth_field_and_not_of_white_noise():
-    rng = np.random.default_rng(0)
-    smooth = vf.continuity_map(_one_hot_stay_counts(_smooth_field_states(rng, 20_000, 1.5), 6), [6] * 49)
-    fit = vf.procrustes_disparity(GRID7, smooth.positions)
-    start = vf.procrustes_disparity(GRID7, smooth.initial_positions)
-    assert fit <= 0.02 and fit < start and smooth.improved
-    noise = vf.continuity_map(_one_hot_stay_counts(_smooth_field_states(rng, 20_000, 0.0), 6), [6] * 49)
-    assert vf.procrustes_disparity(GRID7, noise.positions) > 0.3  # nothing to learn: no layout
+        map_structure.structure_map(chain, 10, 1)
 
 
 def test_the_gram_inverse_gives_the_pseudo_inverse_fit(rng):
@@ -572,7 +365,7 @@ def test_the_gram_inverse_gives_the_pseudo_inverse_fit(rng):
         a_w = design * np.sqrt(w)[:, None]
         rhs = rng.standard_normal((len(rows), 2)) * np.sqrt(w)[:, None]
         ref = np.linalg.pinv(a_w)
-        mine = vf._gram_pinv(a_w.T @ a_w, n_rf)
+        mine = map_structure._gram_pinv(a_w.T @ a_w, n_rf)
         np.testing.assert_allclose(a_w @ (mine @ (a_w.T @ rhs)), a_w @ (ref @ rhs), atol=1e-8)
         np.testing.assert_allclose(np.einsum("ij,jk,ik->i", a_w, mine, a_w), np.diag(a_w @ ref), atol=1e-8)
 
@@ -583,7 +376,7 @@ def test_structure_map_within_a_refit_budget_keeps_its_placement(monkeypatch):
     layout = RetinaLayout(grid=7, rf_size=1, decimation=(1,) * 4, n_states=(2,) * 4)
     cp, sac = true_couplings(layout, "all")
     bad, wrong = corrupt(cp, layout.n_rf, 0.3, np.random.default_rng(7))
-    monkeypatch.setattr(vf, "_MAX_REFITS", 0)
-    m = vf.structure_map(bad, layout.n_rf, len(sac))
+    monkeypatch.setattr(map_structure, "_MAX_REFITS", 0)
+    m = map_structure.structure_map(bad, layout.n_rf, len(sac))
     assert m.placed.all() and m.inliers.sum() < (~wrong).sum()  # the fit gave up: fewer inliers
-    assert vf.procrustes_disparity(layout.rf_rowcol, m.positions) < 0.05
+    assert map_scores.procrustes_disparity(layout.rf_rowcol, m.positions) < 0.05
