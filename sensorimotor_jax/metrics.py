@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from sensorimotor_jax._checks import check_array, is_real
+from sensorimotor_jax.map_scores import d_metric, d_topo, procrustes_disparity
 from sensorimotor_jax.retina import DIRECTIONS, RetinaLayout, coupled_targets
 from sensorimotor_jax.search import SearchTrials
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli_cutoff
@@ -325,24 +326,22 @@ def map_metrics(layout: RetinaLayout, structure, continuity) -> dict:
 
     Args:
       layout: the retina (its ``rf_rowcol`` are the true centres).
-      structure: a :class:`~sensorimotor_jax.visual_field.StructureMap`.
-      continuity: a :class:`~sensorimotor_jax.visual_field.ContinuityMap`.
+      structure: a :class:`~sensorimotor_jax.map_structure.StructureMap`.
+      continuity: a :class:`~sensorimotor_jax.map_continuity.ContinuityMap`.
 
     Returns:
       ``map_disparity_<map>`` (Procrustes) for ``structure``, ``continuity`` and
       ``continuity_init`` (the continuity map before its stress fit), ``map_D_metric_<map>``
       and ``map_D_topo_<map>`` for the first two, and ``map_continuity_improved``.
     """
-    from sensorimotor_jax import visual_field
-
     true = np.asarray(layout.rf_rowcol, np.float64)
     out = {}
     for name, positions in (("structure", structure.positions), ("continuity", continuity.positions),
                             ("continuity_init", continuity.initial_positions)):
-        out[f"map_disparity_{name}"] = visual_field.procrustes_disparity(true, positions)
+        out[f"map_disparity_{name}"] = procrustes_disparity(true, positions)
         if name != "continuity_init":
-            out[f"map_D_metric_{name}"] = visual_field.d_metric(true, positions)
-            out[f"map_D_topo_{name}"] = visual_field.d_topo(true, positions)
+            out[f"map_D_metric_{name}"] = d_metric(true, positions)
+            out[f"map_D_topo_{name}"] = d_topo(true, positions)
     out["map_continuity_improved"] = bool(continuity.improved)
     return out
 

@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensorimotor_jax import visual_field
 from sensorimotor_jax.config import ExperimentConfig, RunOptions
 from sensorimotor_jax.counts import BACKENDS, Counter, counter
 from sensorimotor_jax.counts_store import check_store_destination
@@ -47,6 +46,8 @@ from sensorimotor_jax.features import KEPT_BLOCKS as FEATURE_BLOCKS
 from sensorimotor_jax.features import feature_groups, feature_matches
 from sensorimotor_jax.information import normalized_mutual_information
 from sensorimotor_jax.kmeans import fit_prototypes
+from sensorimotor_jax.map_continuity import continuity_map
+from sensorimotor_jax.map_structure import argmax_couplings, structure_map
 from sensorimotor_jax.memory import (
     StageTimer,
     estimate_memory,
@@ -120,7 +121,7 @@ class RunResult(NamedTuple):
       ``stay_counts``, the (S, S) joint counts of every pair of RFs' states at the same
       instant over ``n_fixations`` fixations of each environment, and the two maps of the
       visual field, ``structure_map`` and ``continuity_map`` (see
-      :mod:`~sensorimotor_jax.visual_field`).
+      :mod:`~sensorimotor_jax.map_structure` and :mod:`~sensorimotor_jax.map_continuity`).
     peak_rss_mib: per stage, the process's peak resident memory (MiB) up to the stage's end:
       the stage where it grows is where the run's peak was.
     stage_peak_rss_mib: with ``RunOptions.stage_peaks``, per stage, the process's peak resident
@@ -422,15 +423,15 @@ def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph,
     would otherwise have to trim. Without enough of them for a layout, every argmax
     coupling is used. ``stats.z`` is read ``slab`` saccades at a time.
     """
-    couplings, weights = visual_field.argmax_couplings(stats.z, slab=slab)
+    couplings, weights = argmax_couplings(stats.z, slab=slab)
     shape = tuple(stats.z.shape)
     keep = np.isin(np.ravel_multi_index(tuple(couplings.T), shape),
                    np.ravel_multi_index(tuple(np.asarray(graph, np.int64).reshape(-1, 3).T), shape))
     try:
-        structure = visual_field.structure_map(couplings[keep], layout.n_rf, shape[0], weights[keep])
+        structure = structure_map(couplings[keep], layout.n_rf, shape[0], weights[keep])
     except ValueError:  # too few significant couplings for a 2-D layout
-        structure = visual_field.structure_map(couplings, layout.n_rf, shape[0], weights)
-    return structure, visual_field.continuity_map(stay, layout.rf_n_states)
+        structure = structure_map(couplings, layout.n_rf, shape[0], weights)
+    return structure, continuity_map(stay, layout.rf_n_states)
 
 
 def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, counts) -> SearchTrials:
