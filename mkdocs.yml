@@ -26,6 +26,7 @@ plugins:
             docstring_options:
               warn_unknown_params: false
               warn_missing_types: false
+              returns_multiple_items: false
             show_source: false
             show_root_heading: false
             show_root_toc_entry: false
