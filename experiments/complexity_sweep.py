@@ -27,7 +27,7 @@ def _texture(row: dict) -> str:
 
 
 def table_rows(rows: list[dict]) -> list[dict]:
-    """Sort runs by texture, largest side, square count and K (one dict per run, README columns)."""
+    """Sort runs by texture, largest side, square count and K (one dict per run; docs/reproduction.md's columns)."""
     out = [{"texture": _texture(r), "squares": r["env.generator.n_squares"], "max side": r["env.generator.max_side"],
             "K": r.get("search.max_saccades", 1), "search": r["search_success_rate"],
             "search, non-trivial": r["search_success_rate_nontrivial"],

@@ -47,7 +47,7 @@ def plot_rows(rows: list[dict]) -> list[dict]:
 
 
 def table_rows(rows: list[dict]) -> list[dict]:
-    """One row per run, sorted by environment and total (README columns)."""
+    """One row per run, sorted by environment and total (the columns of docs/estimation.md's table)."""
     out = [{"env": _env(r), "saccades": r["n_saccades_total"],
             **{f"{name}": r[key] for name, key in DETECTORS.items()},
             **{f"{name}, cross-res.": r[key + "_cross_resolution"] for name, key in DETECTORS.items()},
