@@ -83,7 +83,14 @@ nav:
       - search: api/search.md
       - metrics: api/metrics.md
       - features: api/features.md
+      - union_find: api/union_find.md
+      - map_scores: api/map_scores.md
+      - map_structure: api/map_structure.md
+      - map_continuity: api/map_continuity.md
       - feature_plots: api/feature_plots.md
+      - config: api/config.md
+      - run_checks: api/run_checks.md
+      - memory: api/memory.md
       - pipeline: api/pipeline.md
       - program_cache: api/program_cache.md
       - run_dir: api/run_dir.md
