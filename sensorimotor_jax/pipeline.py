@@ -384,7 +384,7 @@ def _information(config: ExperimentConfig, setup: Setup, counts: Counter, sink, 
         return Information(mi, stats, table, int(table.sum()))
     from sensorimotor_jax import plots
 
-    keep = FEATURE_BLOCKS | search_blocks(config.layout) | plots.kept_blocks(config.layout)
+    keep = FEATURE_BLOCKS | search_blocks(config.layout) | plots.kept_blocks(config.layout, setup.saccades)
     out = reduce_slabs(config.layout, setup.saccades, sink, totals, backend=counts.name,
                        store_path=work_dir / "counts.zarr", n_saccades_total=config.n_saccades * config.n_environments,
                        memory_bytes=int(options.counts_memory_gb * 2**30),

@@ -42,11 +42,13 @@ _BLOCK_CMAP = "viridis"
 
 # --------------------------------------------------------------------------- helpers
 
-def kept_blocks(layout: RetinaLayout) -> BlockRequest:
+def kept_blocks(layout: RetinaLayout, saccades: np.ndarray) -> BlockRequest:
     """What the figures read of a streamed table: per (q, a) the blocks (a, a) (the states'
     frequencies), (a, its content's RF) and (a, its argmax-MI RF); per RF, its block into the
-    fovea of the saccade of the largest MI into the fovea (the ambiguous state)."""
-    return BlockRequest(pairs=frozenset({"diagonal", "target", "argmax"}), best_into=(layout.fovea,))
+    fovea of the saccade of the largest MI into the fovea (the ambiguous state); and Fig. 3's
+    default blocks (:func:`default_fig3_blocks`, ``streaming.N_NAMED_BLOCKS`` of them)."""
+    return BlockRequest(pairs=frozenset({"diagonal", "target", "argmax"}), best_into=(layout.fovea,),
+                        blocks=frozenset((q, a, b) for a, b, q in default_fig3_blocks(layout, saccades)))
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     path = Path(path)

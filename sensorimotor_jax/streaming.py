@@ -78,12 +78,18 @@ def choose_slab_size(n_motors: int, total_states: int, memory_bytes: int) -> int
     return int(max(1, min(int(n_motors), int(memory_bytes) // per_saccade)))
 
 
+# Blocks a streamed run keeps by name (BlockRequest.blocks): Fig. 3's three.
+N_NAMED_BLOCKS = 3
+
+
 def kept_blocks_bound(n_states: Sequence[int], n_motors: int) -> int:
     """Bytes that a streamed run's kept int32 blocks take at most: per (q, a) three blocks of
-    N_a rows ((a, a), (a, its target), (a, its argmax-MI RF)) of at most max N columns, and
-    per a one (a, fovea) block: ``4 (Q sum_a N_a (N_a + 2 max N) + sum_a N_a max N)``."""
+    N_a rows ((a, a), (a, its target), (a, its argmax-MI RF)) of at most max N columns, per a
+    one (a, fovea) block, and :data:`N_NAMED_BLOCKS` more:
+    ``4 (Q sum_a N_a (N_a + 2 max N) + sum_a N_a max N + 3 max N^2)``."""
     n = np.asarray(as_sizes(n_states), np.int64)
-    return int(4 * (int(n_motors) * np.sum(n * (n + 2 * n.max())) + np.sum(n) * n.max()))
+    return int(4 * (int(n_motors) * np.sum(n * (n + 2 * n.max())) + np.sum(n) * n.max()
+                    + N_NAMED_BLOCKS * n.max() ** 2))
 
 
 def blocks_fit_in_memory(n_states: Sequence[int], n_motors: int, slab_size: int, memory_bytes: int) -> bool:
@@ -99,8 +105,8 @@ class KeptBlocks:
     the feature matches and the figures, in memory or, with ``directory``, in an unnamed
     temporary file there (deleted when this object is, or when the process ends).
 
-    Read like a dict (``key in blocks``, ``blocks[key]``, ``len``); a block from the file is
-    read back at each access (read-only). Writing is for the run that fills it, from one thread;
+    Read like a dict (``key in blocks``, ``blocks[key]``, ``len``, ``keys()``); a block from the
+    file is read back at each access (read-only). Writing is for the run that fills it, from one thread;
     reading is thread-safe.
     """
 
@@ -135,6 +141,10 @@ class KeptBlocks:
 
     def __len__(self) -> int:
         return len(self._blocks)
+
+    def keys(self):
+        """The (q, a, b) of the blocks held, in the order they were kept."""
+        return self._blocks.keys()
 
     @property
     def nbytes(self) -> int:
@@ -551,14 +561,17 @@ class BlockRequest(NamedTuple):
       ``"argmax"`` (b = argmax of the MI row of (q, a)).
     best_into: RFs r; per a, the block (q*, a, r) of the saccade q* of the largest MI from a
       to r (the first on ties, as ``np.argmax`` over every saccade).
+    blocks: (q, a, b) blocks named one by one.
     """
 
     pairs: frozenset = frozenset()
     best_into: tuple[int, ...] = ()
+    blocks: frozenset = frozenset()
 
     def __or__(self, other: BlockRequest) -> BlockRequest:
         return BlockRequest(frozenset(self.pairs) | frozenset(other.pairs),
-                            tuple(sorted(set(self.best_into) | set(other.best_into))))
+                            tuple(sorted(set(self.best_into) | set(other.best_into))),
+                            frozenset(self.blocks) | frozenset(other.blocks))
 
 
 def narrow_counts(table: np.ndarray) -> np.ndarray:
@@ -612,6 +625,9 @@ def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backe
     fits = blocks_fit_in_memory(n_states, len(saccades), spool.slab_size, memory_bytes)
     blocks = KeptBlocks(None if fits else store_path.parent)
     best_mi = {r: np.full(n_rf, -np.inf) for r in keep.best_into}
+    named: dict = {}
+    for q, a, b in keep.blocks:
+        named.setdefault((int(q), int(a)), set()).add(int(b))
     best_block: dict = {}
     bar = tqdm(total=spool.n_slabs, unit="slab", desc="counting",
                disable=None if progress_bar is None else not progress_bar)
@@ -631,6 +647,7 @@ def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backe
                             wanted.add(int(target[q, a]))
                         if "argmax" in keep.pairs:
                             wanted.add(int(np.argmax(mi[i, a])))
+                        wanted |= named.get((q, a), set())
                         for b in wanted:
                             blocks[q, a, b] = table[i, off[a] : off[a + 1], off[b] : off[b + 1]]  # copied
                 for r in keep.best_into:  # the best saccade so far into r, per a

@@ -303,7 +303,7 @@ def test_kept_blocks_go_to_a_file_exactly_when_they_do_not_fit_beside_the_slab()
     n_states, q = (60, 30, 30, 20), 48
     bound, slab = kept_blocks_bound(n_states, q), slab_memory(2, sum(n_states))
     n = np.array(n_states)
-    assert bound == 4 * (q * np.sum(n * (n + 2 * 60)) + np.sum(n) * 60)  # as documented
+    assert bound == 4 * (q * np.sum(n * (n + 2 * 60)) + np.sum(n) * 60 + 3 * 60**2)  # as documented
     assert blocks_fit_in_memory(n_states, q, 2, bound + slab)
     assert not blocks_fit_in_memory(n_states, q, 2, bound + slab - 1)
 
