@@ -129,6 +129,13 @@ def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) 
             )
 
 
+def _projection(d: int) -> np.ndarray:
+    """(d,) float64 weights of irrational ratios (no random draw): distinct rows of small
+    integers project to distinct values but for a measure-zero set, and an RF that seems
+    to have too few is counted exactly, so no result depends on them."""
+    return np.sqrt(np.arange(2, d + 2, dtype=np.float64)) % 1.0 + 0.5
+
+
 def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | None = None) -> None:
     """Refuse K-means when an RF saw fewer distinct sensory vectors than it has states.
 
@@ -140,12 +147,11 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
     Raises:
       ValueError: naming the first such RF (paper numbering) and what to change.
     """
-    rng = np.random.default_rng(0)
     for layer, x in enumerate(samples):
         k = layout.n_states[layer]
         x = np.asarray(x, np.float64)
-        # Distinct rows via a random projection (collisions have probability ~0), confirmed exactly if low.
-        h = np.sort(x @ rng.standard_normal(x.shape[-1]), axis=1)
+        # Distinct rows via a projection (equal rows project equal, so never more than distinct), exact if low.
+        h = np.sort(x @ _projection(x.shape[-1]), axis=1)
         n_hashed = 1 + np.count_nonzero(np.diff(h, axis=1), axis=1)
         for pos in np.flatnonzero(n_hashed < k):
             n_distinct = len(np.unique(x[pos], axis=0))
