@@ -19,7 +19,8 @@ from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax.environment import make_environments, squares_environment
 from sensorimotor_jax.exploration import explore_chunk, sample_sensory_vectors, uniform_view_map
 from sensorimotor_jax.kmeans import fit_prototypes
-from sensorimotor_jax.retina import RetinaLayout, position_range, saccade_set, saccade_shifts_px
+from sensorimotor_jax.pipeline import stage_keys
+from sensorimotor_jax.retina import RetinaLayout, position_range, saccade_geometry
 from sensorimotor_jax.sensor import init_sensor, readout_tables
 from sensorimotor_jax.worlds import image_pixels
 
@@ -85,12 +86,10 @@ class Context:
         self.layout = RetinaLayout()
         self.lean_layout = lean.LeanLayout(self.layout.grid, self.layout.rf_size, self.layout.decimation,
                                            self.layout.n_states)
-        self.saccades = saccade_set(self.layout, "layer1")
-        self.shifts = saccade_shifts_px(self.layout, self.saccades)
-        self.margin = int(np.abs(self.shifts).max())
-        k = jax.random.split(self.key, 8)
-        self.k_sensor, self.k_envs, self.k_samples, self.k_kmeans, self.k_explore, self.k_search_env, self.k_search = (
-            k[:7])
+        self.saccades, self.shifts, self.margin = saccade_geometry(self.layout, "layer1")
+        keys = stage_keys(self.key)  # the run's own keys, as pipeline.run splits them
+        self.k_sensor, self.k_envs, self.k_samples, self.k_kmeans = keys.sensor, keys.envs, keys.samples, keys.kmeans
+        self.k_explore, self.k_search_env, self.k_search = keys.explore, keys.search_env, keys.search
         self.sensor = init_sensor(self.k_sensor, self.layout)
         self.readout = readout_tables(self.sensor, self.layout)
         self._kept: dict = {}
