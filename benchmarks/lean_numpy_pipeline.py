@@ -1,7 +1,7 @@
 """A lean NumPy + scikit-learn implementation of the paper's system: the fair baseline.
 
 This is an independent implementation of the same run as ``sensorimotor_jax``'s default
-experiment (SPEC.md), written the way a careful NumPy programmer would write it:
+experiment (docs/model.md), written the way a careful NumPy programmer would write it:
 
 * environments: white squares on black, painted with slices;
 * sensor: per-pixel affine maps and per-RF pixel orders, folded once into per-layer gather
@@ -44,7 +44,6 @@ import numpy as np
 
 __all__ = [
     "PAPER_SACCADES",
-    "Draws",
     "LeanConfig",
     "LeanLayout",
     "LeanReadout",
@@ -60,14 +59,12 @@ __all__ = [
     "readout_from_draws",
     "readout_from_tables",
     "run",
-    "run_with_draws",
     "saccade_states",
     "search",
     "search_policy",
     "search_trials",
     "sense",
     "structure_metrics",
-    "uniform_views",
 ]
 
 
@@ -81,7 +78,7 @@ COUNT_BLOCK = 20_000
 
 @dataclasses.dataclass(frozen=True)
 class LeanConfig:
-    """The paper's run (SPEC.md) with the library's choices for what the paper leaves open."""
+    """The paper's run (docs/model.md) with the library's choices for what the paper leaves open."""
 
     grid: int = 7
     rf_size: int = 12
@@ -474,105 +471,6 @@ def search_trials(env: np.ndarray, readout: LeanReadout, centroids, layout: Lean
     return {"success": success, "uniform": uniform, "target_rf": target_rf, "target": target,
             "chosen_rf": candidates[best], "reached": reached, "success_rate": float(success.mean()),
             "success_rate_nontrivial": float(success[~uniform].mean()) if (~uniform).any() else 0.0}
-
-
-# ----------------------------------------------------------------------------- given draws (test oracle)
-class Draws(NamedTuple):
-    """Every random number of one run, drawn by the caller (the test oracle draws them from the
-    library's keys, so that both implementations explore the same saccades).
-
-    env_sides (E, n), env_corners (E, n, 2): the squares of the explored environments.
-    search_sides (n,), search_corners (n, 2): the squares of the search environment.
-    beta, u (R, R), perms (per layer (A_l, d_l)): the sensor, see :func:`readout_from_draws`.
-    kmeans_env (M,), kmeans_pos (M, 2): environment and retina position of each K-means view.
-    explore_pos (E, T, 2), explore_motor (E, T): pre-saccadic positions and saccade indices
-      (into :data:`PAPER_SACCADES`) of every environment's saccades.
-    search_pos (n_trials, 2), search_which (n_trials,): trial positions and target candidates.
-    """
-
-    env_sides: np.ndarray
-    env_corners: np.ndarray
-    search_sides: np.ndarray
-    search_corners: np.ndarray
-    beta: np.ndarray
-    u: np.ndarray
-    perms: tuple[np.ndarray, ...]
-    kmeans_env: np.ndarray
-    kmeans_pos: np.ndarray
-    explore_pos: np.ndarray
-    explore_motor: np.ndarray
-    search_pos: np.ndarray
-    search_which: np.ndarray
-
-
-def uniform_views(env: np.ndarray, size: int) -> np.ndarray:
-    """(H - size + 1, W - size + 1) bool: whether the size x size view at each top-left pixel is uniform.
-
-    Exact integer test: a window is uniform iff n * sum(x^2) == sum(x)^2 (zero variance).
-    """
-    x = np.asarray(env, np.int64)
-
-    def window_sums(v):
-        c = np.zeros((v.shape[0] + 1, v.shape[1] + 1), np.int64)
-        c[1:, 1:] = v.cumsum(0).cumsum(1)
-        return c[size:, size:] - c[:-size, size:] - c[size:, :-size] + c[:-size, :-size]
-
-    return window_sums(x * x) * (size * size) == window_sums(x) ** 2
-
-
-def run_with_draws(config: LeanConfig, draws: Draws, *, prototypes=None, dtype=np.float64) -> dict:
-    """The whole experiment on given random draws, sensing and quantising in ``dtype``.
-
-    Args:
-      config: layout, environment size and K-means settings (the sizes come from ``draws``).
-      draws: every random number of the run.
-      prototypes: per layer (A_l, N_l, d_l) K-means centres to explore with (None: fit them
-        with scikit-learn on the K-means views).
-
-    Returns:
-      dict with ``envs`` (E, H, W) uint8, ``search_env`` (H, W) uint8, ``samples`` (per layer
-      (A_l, M, d_l) K-means views), ``prototypes``, ``counts`` (Q, S, S) int64, ``mi``
-      (Q, A, A) float64, ``search`` (per-trial arrays, see :func:`search`) and ``metrics``.
-    """
-    layout = LeanLayout(config.grid, config.rf_size, config.decimation, config.n_states)
-    size = config.env_size
-    envs = np.stack([paint_squares(s, c, size) for s, c in zip(draws.env_sides, draws.env_corners, strict=True)])
-    search_env = paint_squares(draws.search_sides, draws.search_corners, size)
-    envs_flat = envs.reshape(-1)
-    readout = readout_from_draws(layout, draws.beta, draws.u, draws.perms, size)
-    shifts_px = -layout.saccades * layout.rf_size
-    margin = int(np.abs(shifts_px).max())
-    lo, hi = margin, size - layout.size_px - margin
-
-    samples = sense(readout, envs_flat, size, draws.kmeans_env, draws.kmeans_pos, dtype=dtype)
-    if prototypes is None:
-        prototypes, _, _ = fit_kmeans_sklearn(samples, layout, max_iter=config.kmeans_max_iter, tol=config.kmeans_tol,
-                                              seed=config.seed)
-    centroids = [np.asarray(c, dtype) for c in prototypes]
-
-    q_n, s = len(shifts_px), layout.total_states
-    counts = np.zeros((q_n, s, s), np.int64)
-    n_uniform = n_views = 0
-    for e, (pos, motor) in enumerate(zip(draws.explore_pos, draws.explore_motor, strict=True)):
-        if pos.size and (pos.min() < lo or pos.max() > hi):
-            raise ValueError(f"explore_pos of environment {e} leaves the position range [{lo}, {hi}].")
-        pre, post, motor = saccade_states(readout, centroids, layout, envs_flat, size, e, shifts_px, pos, motor, dtype)
-        blocked_bincount_update(counts, pre, post, motor, layout.rf_states, layout.offsets)
-        uni = uniform_views(envs[e], layout.size_px)
-        post_pos = pos + shifts_px[motor]
-        n_uniform += int(uni[pos[:, 0], pos[:, 1]].sum() + uni[post_pos[:, 0], post_pos[:, 1]].sum())
-        n_views += 2 * len(motor)
-
-    mi = mutual_information(counts, layout.rf_states)
-    policy = search_policy(mi, counts, layout, layout.saccades)
-    trials = search_trials(search_env, readout, centroids, layout, layout.saccades, policy, draws.search_pos,
-                           draws.search_which, dtype)
-    metrics = {**structure_metrics(mi, layout), "search_success_rate": trials["success_rate"],
-               "search_success_rate_nontrivial": trials["success_rate_nontrivial"],
-               "uniform_target_fraction": float(trials["uniform"].mean()),
-               "uniform_view_fraction": n_uniform / max(n_views, 1), "n_transitions": int(counts.sum())}
-    return {"envs": envs, "search_env": search_env, "samples": samples, "prototypes": prototypes, "counts": counts,
-            "mi": mi, "search": trials, "metrics": metrics}
 
 
 def structure_metrics(mi: np.ndarray, layout: LeanLayout) -> dict:

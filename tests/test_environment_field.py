@@ -2,8 +2,8 @@
 
 References: a NumPy ``uint32`` implementation of the hash written from its published
 constants, SciPy's chi-square tests of uniformity and independence, the gather path
-(:func:`sense` on a field's materialised corner), the lean NumPy nearest prototypes, and a
-Monte Carlo count of repeated positions.
+(:func:`sense` on a field's materialised corner), the NumPy oracle's nearest prototypes
+(tests/numpy_oracle.py), and a Monte Carlo count of repeated positions.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy_oracle as oracle
 import pytest
 from scipy import stats
 
-from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, saccade_set
 from sensorimotor_jax.counts import counter
 from sensorimotor_jax.environment import FIELD_SIDE, NoiseField, NoiseFields, field_pixels, field_view_pixels
@@ -34,7 +34,7 @@ from sensorimotor_jax.worlds import image_pixels
 LAYOUT = RetinaLayout(5, 6, (1, 2, 3), (8, 6, 4))
 
 
-numpy_pixels = lean.field_pixels
+numpy_pixels = oracle.field_pixels
 
 
 def test_field_pixels_match_a_numpy_hash():
@@ -147,12 +147,12 @@ def test_explore_field_chunk_matches_a_numpy_oracle():
                         pixels=field_view_pixels, layout=LAYOUT, chunk_size=t, lo=lo)
     pos, motor = (np.asarray(x) for x in _draws(key, jnp.int32(start), t, lo, (hi, hi), len(shifts)))
     seed = seeds[2]
-    lay = lean.LeanLayout(LAYOUT.grid, LAYOUT.rf_size, LAYOUT.decimation, LAYOUT.n_states)
+    lay = oracle.Layout(LAYOUT.grid, LAYOUT.rf_size, LAYOUT.decimation, LAYOUT.n_states)
 
     tables = [tuple(np.asarray(x) for x in layer) for layer in zip(*readout, strict=True)]
 
     def states(p):
-        return lean.quantise(lean.sense_field(tables, seed, p), [np.asarray(x) for x in cents], lay)
+        return oracle.quantise(oracle.sense_field(tables, seed, p), [np.asarray(x) for x in cents], lay)
 
     np.testing.assert_array_equal(np.asarray(got.pre), states(pos))
     np.testing.assert_array_equal(np.asarray(got.post), states(pos + shifts[motor]))

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from test_input_validation import random_sensor
 
 from sensorimotor_jax.counts import counter, transition_counts
 from sensorimotor_jax.information import normalized_mutual_information, predictive_block, predictive_model
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli, block_statistics
 from sensorimotor_jax.visual_field import procrustes_disparity
-from tests.test_input_validation import random_sensor
 
 BACKENDS = ("numba", "scatter", "onehot")
 # Few shapes, so that the jitted kernels compile a bounded number of programs.

@@ -1,7 +1,7 @@
 """The whole pipeline against an independent NumPy implementation, end to end, at a tiny size.
 
-``sensorimotor_jax.run(config, key)`` and the lean NumPy pipeline
-(:func:`benchmarks.lean_numpy_pipeline.run_with_draws`) explore the same saccades and must
+``sensorimotor_jax.run(config, key)`` and the NumPy oracle
+(:func:`numpy_oracle.run_with_draws`, in tests/) explore the same saccades and must
 agree: identical counts, the same MI up to float32 rounding, the same structure and search
 metrics, the same uniform-view fraction.
 
@@ -18,7 +18,7 @@ What the two share, and only that:
   the test checks that they are a K-means solution of the oracle's own K-means views (a
   float64 Lloyd step from them moves them by less than the library's stopping tolerance).
 
-Independent (NumPy, in float64, written from SPEC.md): painting the squares, the saccade set
+Independent (NumPy, in float64, written from docs/model.md): painting the squares, the saccade set
 and its order, the sensor's gather tables and affine maps, the position range, sensing,
 nearest prototypes, the blocked-bincount counts, MI, the search policy and trials, the
 uniform-view test and the metrics.
@@ -32,20 +32,20 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy_oracle as oracle_lib
 import pytest
 
-from benchmarks import lean_numpy_pipeline as lean
 from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, saccade_set, squares_environment
 from sensorimotor_jax.pipeline import RunOptions
 
 ENV = dict(size=96, n_squares=20, min_side=2, max_side=9)
-LEAN = lean.LeanConfig(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4), env_size=ENV["size"],
+SIZES = oracle_lib.Config(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4), env_size=ENV["size"],
                        n_environments=2, n_saccades=2_500, chunk_size=1_000, kmeans_samples=1_500, search_trials=300)
 
 
 def library_run(key, *, state_map: bool, prototypes=None):
     """``sensorimotor_jax.run`` of the oracle's configuration, with or without state maps."""
-    c = LEAN
+    c = SIZES
     config = ExperimentConfig(
         layout=RetinaLayout(c.grid, c.rf_size, c.decimation, c.n_states),
         environment=functools.partial(squares_environment, **ENV), n_environments=c.n_environments,
@@ -54,19 +54,19 @@ def library_run(key, *, state_map: bool, prototypes=None):
     return run(config, key, options=RunOptions(state_map=state_map), prototypes=prototypes, progress_bar=False)
 
 
-def library_draws(key, c: lean.LeanConfig = LEAN) -> lean.Draws:
+def library_draws(key, c: oracle_lib.Config = SIZES) -> oracle_lib.Draws:
     """Every random number of :func:`library_run` with ``key``, drawn from the same keys."""
     return jax.tree.map(np.asarray, _draw_program(c)(key))
 
 
 @functools.cache
-def _draw_program(c: lean.LeanConfig):
+def _draw_program(c: oracle_lib.Config):
     """One jitted program drawing :func:`library_draws` (instead of one program per eager op)."""
-    layout = lean.LeanLayout(c.grid, c.rf_size, c.decimation, c.n_states)
+    layout = oracle_lib.Layout(c.grid, c.rf_size, c.decimation, c.n_states)
     q = len(layout.saccades)
     margin = int(np.abs(layout.saccades).max()) * c.rf_size
     lo, hi = margin, c.env_size - layout.size_px - margin
-    n_candidates = int((lean.coupled(layout, layout.saccades) == layout.fovea).any(axis=0).sum())
+    n_candidates = int((oracle_lib.coupled(layout, layout.saccades) == layout.fovea).any(axis=0).sum())
     n_sq, size = ENV["n_squares"], ENV["size"]
 
     def squares(k):
@@ -92,7 +92,7 @@ def _draw_program(c: lean.LeanConfig):
         k_env, k_pos = jax.random.split(k_samples)
         explore = jax.vmap(lambda e: saccades(jax.random.fold_in(k_explore, e)))(jnp.arange(c.n_environments))
         k_trial_pos, k_rf = jax.random.split(k_search)
-        return lean.Draws(
+        return oracle_lib.Draws(
             env_sides, env_corners, *squares(k_search_env),
             jax.random.uniform(k_beta, (r, r), minval=0.0, maxval=255.0), jax.random.uniform(k_alpha, (r, r)), perms,
             jax.random.randint(k_env, (c.kmeans_samples,), 0, c.n_environments),
@@ -128,12 +128,12 @@ def per_view(key):
 
 @pytest.fixture(scope="module")
 def oracle(key, per_view):
-    return lean.run_with_draws(LEAN, library_draws(key), prototypes=per_view.prototypes)
+    return oracle_lib.run_with_draws(SIZES, library_draws(key), prototypes=per_view.prototypes)
 
 
 def test_saccade_set_and_order_match_the_oracle():
-    layout = RetinaLayout(LEAN.grid, LEAN.rf_size, LEAN.decimation, LEAN.n_states)
-    np.testing.assert_array_equal(saccade_set(layout, "layer1"), np.asarray(lean.PAPER_SACCADES))
+    layout = RetinaLayout(SIZES.grid, SIZES.rf_size, SIZES.decimation, SIZES.n_states)
+    np.testing.assert_array_equal(saccade_set(layout, "layer1"), np.asarray(oracle_lib.PAPER_SACCADES))
 
 
 def test_environments_match(per_view, oracle):
@@ -144,9 +144,9 @@ def test_environments_match(per_view, oracle):
 def test_prototypes_are_a_kmeans_solution_of_the_oracle_views(per_view, oracle):
     # The library stops when the squared shift is at most tol * the mean per-feature variance.
     for layer, (x, c) in enumerate(zip(oracle["samples"], per_view.prototypes, strict=True)):
-        assert c.shape == (x.shape[0], LEAN.n_states[layer], x.shape[2])
+        assert c.shape == (x.shape[0], SIZES.n_states[layer], x.shape[2])
         for rf in range(x.shape[0]):
-            threshold = LEAN.kmeans_tol * float(np.var(np.asarray(x[rf], np.float64), axis=0).mean())
+            threshold = SIZES.kmeans_tol * float(np.var(np.asarray(x[rf], np.float64), axis=0).mean())
             assert lloyd_shift(x[rf], c[rf]) <= threshold, (layer, rf)
 
 
@@ -155,7 +155,7 @@ def test_counts_identical(per_view, oracle, key, state_map):
     result = per_view if not state_map else library_run(key, state_map=True, prototypes=per_view.prototypes)
     assert result.counts.dtype == np.int64
     np.testing.assert_array_equal(result.counts, oracle["counts"])
-    assert result.counts.sum() == LEAN.n_environments * LEAN.n_saccades * (LEAN.grid ** 2) ** 2
+    assert result.counts.sum() == SIZES.n_environments * SIZES.n_saccades * (SIZES.grid ** 2) ** 2
 
 
 def test_mutual_information_and_structure_metrics(per_view, oracle):

@@ -1,6 +1,6 @@
 """Visual search: the policy on hand-built and random count tables, and trials on tiny environments.
 
-References are independent NumPy code written from SPEC.md's "Visual search" section:
+References are independent NumPy code written from docs/model.md (visual search):
 candidates are the RFs a saccade brings into the fovea, f(a) = argmax_q I(S^a; S^fovea | m_q),
 a* = argmax_a P(s_hat | s^a_current, m_f(a)), success iff the fovea's state after f(a*) is s_hat.
 Sequential search (max_saccades = K) is checked against a NumPy K-step simulation of search.py's
@@ -310,7 +310,7 @@ class _World:
         return counts
 
     def trial(self, pos, target_rf, cands, sacc, prob):
-        """(target, chosen_rf, reached, uniform) of one trial, by the SPEC's rule."""
+        """(target, chosen_rf, reached, uniform) of one trial, by the rule of docs/model.md."""
         lay, rf = self.layout, self.layout.rf_size
         g, f = lay.grid, lay.fovea
         cur = self.states(pos)

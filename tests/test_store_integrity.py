@@ -26,12 +26,12 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from test_pipeline import tiny_config
 
 from sensorimotor_jax.counts_store import create_counts_store
 from sensorimotor_jax.model_file import Model, ModelFileError, load_model, save_model
 from sensorimotor_jax.pipeline import RunOptions
 from sensorimotor_jax.streaming import StreamedCounts, slab_memory
-from tests.test_pipeline import tiny_config
 
 DEADLINE = 20.0  # seconds per load; a load takes well under one
 MAX_RSS_GROWTH = 200 << 20
