@@ -34,10 +34,22 @@ def _env():
     return dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
 
 
+_GIVEN_PORTS: set[int] = set()
+
+
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free now, never given before in this process, and in this pytest-xdist worker's own
+    residue class (gwN gets ports = N mod the worker count), so two workers never pick the same."""
+    n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+    for _ in range(10_000):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port % n == worker % n and port not in _GIVEN_PORTS:
+            _GIVEN_PORTS.add(port)
+            return port
+    raise RuntimeError("no free port found")
 
 
 def _start(args, cwd) -> subprocess.Popen:

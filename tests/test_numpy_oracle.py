@@ -39,6 +39,7 @@ from sensorimotor_jax import ExperimentConfig, RetinaLayout, run, saccade_set, s
 from sensorimotor_jax.pipeline import RunOptions
 
 ENV = dict(size=96, n_squares=20, min_side=2, max_side=9)
+ENVIRONMENT = functools.partial(squares_environment, **ENV)  # one object: jit keys a partial by identity
 SIZES = oracle_lib.Config(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4), env_size=ENV["size"],
                        n_environments=2, n_saccades=2_500, chunk_size=1_000, kmeans_samples=1_500, search_trials=300)
 
@@ -48,7 +49,7 @@ def library_run(key, *, state_map: bool, prototypes=None):
     c = SIZES
     config = ExperimentConfig(
         layout=RetinaLayout(c.grid, c.rf_size, c.decimation, c.n_states),
-        environment=functools.partial(squares_environment, **ENV), n_environments=c.n_environments,
+        environment=ENVIRONMENT, n_environments=c.n_environments,
         n_saccades=c.n_saccades, chunk_size=c.chunk_size, kmeans_samples=c.kmeans_samples,
         kmeans_max_iter=c.kmeans_max_iter, kmeans_tol=c.kmeans_tol, search_trials=c.search_trials)
     return run(config, key, options=RunOptions(state_map=state_map), prototypes=prototypes, progress_bar=False)

@@ -12,10 +12,15 @@ from sensorimotor_jax.pipeline import RunOptions, check_config, check_options
 TINY = RetinaLayout(grid=5, rf_size=6, decimation=(1, 2, 3), n_states=(8, 6, 4))
 
 
+# One object for every tiny config: jit keys static arguments by identity for a partial, so a new
+# partial per config would trace every program of a run again (~6 s a run).
+TINY_ENVIRONMENT = functools.partial(squares_environment, size=128, n_squares=32, min_side=2, max_side=10)
+
+
 def tiny_config(**kw):
     base = dict(
         layout=TINY,
-        environment=functools.partial(squares_environment, size=128, n_squares=32, min_side=2, max_side=10),
+        environment=TINY_ENVIRONMENT,
         n_environments=2,
         n_saccades=8000,
         chunk_size=2000,
