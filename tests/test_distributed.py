@@ -8,6 +8,7 @@ them) are checked against an independent computation of the same counts.
 
 import json
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -35,21 +36,29 @@ def _env():
 
 
 _GIVEN_PORTS: set[int] = set()
+_PORTS = range(20_000, 32_000)  # below Linux's ephemeral ports (32768-60999), which bind(0) and connect() use
 
 
 def _free_port() -> int:
-    """A port free now, never given before in this process, and in this pytest-xdist worker's own
-    residue class (gwN gets ports = N mod the worker count), so two workers never pick the same."""
+    """A port free now, never given before in this process, from this pytest-xdist worker's own
+    slice of ``_PORTS`` (so two workers never pick the same one)."""
     n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
-    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
-    for _ in range(10_000):
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0) % n
+    width = len(_PORTS) // n
+    mine = range(_PORTS.start + worker * width, _PORTS.start + (worker + 1) * width)
+    rng = random.Random()
+    for _ in range(1000):
+        port = rng.choice(mine)
+        if port in _GIVEN_PORTS:
+            continue
         with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port % n == worker % n and port not in _GIVEN_PORTS:
-            _GIVEN_PORTS.add(port)
-            return port
-    raise RuntimeError("no free port found")
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:  # in use
+                continue
+        _GIVEN_PORTS.add(port)
+        return port
+    raise RuntimeError(f"no free port in {mine}")
 
 
 def _start(args, cwd) -> subprocess.Popen:
