@@ -426,9 +426,10 @@ def test_a_full_disk_while_spooling_names_the_directory(compose_cfg, tmp_path, m
     temporary directory, not hydra.run.dir."""
     import tempfile
 
+    from test_streaming import _spool_to_a_full_disk
+
     from sensorimotor_jax import distributed
     from sensorimotor_jax.app import error_message
-    from tests.test_streaming import _spool_to_a_full_disk
 
     tmp = tmp_path / "tmp"
     tmp.mkdir()

@@ -8,6 +8,7 @@ them) are checked against an independent computation of the same counts.
 
 import json
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -34,10 +35,30 @@ def _env():
     return dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
 
 
+_GIVEN_PORTS: set[int] = set()
+_PORTS = range(20_000, 32_000)  # below Linux's ephemeral ports (32768-60999), which bind(0) and connect() use
+
+
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free now, never given before in this process, from this pytest-xdist worker's own
+    slice of ``_PORTS`` (so two workers never pick the same one)."""
+    n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0) % n
+    width = len(_PORTS) // n
+    mine = range(_PORTS.start + worker * width, _PORTS.start + (worker + 1) * width)
+    rng = random.Random()
+    for _ in range(1000):
+        port = rng.choice(mine)
+        if port in _GIVEN_PORTS:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:  # in use
+                continue
+        _GIVEN_PORTS.add(port)
+        return port
+    raise RuntimeError(f"no free port in {mine}")
 
 
 def _start(args, cwd) -> subprocess.Popen:

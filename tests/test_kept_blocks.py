@@ -25,7 +25,7 @@ class _CountingArray:
 
 @pytest.fixture(scope="module")
 def streamed(tmp_path_factory):
-    from tests.test_pipeline import tiny_config
+    from test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=2000, chunk_size=1000, search_trials=50, n_fixations=300)
     options = RunOptions(counts_memory_gb=slab_memory(3, config.layout.total_states) / 2**30,

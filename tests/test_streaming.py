@@ -210,11 +210,11 @@ def _close_metrics(a: dict, b: dict) -> None:
 @pytest.mark.parametrize("state_map", [False, True])
 def test_a_streamed_run_gives_the_counts_and_metrics_of_one_table(tmp_path, state_map):
     import jax
+    from test_pipeline import tiny_config
 
     from sensorimotor_jax import run
     from sensorimotor_jax.model_file import Model, load_model, save_model
     from sensorimotor_jax.pipeline import RunOptions, table_rows
-    from tests.test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=3000, chunk_size=1000, search_trials=100, n_fixations=500)
     s = config.layout.total_states
@@ -316,12 +316,12 @@ def test_a_streamed_run_resumes_from_its_checkpoint_after_a_kill(tmp_path):
     """Killed after its second report, with a half-written record left in a bucket, a streamed
     run resumes from the checkpoint's spool state and counts exactly what one run counts."""
     import jax
+    from test_pipeline import tiny_config
 
     from sensorimotor_jax import run
     from sensorimotor_jax.checkpoint import load_checkpoint, save_checkpoint
     from sensorimotor_jax.pipeline import RunOptions
     from sensorimotor_jax.streaming import SpoolState
-    from tests.test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=3000, chunk_size=1000, search_trials=100, n_fixations=500)
     s = config.layout.total_states
@@ -382,8 +382,9 @@ def test_the_memory_estimate_streams_a_table_past_the_allowance():
 
 # ------------------------------------------------------------------ the work dir
 def _streamed(tmp_path=None):
+    from test_pipeline import tiny_config
+
     from sensorimotor_jax.pipeline import RunOptions
-    from tests.test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=3000, chunk_size=1000, search_trials=100, n_fixations=500)  # as above
     gb = slab_memory(3, config.layout.total_states) / 2**30
@@ -476,10 +477,10 @@ def test_a_streamed_run_with_a_chunk_past_its_saccades_counts_as_one_chunk(tmp_p
     """exploration.chunk_size = 10^9 for 3000 saccades (it deadlocked streamed, and ran out of
     memory in one table): the run finishes with the counts of chunk_size = n_saccades."""
     import jax
+    from test_pipeline import tiny_config
 
     from sensorimotor_jax import run
     from sensorimotor_jax.pipeline import RunOptions
-    from tests.test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=3000, chunk_size=3000, search_trials=100, n_fixations=500)
     whole = run(config, jax.random.key(3), options=RunOptions(state_map=False), progress_bar=False)
@@ -495,11 +496,11 @@ def test_a_streamed_run_needs_memory_for_a_slab_not_for_the_whole_table(tmp_path
     """The point of streaming: a run whose (Q, S, S) table would not fit runs in slabs. (It was
     refused before counting: the full-size counter was built for its kernel's name.)"""
     import jax
+    from test_pipeline import tiny_config
 
     from sensorimotor_jax import counts as counts_module
     from sensorimotor_jax import run
     from sensorimotor_jax.pipeline import RunOptions, table_rows
-    from tests.test_pipeline import tiny_config
 
     config = tiny_config(n_saccades=2000, chunk_size=1000, search_trials=50, n_fixations=200)
     s = config.layout.total_states
