@@ -124,7 +124,7 @@ def _instantiate(node):
     except InstantiationException as e:
         cause = e.__cause__
         if isinstance(cause, ValueError | ImportError):
-            raise ValueError(str(cause)) from None
+            raise ValueError(hydra_message(str(cause))) from None
         raise
 
 
@@ -268,7 +268,10 @@ def distributed_settings(cfg: DictConfig) -> tuple[bool, str | None, int | None,
     n, pid = (None if _value(cfg, f"run.distributed.{k}") is None else _int(cfg, f"run.distributed.{k}")
               for k in ("num_processes", "process_id"))
     timeout = _int(cfg, "run.distributed.initialization_timeout", 1, distributed.MAX_INITIALIZATION_TIMEOUT)
-    distributed.check_settings(address, n, pid)
+    try:
+        distributed.check_settings(address, n, pid)
+    except ValueError as e:
+        raise ValueError(hydra_message(str(e))) from None
     return enabled, address, n, pid, timeout
 
 
@@ -370,7 +373,19 @@ def run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     Under ``jax.distributed`` every process calls this with the same config: they all
     compute (and return) the same payload, but only process 0 writes files; every process
     reads the checkpoint, and they check that they resume from the same one.
+
+    Raises:
+      ValueError: for a run that cannot run, its message naming the config keys (:func:`hydra_message`).
     """
+    try:
+        return _run_from_config(cfg, out_dir)
+    except ValueError as e:  # the library's, in the config's keys
+        if len(e.args) == 1 and isinstance(e.args[0], str):
+            e.args = (hydra_message(e.args[0]),)
+        raise
+
+
+def _run_from_config(cfg: DictConfig, out_dir: Path) -> dict:
     t_start = time.perf_counter()
     config, options, seed = experiment_config(cfg), run_options(cfg), run_seed(cfg)
     # A streamed run's spool and counts store: the run dir's, or a private one off process 0

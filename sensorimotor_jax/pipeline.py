@@ -75,6 +75,7 @@ from sensorimotor_jax.search import SearchTrials, run_search, search_policy
 from sensorimotor_jax.search import kept_blocks as search_blocks
 from sensorimotor_jax.sensor import Sensor, init_sensor, readout_tables
 from sensorimotor_jax.statistics import BlockStatistics, block_statistics
+from sensorimotor_jax.statistics_store import StatisticsStore
 from sensorimotor_jax.streaming import (
     Spool,
     is_spooled,
@@ -389,7 +390,9 @@ def _information(config: ExperimentConfig, setup: Setup, counts: Counter, sink, 
                        store_path=work_dir / "counts.zarr", n_saccades_total=config.n_saccades * config.n_environments,
                        memory_bytes=int(options.counts_memory_gb * 2**30),
                        mutual_information=functools.partial(_mutual_information, n_states=n_states),
-                       block_statistics=functools.partial(_block_statistics, n_states=n_states), keep=keep,
+                       block_statistics=functools.partial(_block_statistics, n_states=n_states),
+                       statistics_store=functools.partial(StatisticsStore, work_dir / "statistics.zarr",
+                                                          config.n_motors, config.layout.n_rf), keep=keep,
                        progress_bar=progress_bar, log=log)
     sink.remove()
     return Information(*out)

@@ -583,11 +583,11 @@ def narrow_counts(table: np.ndarray) -> np.ndarray:
 
 def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backend: str, store_path: Path,
                  n_saccades_total: int, memory_bytes: int, mutual_information, block_statistics,
-                 keep: BlockRequest, progress_bar: bool | None = None, log=None):
+                 statistics_store, keep: BlockRequest, progress_bar: bool | None = None, log=None):
     """Count the spooled transitions one slab of saccades at a time and reduce each slab.
 
     Each slab's table gives its (slab, A, A) MI (into one (Q, A, A) float32 array) and its
-    block statistics (into ``statistics.zarr`` beside ``store_path``); the blocks ``keep``
+    block statistics (into ``statistics_store``); the blocks ``keep``
     asks for are kept, and the table goes to the zarr store at ``store_path`` on a background
     thread. The kept blocks are held in memory when their bound (:func:`kept_blocks_bound`)
     fits in ``memory_bytes`` beside the slab, else in a temporary file beside the store.
@@ -601,6 +601,9 @@ def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backe
       memory_bytes: what the counts may take.
       mutual_information, block_statistics: ``table -> (slab, A, A) NMI`` and ``table ->
         BlockStatistics`` of an int32 or float32 (slab, S, S) table.
+      statistics_store: ``counts_run_id -> store`` with ``write(q0, statistics)``,
+        ``close(run_id) -> (Q, A, A) fields`` and ``discard()``, e.g. a partial of
+        :class:`~sensorimotor_jax.statistics_store.StatisticsStore`.
       keep: the union of the readers' :class:`BlockRequest`.
       progress_bar: show the bar (None: only on a terminal).
       log: a logger for a line every tenth of the slabs.
@@ -612,7 +615,6 @@ def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backe
     from tqdm.auto import tqdm
 
     from sensorimotor_jax.counts_store import StoreWriter, create_counts_store, store_run_id, temporary_store_path
-    from sensorimotor_jax.statistics_store import StatisticsStore
 
     n_states, n_rf = layout.rf_n_states, layout.n_rf
     off = np.concatenate([[0], np.cumsum(n_states)])
@@ -620,7 +622,7 @@ def reduce_slabs(layout: RetinaLayout, saccades, spool: Spool, spooled, *, backe
     dtype = np.int32 if n_saccades_total < 2**31 else np.int64  # no cell holds more than the saccades
     store = create_counts_store(temporary_store_path(store_path), n_states, len(saccades), dtype)
     run_id = store_run_id(store)
-    statistics = StatisticsStore(store_path.with_name("statistics.zarr"), len(saccades), n_rf, run_id)
+    statistics = statistics_store(run_id)
     mis = np.zeros((len(saccades), n_rf, n_rf), np.float32)
     fits = blocks_fit_in_memory(n_states, len(saccades), spool.slab_size, memory_bytes)
     blocks = KeptBlocks(None if fits else store_path.parent)

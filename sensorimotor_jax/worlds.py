@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import functools
 import hashlib
 import inspect
 from collections.abc import Callable
@@ -284,6 +285,34 @@ _make_environments = stage(make_environments, static_argnames=("make_one", "n"))
 _search_environment = stage(_one_environment, static_argnames=("make_one", "index"))
 
 
+class _SameArguments(functools.partial):
+    """A ``functools.partial`` equal to (and hashing as) any other of the same function and
+    arguments: jit keys a static argument by equality, and two partials are otherwise equal
+    only when they are one object, so every new but equal config traced and compiled its
+    generator's programs again (about 5 s each for the tiny config). Unhashable arguments
+    keep the identity."""
+
+    def _key(self):
+        try:
+            key = (self.func, self.args, tuple(sorted(self.keywords.items())))
+            hash(key)
+        except TypeError:
+            return None
+        return key
+
+    def __eq__(self, other):
+        if self is other:
+            return True
+        if not isinstance(other, _SameArguments):
+            return NotImplemented
+        key = self._key()
+        return key is not None and key == other._key()
+
+    def __hash__(self):
+        key = self._key()
+        return hash(key) if key is not None else id(self)
+
+
 @dataclasses.dataclass(frozen=True)
 class Generated:
     """A world of images made by a generator ``make_one(key) -> (H, W) uint8`` (or
@@ -294,6 +323,11 @@ class Generated:
 
     make_one: Callable
     name: str = "generated"
+
+    def __post_init__(self):
+        make_one = self.make_one
+        if isinstance(make_one, functools.partial) and not isinstance(make_one, _SameArguments):
+            object.__setattr__(self, "make_one", _SameArguments(make_one.func, *make_one.args, **make_one.keywords))
 
     def environments(self, key: PRNGKeyArray, n: int | None) -> ImageStack:
         if n is None:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import pytest
 
 from sensorimotor_jax import exploration
-from sensorimotor_jax.app import experiment_config, run_from_config, run_seed
+from sensorimotor_jax.app import experiment_config, hydra_message, run_from_config, run_seed
 from sensorimotor_jax.pipeline import ExperimentConfig, check_config, estimate_memory
 from sensorimotor_jax.retina import RetinaLayout, saccade_set
 from sensorimotor_jax.run_dir import LOCK_NAME, RunDirBusy, RunDirLock
@@ -110,8 +110,9 @@ def test_the_exit_after_an_error_never_aborts(tmp_path):
 ])
 def test_non_integers_are_refused_never_truncated(compose_cfg, override, key):
     cfg = compose_cfg(["+experiment=tiny", "env=squares_small", override])
-    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+    with pytest.raises(ValueError) as e:
         check_config(experiment_config(cfg))
+    assert key in hydra_message(str(e.value)), e.value  # as the app shows it
 
 
 def test_integral_floats_are_integers(compose_cfg):
@@ -137,11 +138,11 @@ def test_the_library_refuses_non_integer_sizes():
 
 
 @pytest.mark.parametrize("field, value, knob", [
-    ("chunk_size", 10**12, "exploration.chunk_size"),
-    ("kmeans_samples", 10**10, "kmeans.n_samples"),
-    ("search_trials", 10**11, "search.n_trials"),
+    ("chunk_size", 10**12, "ExperimentConfig.chunk_size"),
+    ("kmeans_samples", 10**10, "ExperimentConfig.kmeans_samples"),
+    ("search_trials", 10**11, "ExperimentConfig.search_trials"),
     # the squares of 1e7 images generated at once weigh more than the images: either knob lowers it
-    ("n_environments", 10**7, "exploration.n_environments|env.generator.n_squares"),
+    ("n_environments", 10**7, "ExperimentConfig.n_environments|the environment's n_squares"),
 ])
 def test_runs_too_large_for_the_memory_are_refused_naming_the_knob(field, value, knob):
     config = ExperimentConfig(n_saccades=10**9, **{field: value})
@@ -156,7 +157,7 @@ def test_the_memory_estimate_bounds_what_xla_allocates():
         chunk = 1024
         config = ExperimentConfig(layout=layout, chunk_size=chunk, n_saccades=10 * chunk)
         need = estimate_memory(config, (256, 256))
-        estimate = need["exploration.chunk_size"]
+        estimate = need["ExperimentConfig.chunk_size"]
         readout = readout_tables(init_sensor(jax.random.key(0), layout=layout), layout=layout)
         cents = tuple(jnp.zeros((len(r), layout.n_states[l], layout.layer_dim(l)), jnp.float32)
                       for l, r in enumerate(layout.rfs_of_layer))
@@ -171,7 +172,7 @@ def test_the_memory_estimate_bounds_what_xla_allocates():
         s = exploration.state_map.lower(envs, jnp.int32(0), readout, cents, layout=layout,
                                         block=chunk).compile().memory_analysis()
         assert estimate >= m.temp_size_in_bytes + m.output_size_in_bytes, (layout, estimate, m)
-        assert estimate + need["exploration.state_map"] >= s.temp_size_in_bytes + s.output_size_in_bytes, (layout, s)
+        assert estimate + need["RunOptions.state_map"] >= s.temp_size_in_bytes + s.output_size_in_bytes, (layout, s)
 
 
 def test_a_huge_saccade_count_allocates_no_task_list():

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
+from sensorimotor_jax.app import hydra_message
 from sensorimotor_jax.checkpoint import (
     CHECKPOINT_NAME,
     CHECKPOINT_VERSION,
@@ -384,7 +385,8 @@ def _refused_with_a_fix(run_dir, config, layout, schedule, changes, message):
         load_checkpoint(run_dir, config, layout=layout, n_motors=8, **schedule)
     text = str(info.value)
     assert text.startswith(str(run_dir / CHECKPOINT_NAME))
-    assert text.endswith("Delete this checkpoint to start over, or use another hydra.run.dir.")
+    assert text.endswith("Delete this checkpoint to start over, or use another run dir.")
+    assert hydra_message(text).endswith("or use another hydra.run.dir.")  # as the app says it
     assert "model file" not in text and "\n" not in text
 
 
@@ -433,7 +435,8 @@ def test_a_corrupt_checkpoint_says_checkpoint_and_how_to_fix(saved, cut):
         load_checkpoint(run_dir, config, layout=layout)
     text = str(info.value)
     assert text.startswith(f"{path}: not a readable checkpoint (truncated or corrupt?)")
-    assert text.endswith("Delete this checkpoint to start over, or use another hydra.run.dir.")
+    assert text.endswith("Delete this checkpoint to start over, or use another run dir.")
+    assert hydra_message(text).endswith("or use another hydra.run.dir.")  # as the app says it
     assert "model file" not in text
 
 

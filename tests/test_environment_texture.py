@@ -134,13 +134,13 @@ def test_textures_vmap_like_make_environments(key):
 
 
 @pytest.mark.parametrize("kw,name", [
-    (dict(texture="dots"), "env.generator.texture"),
-    (dict(texture=None), "env.generator.texture"),
-    (dict(texture="Stripes"), "env.generator.texture"),
-    (dict(texture="stripes", period=0), "env.generator.period"),
-    (dict(texture="stripes", period=2.5), "env.generator.period"),
-    (dict(texture="checker", period=True), "env.generator.period"),
-    (dict(period=-1), "env.generator.period"),
+    (dict(texture="dots"), "the environment's texture"),
+    (dict(texture=None), "the environment's texture"),
+    (dict(texture="Stripes"), "the environment's texture"),
+    (dict(texture="stripes", period=0), "the environment's period"),
+    (dict(texture="stripes", period=2.5), "the environment's period"),
+    (dict(texture="checker", period=True), "the environment's period"),
+    (dict(period=-1), "the environment's period"),
 ])
 def test_bad_texture_arguments_are_refused(key, kw, name):
     with pytest.raises(ValueError, match=name):

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from sensorimotor_jax import environment, pipeline, search
+from sensorimotor_jax import config as run_config
+from sensorimotor_jax import environment, pipeline, run_checks, search
 from sensorimotor_jax.app import _int, experiment_config, run_options, run_seed
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
@@ -69,8 +70,8 @@ def _largest_rf_size(cfg) -> int:
 # ("[]") are varied at their first and last element.
 HARD = {
     "seed": lambda cfg, i: 2**63 - 1,  # app.run_seed: what jax.random.key takes
-    "exploration.n_saccades": lambda cfg, i: pipeline.MAX_SACCADES_PER_ENVIRONMENT,
-    "kmeans.max_iter": lambda cfg, i: pipeline.MAX_KMEANS_ITER,
+    "exploration.n_saccades": lambda cfg, i: run_config.MAX_SACCADES_PER_ENVIRONMENT,
+    "kmeans.max_iter": lambda cfg, i: run_config.MAX_KMEANS_ITER,
     "search.max_saccades": lambda cfg, i: (_side(cfg) - int(cfg.retina.grid) * int(cfg.retina.rf_size) + 1) ** 2,
     "run.devices": lambda cfg, i: jax.device_count(),
     "retina.grid": lambda cfg, i: 2 * len(cfg.retina.decimation) - 1,  # one layer per value of the lists
@@ -323,12 +324,12 @@ def test_the_distinct_view_check_counts_like_numpy(rng):
                                for y in range(lo, hi + 1) for x in range(lo, hi + 1)})
                           for i in range(len(rows))))
     stack, his = ImageStack(envs), np.array([[hi, hi]] * 2)
-    pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(fewest)), stack, readout, lo, his)
+    run_checks._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(fewest)), stack, readout, lo, his)
     for layer in range(3):
         states = list(fewest)
         states[layer] += 1
         with pytest.raises(ValueError, match=rf"\(layer {layer}\) sees only {fewest[layer]} distinct"):
-            pipeline._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), stack, readout, lo, his)
+            run_checks._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), stack, readout, lo, his)
 
 
 def test_the_app_refuses_too_few_views_before_it_starts_the_warmup(compose_cfg, tmp_path, monkeypatch):

@@ -120,7 +120,7 @@ def test_all_saccades_search_uses_every_rf():
     "kw, match",
     [
         (dict(n_saccades=0), "n_saccades"),
-        (dict(kmeans_samples=5), "kmeans.n_samples"),
+        (dict(kmeans_samples=5), "ExperimentConfig.kmeans_samples"),
         (dict(environment=functools.partial(squares_environment, size=32)), "too small"),
         (dict(saccades="diagonal"), "saccades"),
     ],
@@ -279,7 +279,7 @@ def test_stay_counts_are_the_joint_states_of_the_fixations(tiny_result):
     import jax.numpy as jnp
 
     from sensorimotor_jax.exploration import fixation_states
-    from sensorimotor_jax.pipeline import _STAY_STREAM
+    from sensorimotor_jax.pipeline import stage_keys
     from sensorimotor_jax.sensor import readout_tables
 
     r, config = tiny_result, tiny_result.config
@@ -291,7 +291,7 @@ def test_stay_counts_are_the_joint_states_of_the_fixations(tiny_result):
     readout = readout_tables(r.sensor, layout=layout)
     margin = int(np.abs(saccade_shifts_px(layout, r.saccades)).max())
     lo, hi = position_range(int(r.envs.shapes[0, 0]), layout, margin)
-    key = jax.random.fold_in(jax.random.key(0), _STAY_STREAM)
+    key = stage_keys(jax.random.key(0)).fixations  # its own stage key
     expected = np.zeros((s, s), np.int64)
     for e in range(config.n_environments):
         st = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(r.envs.image(e)), readout,

@@ -9,7 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from sensorimotor_jax import pipeline
+from sensorimotor_jax import memory, pipeline
 
 MIB = 2**20
 
@@ -19,7 +19,7 @@ def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
     the peak so far keeps the large one."""
     if not pipeline.reset_peak_rss():
         pytest.skip("no /proc/self/clear_refs here: a stage's peak is the peak so far (documented)")
-    timed = pipeline._Timer(stage_peaks=True)
+    timed = memory.StageTimer(stage_peaks=True)
     with timed("big"):
         big = np.ones(300 * MIB // 8)  # written: resident
         del big
@@ -29,7 +29,7 @@ def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
     assert timed.stage_peak_rss_mib["big"] - timed.stage_peak_rss_mib["small"] > 250
     assert timed.peak_rss_mib["small"] >= timed.peak_rss_mib["big"] >= timed.stage_peak_rss_mib["big"]
     assert pipeline.peak_rss_mib() >= timed.peak_rss_mib["big"]
-    assert pipeline._Timer().stage_peak_rss_mib is None  # off by default: the kernel's mark is left alone
+    assert memory.StageTimer().stage_peak_rss_mib is None  # off by default: the kernel's mark is left alone
 
 
 # The measured run, in a child process: once to compile its programs, then again, measured from

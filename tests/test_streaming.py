@@ -360,7 +360,7 @@ def test_a_streamed_run_resumes_from_its_checkpoint_after_a_kill(tmp_path):
 def test_a_bad_counts_memory_is_refused_naming_the_key(value):
     from sensorimotor_jax.pipeline import RunOptions, check_options
 
-    with pytest.raises(ValueError, match=r"run\.counts_memory_gb"):
+    with pytest.raises(ValueError, match=r"RunOptions\.counts_memory_gb"):
         check_options(RunOptions(counts_memory_gb=value))
 
 
@@ -372,7 +372,7 @@ def test_the_memory_estimate_streams_a_table_past_the_allowance():
 
     r15 = layout_from_lists(15, 12, [1, 2, 3, 4, 6, 6, 6, 6], [60, 30, 20, 15, 10, 10, 8, 8])
     config = ExperimentConfig(layout=r15, saccades="all")
-    key = "retina / saccades (the counts table, or its slab: run.counts_memory_gb)"
+    key = "ExperimentConfig.layout / saccades (the counts table, or its slab: RunOptions.counts_memory_gb)"
     one = estimate_memory(config, (640, 640), RunOptions(counts_memory_gb=1.0))[key]
     assert table_rows(config, RunOptions(counts_memory_gb=1.0)) == 5
     assert slab_memory(5, 2532) <= one < 2 * 2**30

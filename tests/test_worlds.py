@@ -230,7 +230,7 @@ def test_a_folder_s_memory_estimate_does_not_grow_with_its_images(tmp_path):
     for n in (2, 6):
         images = _squares(n)
         _write_folder(tmp_path / f"f{n}", images)
-        need[n] = (estimate_memory(_config(load_images(tmp_path / f"f{n}")))["exploration.n_environments"],
-                   estimate_memory(_config(images))["exploration.n_environments"])
+        need[n] = (estimate_memory(_config(load_images(tmp_path / f"f{n}")))["ExperimentConfig.n_environments"],
+                   estimate_memory(_config(images))["ExperimentConfig.n_environments"])
     assert need[2][0] == need[6][0] == 4 * 64 * 64
     assert (need[2][1], need[6][1]) == (2 * 2 * 64 * 64, 2 * 6 * 64 * 64)
