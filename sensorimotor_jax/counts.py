@@ -639,6 +639,7 @@ class Counter:
             raise ValueError(f"total must have shape (Q, S, S) = {self.shape}; got {total.shape}.")
         if not is_int_dtype(total.dtype):
             raise ValueError(f"total must be an integer array; got dtype {total.dtype}.")
+        self.check_table(self.shape)  # before the scan and the int64 copy of a table it cannot hold
         if total.size and (int(total.min()) < 0 or int(total.max()) > _MAX_RESTORE):
             bad = tuple(int(i) for i in np.argwhere((total < 0) | (total > _MAX_RESTORE))[0])
             raise ValueError(f"total{list(bad)} = {int(total[bad])} is not a count in [0, 2^60] (a state holds "

@@ -68,7 +68,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["enable", "directory", "stage", "stats"]
+__all__ = ["enable", "directory", "describe", "stage", "stats"]
 
 _DIR: Path | None = None
 _STATS = {"hits": 0, "misses": 0, "bypassed": 0, "errors": 0, "prepared": 0}
@@ -478,7 +478,7 @@ def _key(label: str, args, kwargs, statics) -> str | None:
         else:
             aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
         avals.append(f"{aval.str_short()}:{getattr(aval, 'weak_type', False)}")
-    described = {k: _describe(v) for k, v in sorted(statics.items())}
+    described = {k: describe(v) for k, v in sorted(statics.items())}
     if any(v is None for v in described.values()):
         return None
     parts = [label, _source_digest(), jax.__version__, jax.default_backend(), str(jax.devices()[0].device_kind),
@@ -493,32 +493,32 @@ def _single_device(x: jax.Array) -> bool:
         return False
 
 
-def _describe(value: Any) -> str | None:
+def describe(value: Any) -> str | None:
     """A description of a static argument that is the same in every process and changes with
     anything its program can depend on (see the module docstring), or None."""
     if value is None or type(value) in (bool, int, float, str):
         return repr(value)
     if type(value) in (tuple, list):
-        parts = [_describe(v) for v in value]
+        parts = [describe(v) for v in value]
         return None if any(p is None for p in parts) else f"{type(value).__name__}({', '.join(parts)})"
     if type(value) is dict:
         if not all(type(k) is str for k in value):
             return None
-        inner = _describe(tuple(sorted(value.items())))
+        inner = describe(tuple(sorted(value.items())))
         return None if inner is None else f"dict{inner}"
     if isinstance(value, (np.ndarray, np.generic)) or (
             isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer) and _single_device(value)):
         return _describe_array(value)
     if isinstance(value, functools.partial):
-        inner = _describe(value.func)
-        args = _describe(value.args)
-        kw = _describe(tuple(sorted(value.keywords.items())))
+        inner = describe(value.func)
+        args = describe(value.args)
+        kw = describe(tuple(sorted(value.keywords.items())))
         return None if None in (inner, args, kw) else f"partial({inner}, {args}, {kw})"
     if inspect.isfunction(value):
         return f"{value.__module__}.{value.__qualname__}" if _package_object(value) else None
     if (dataclasses.is_dataclass(value) and not isinstance(value, type) and type(value).__dataclass_params__.frozen
             and _package_object(type(value))):
-        fields = [(f.name, _describe(getattr(value, f.name))) for f in dataclasses.fields(value)]
+        fields = [(f.name, describe(getattr(value, f.name))) for f in dataclasses.fields(value)]
         if any(d is None for _, d in fields):
             return None
         cls = type(value)

@@ -37,7 +37,7 @@ import numpy as np
 from jaxtyping import Array, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.program_cache import stage
+from sensorimotor_jax.program_cache import describe, stage
 
 __all__ = ["Environments", "World", "Sizes", "ImageStack", "Generated", "as_world", "image_pixels", "sample_indices"]
 
@@ -286,31 +286,31 @@ _search_environment = stage(_one_environment, static_argnames=("make_one", "inde
 
 
 class _SameArguments(functools.partial):
-    """A ``functools.partial`` equal to (and hashing as) any other of the same function and
-    arguments: jit keys a static argument by equality, and two partials are otherwise equal
-    only when they are one object, so every new but equal config traced and compiled its
-    generator's programs again (about 5 s each for the tiny config). Unhashable arguments
-    keep the identity."""
-
-    def _key(self):
-        try:
-            key = (self.func, self.args, tuple(sorted(self.keywords.items())))
-            hash(key)
-        except TypeError:
-            return None
-        return key
+    """A ``functools.partial`` of a package generator with describable arguments, equal to
+    (and hashing as) any other with the same description (:func:`~sensorimotor_jax.program_cache.describe`:
+    everything its programs can depend on). jit keys a static argument by equality, and two
+    partials are otherwise equal only when they are one object, so every new but equal config
+    traced and compiled its generator's programs again (about 5 s each for the tiny config).
+    A generator from outside the package is never described (it may read a file when traced),
+    so it keeps its identity."""
 
     def __eq__(self, other):
-        if self is other:
-            return True
-        if not isinstance(other, _SameArguments):
-            return NotImplemented
-        key = self._key()
-        return key is not None and key == other._key()
+        return self is other or (isinstance(other, _SameArguments) and self.description == other.description)
 
     def __hash__(self):
-        key = self._key()
-        return hash(key) if key is not None else id(self)
+        return hash(self.description)
+
+
+def _same_arguments(make_one):
+    """``make_one`` as a :class:`_SameArguments` when it is a describable partial, else itself."""
+    if not isinstance(make_one, functools.partial) or isinstance(make_one, _SameArguments):
+        return make_one
+    description = describe(make_one)
+    if description is None:
+        return make_one
+    same = _SameArguments(make_one.func, *make_one.args, **make_one.keywords)
+    same.description = description
+    return same
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,9 +325,7 @@ class Generated:
     name: str = "generated"
 
     def __post_init__(self):
-        make_one = self.make_one
-        if isinstance(make_one, functools.partial) and not isinstance(make_one, _SameArguments):
-            object.__setattr__(self, "make_one", _SameArguments(make_one.func, *make_one.args, **make_one.keywords))
+        object.__setattr__(self, "make_one", _same_arguments(self.make_one))
 
     def environments(self, key: PRNGKeyArray, n: int | None) -> ImageStack:
         if n is None:

@@ -1,6 +1,7 @@
 """transition_counts and the CountsState accumulator against independent NumPy references."""
 
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -622,9 +623,11 @@ def test_scatter_refuses_tables_past_its_int32_index():
         counter([20_000, 20_000], 1, backend="scatter").init()  # 12.8 GB: past the index, not the memory
     with pytest.raises(ValueError, match="2\\^30 cells"):  # 2^30: dropped entries need room past the table
         counter([2**14, 2**14], 1, backend="scatter").init()
-    with pytest.raises(ValueError, match="2\\^30 cells"):
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="2\\^30 cells"):  # before scanning and copying 8 GB (30 s)
         counter([2**15], 1, backend="scatter").restore(
             np.broadcast_to(np.zeros((1, 1, 1), np.int64), (1, 2**15, 2**15)))
+    assert time.perf_counter() - t0 < 5
 
 
 # --------------------------------------------------------------------- weights

@@ -107,10 +107,10 @@ def test_describe_is_stable_for_partials_and_layouts():
 
     a = functools.partial(squares_environment, size=128, n_squares=5)
     b = functools.partial(squares_environment, n_squares=5, size=128)
-    assert program_cache._describe(a) == program_cache._describe(b) is not None
-    assert program_cache._describe(functools.partial(squares_environment, size=64)) != program_cache._describe(a)
-    assert program_cache._describe(RetinaLayout()) != program_cache._describe(RetinaLayout(n_states=(60, 30, 20, 12)))
-    assert program_cache._describe(lambda k: k) is None
+    assert program_cache.describe(a) == program_cache.describe(b) is not None
+    assert program_cache.describe(functools.partial(squares_environment, size=64)) != program_cache.describe(a)
+    assert program_cache.describe(RetinaLayout()) != program_cache.describe(RetinaLayout(n_states=(60, 30, 20, 12)))
+    assert program_cache.describe(lambda k: k) is None
 
 
 def test_kmeans_stage_from_disk_equals_jit(cache_dir, rng, key):
@@ -632,7 +632,7 @@ def test_package_functions_holding_arrays_are_keyed_by_their_bytes(cache_dir):
         return np.asarray(out), (after["hits"] - before["hits"], after["misses"] - before["misses"])
 
     expected = np.asarray(jax.jit(field_pixels)(jnp.asarray(seed), rows, cols))
-    assert program_cache._describe(functools.partial(field_pixels, seed)) is not None
+    assert program_cache.describe(functools.partial(field_pixels, seed)) is not None
     out, counts = call(seed)
     assert counts == (0, 1)
     np.testing.assert_array_equal(out, expected)

@@ -234,3 +234,34 @@ def test_a_folder_s_memory_estimate_does_not_grow_with_its_images(tmp_path):
                    estimate_memory(_config(images))["ExperimentConfig.n_environments"])
     assert need[2][0] == need[6][0] == 4 * 64 * 64
     assert (need[2][1], need[6][1]) == (2 * 2 * 64 * 64, 2 * 6 * 64 * 64)
+
+
+def test_equal_generator_partials_share_their_programs_and_outside_ones_do_not(tmp_path, monkeypatch):
+    """Two equal partials of a package generator are one static argument (no second trace),
+    a changed argument is another; a generator from outside the package, which may read a
+    file when traced, is never taken for an equal one (its file may have changed)."""
+    import functools
+
+    from sensorimotor_jax import environment
+    from sensorimotor_jax.worlds import Generated, _make_environments
+
+    def generated(**kw):
+        return Generated(functools.partial(environment.squares_environment, size=48, n_squares=4, **kw))
+
+    a, b, c = generated(), generated(), generated(max_side=9)
+    assert a.make_one == b.make_one and hash(a.make_one) == hash(b.make_one) and a.make_one != c.make_one
+    key = jax.random.key(0)
+    a.environments(key, 2)
+    size = _make_environments._cache_size()
+    np.testing.assert_array_equal(b.environments(key, 2).image(1), a.environments(key, 2).image(1))
+    assert _make_environments._cache_size() == size  # b reused a's program
+    c.environments(key, 2)
+    assert _make_environments._cache_size() == size + 1
+
+    (tmp_path / "outside_world.py").write_text("def make(key, *, size):\n    import jax.numpy as jnp\n"
+                                                 "    return jnp.zeros((size, size), jnp.uint8)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import outside_world
+
+    d, e = (Generated(functools.partial(outside_world.make, size=40)) for _ in range(2))
+    assert d.make_one != e.make_one
