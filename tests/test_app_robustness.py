@@ -66,6 +66,7 @@ BAD_OVERRIDES = [
 ]
 
 
+@pytest.mark.integration
 def test_bad_overrides_give_one_error_line_naming_the_key(tmp_path):
     jobs = [(args, key) for args, key, times in BAD_OVERRIDES for _ in range(times)]
 
@@ -150,6 +151,7 @@ def test_runs_too_large_for_the_memory_are_refused_naming_the_knob(field, value,
         check_config(config)
 
 
+@pytest.mark.integration
 def test_the_memory_estimate_bounds_what_xla_allocates():
     """The estimate for one exploration chunk and one state-map block is at least XLA's own
     figure (temporaries + outputs) for those programs."""
@@ -223,6 +225,7 @@ def test_the_drivers_build_no_task_list(states):
 
 
 # ------------------------------------------------------------------ no daemon thread at exit
+@pytest.mark.integration
 def test_a_failed_run_leaves_no_daemon_thread(compose_cfg, tmp_path):
     """An exit while a daemon thread is inside C code (an import, an XLA compile) can abort
     the interpreter; every thread the app starts is joined by the interpreter instead."""

@@ -41,6 +41,7 @@ def _env():
     return dict(os.environ, MPLBACKEND="Agg")
 
 
+@pytest.mark.integration
 def test_kill_and_resume_gives_identical_counts(tmp_path):
     full = tmp_path / "full"
     subprocess.run(_cmd(full), check=True, env=_env(), capture_output=True, timeout=600)
@@ -528,6 +529,7 @@ def _killed_after_the_first_checkpoint(app, cfg, run_dir, monkeypatch) -> None:
     monkeypatch.setattr(CheckpointWriter, "save", save)
 
 
+@pytest.mark.integration
 def test_a_resume_after_the_images_changed_is_refused(tmp_path, rng, compose_cfg, monkeypatch):
     """The same configuration, a generator whose file now holds other images: the checkpoint's
     counts are of the old images, so the resume is refused and the error says so."""

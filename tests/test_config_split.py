@@ -60,6 +60,7 @@ def _env():
     return dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
 
 
+@pytest.mark.integration
 def test_a_killed_run_resumes_under_other_run_options(tmp_path):
     """Killed after its first checkpoints, a numba run resumes with the scatter kernel and a
     state-map change, and gives the counts of an uninterrupted run."""

@@ -135,6 +135,7 @@ def _check_ran(results) -> None:
         assert "error:" not in stderr and "Traceback" not in stderr, (i, stderr[-3000:])
 
 
+@pytest.mark.integration
 def test_two_processes_equal_one_process_and_only_process_0_writes(reference, tmp_path):
     """Each process with its own run dir, so that whatever process 1 wrote would be in its
     dir. Sensing every view (the chunks' saccades sharded over the 2 processes' devices),

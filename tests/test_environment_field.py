@@ -220,6 +220,7 @@ def _tiny_field_config(**kw) -> ExperimentConfig:
                             chunk_size=1500, kmeans_samples=800, search_trials=50, n_fixations=500, **kw)
 
 
+@pytest.mark.integration
 def test_a_field_run_end_to_end():
     result = run(_tiny_field_config(), jax.random.key(0), options=RunOptions(counts_backend="scatter"))
     m = result.metrics

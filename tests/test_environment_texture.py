@@ -72,6 +72,7 @@ def test_none_matches_the_frozen_digests(seed, kw, digest):
 
 @settings(max_examples=15, deadline=None)
 @given(PARAMS)
+@pytest.mark.integration
 def test_none_is_bit_identical_to_the_frozen_function(p):
     seed, size, n, lo, extra = p
     kw = dict(size=size, n_squares=n, min_side=lo, max_side=lo + extra)
@@ -82,6 +83,7 @@ def test_none_is_bit_identical_to_the_frozen_function(p):
 
 @settings(max_examples=12, deadline=None)
 @given(PARAMS, st.sampled_from(["stripes", "checker"]), st.integers(1, 9))
+@pytest.mark.integration
 def test_textures_match_the_numpy_painter(p, texture, period):
     seed, size, n, lo, extra = p
     key = jax.random.key(seed)
@@ -122,6 +124,7 @@ def test_a_period_covering_the_square_is_plain(key):
         np.testing.assert_array_equal(np.asarray(squares_environment(key, texture=texture, period=9, **kw)), plain)
 
 
+@pytest.mark.integration
 def test_textures_vmap_like_make_environments(key):
     import functools
 

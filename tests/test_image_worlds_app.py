@@ -149,6 +149,7 @@ def test_skimage_world_keeps_the_names_through_a_sample(key):
 
 # ------------------------------------------------------------------------------------------ the CLI
 
+@pytest.mark.integration
 def test_folder_of_mixed_pngs_runs_end_to_end(tmp_path, rng):
     files = _mixed_folder(tmp_path / "imgs", rng)
     out = tmp_path / "run"

@@ -332,6 +332,7 @@ def test_the_distinct_view_check_counts_like_numpy(rng):
             run_checks._check_distinct_views(RetinaLayout(5, 6, (1, 2, 3), tuple(states)), stack, readout, lo, his)
 
 
+@pytest.mark.integration
 def test_the_app_refuses_too_few_views_before_it_starts_the_warmup(compose_cfg, tmp_path, monkeypatch):
     """The issue's repro, retina=r21 env.generator.size=300: the error came after the warm-up's
     K-means compile had started, and the process waited for it (83 s, 1.3 GiB)."""

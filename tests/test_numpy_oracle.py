@@ -116,7 +116,7 @@ def lloyd_shift(x: np.ndarray, centroids: np.ndarray) -> float:
     return float(((new - c) ** 2).sum())
 
 
-@pytest.fixture(scope="module", params=[7, 8])
+@pytest.fixture(scope="module", params=[7, pytest.param(8, marks=pytest.mark.integration)])  # a second seed
 def key(request):
     return jax.random.key(request.param)
 

@@ -167,6 +167,7 @@ for config, state_map in ((tiny_config(), True), (tiny_config(), False), (field,
 """
 
 
+@pytest.mark.integration
 def test_two_devices_give_identical_counts(tmp_path):
     import os
     import subprocess
@@ -214,6 +215,7 @@ def test_all_black_environment_gives_finite_values(key):
     np.testing.assert_array_equal(mi, 0.0)  # nothing ever changes: H(S^b | m_q) = 0 everywhere
 
 
+@pytest.mark.integration
 def test_kmeans_program_prepared_ahead_is_the_one_that_runs(tmp_path, monkeypatch):
     # run() compiles K-means on a thread from the shapes the sampler will give; if those
     # shapes (or any part of the key) differed, the call would trace and export it again.

@@ -435,6 +435,7 @@ def _search_worlds():
     return out
 
 
+@pytest.mark.integration
 def test_one_saccade_is_the_paper_search_bit_for_bit():
     """K = 1 (the default, and passed explicitly) gives exactly the single-saccade search's trials, seed by seed."""
     for name, layout, readout, centroids, env, saccades, policy in _search_worlds():

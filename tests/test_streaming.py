@@ -208,6 +208,7 @@ def _close_metrics(a: dict, b: dict) -> None:
 
 
 @pytest.mark.parametrize("state_map", [False, True])
+@pytest.mark.integration
 def test_a_streamed_run_gives_the_counts_and_metrics_of_one_table(tmp_path, state_map):
     import jax
     from test_pipeline import tiny_config

@@ -31,6 +31,7 @@ def _aggregate(sweep):
 
 
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+@pytest.mark.integration
 def test_multirun_envs_x_seeds_through_launcher(tmp_path, launcher):
     pytest.importorskip(f"hydra_plugins.hydra_{launcher.split('_')[0]}_launcher")
     sweep = tmp_path / "sweep"
@@ -53,6 +54,7 @@ def test_aggregate_refuses_an_empty_dir(tmp_path):
     assert proc.stderr.strip().startswith("error: no results.json")
 
 
+@pytest.mark.integration
 def test_sample_size_curve_aggregates_a_sweep_and_extra_runs(tmp_path):
     """experiments/sample_size_curve.py: a 2-point tiny sweep plus one extra run, into the table and the figure."""
     sweep, extra = tmp_path / "sweep", tmp_path / "extra"

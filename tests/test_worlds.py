@@ -45,6 +45,7 @@ def _assert_same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.integration
 def test_an_array_world_is_the_generated_world_of_the_same_images():
     """A generator and the (E, H, W) array of its images give the same run (search aside: its image differs)."""
     make_one = functools.partial(squares_environment, size=64, n_squares=32, min_side=2, max_side=9)
@@ -176,6 +177,7 @@ def _write_folder(path, images):
         Image.fromarray(im).save(path / f"img{i}.png")
 
 
+@pytest.mark.integration
 def test_swapping_a_folder_s_files_under_the_same_caches_gives_the_new_folder_s_results(tmp_path):
     folder = tmp_path / "world"
     a, b = _squares(2, seed=10), _squares(2, seed=11)
