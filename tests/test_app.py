@@ -125,6 +125,7 @@ def test_cli_bad_config_is_one_clear_line(tmp_path, override, message):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.integration
 def test_multirun_smoke(tmp_path):
     proc = _cli("-m", *TINY, "seed=0,1", "run.figures=false", f"hydra.sweep.dir={tmp_path / 'sweep'}",
                 cwd=tmp_path)

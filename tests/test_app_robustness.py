@@ -288,6 +288,7 @@ def test_a_second_process_is_refused_and_a_killed_ones_lock_is_stale(tmp_path):
     again.release()
 
 
+@pytest.mark.integration
 def test_two_runs_in_one_dir(tmp_path):
     """The second run is refused before Hydra writes its config, so the dir keeps one run's
     config and outputs."""
@@ -312,6 +313,7 @@ def test_two_runs_in_one_dir(tmp_path):
 
 
 # ------------------------------------------------------------------ a sweep with a bad job
+@pytest.mark.integration
 def test_one_bad_job_does_not_stop_the_sweep(tmp_path):
     sweep = tmp_path / "sweep"
     proc = _cli("-m", *TINY, "exploration.n_saccades=2000", "kmeans.n_samples=1,2000", f"hydra.sweep.dir={sweep}",
@@ -356,6 +358,7 @@ _FULL_DISK = textwrap.dedent("""
 
 
 @pytest.mark.parametrize("target", ["checkpoint", "model"])
+@pytest.mark.integration
 def test_a_full_disk_gives_one_error_line_and_no_leftovers(tmp_path, target):
     run_dir = tmp_path / "run"
     proc = subprocess.run(
@@ -376,6 +379,7 @@ def test_a_full_disk_gives_one_error_line_and_no_leftovers(tmp_path, target):
         assert "resuming from" in (run_dir / "run.log").read_text()
 
 
+@pytest.mark.integration
 def test_results_json_is_never_left_half_written(compose_cfg, tmp_path, monkeypatch):
     """A disk that fills while results.json is written leaves no results.json (nor a
     temporary file), and the error names it."""
@@ -424,6 +428,7 @@ def test_results_json_is_never_left_half_written(compose_cfg, tmp_path, monkeypa
 
 
 @pytest.mark.parametrize("writer", [True, False], ids=["writer", "other-process"])
+@pytest.mark.integration
 def test_a_full_disk_while_spooling_names_the_directory(compose_cfg, tmp_path, monkeypatch, writer):
     """The writer spools into the run dir; another process of a distributed run into a
     private temporary dir, which is removed when the run fails, and its error names the

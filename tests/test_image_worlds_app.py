@@ -168,6 +168,7 @@ def test_folder_of_mixed_pngs_runs_end_to_end(tmp_path, rng):
     assert "RGB -> gray" in log_text and "16-bit -> scaled to 8 bits" in log_text
 
 
+@pytest.mark.integration
 def test_folder_sample_of_two_of_three(tmp_path, rng):
     files = _mixed_folder(tmp_path / "imgs", rng)
     out = tmp_path / "run"
@@ -180,6 +181,7 @@ def test_folder_sample_of_two_of_three(tmp_path, rng):
     assert world["images"] == sorted(world["images"])  # in the folder's order
 
 
+@pytest.mark.integration
 def test_natural_runs(tmp_path):
     out = tmp_path / "run"
     proc = _cli("env=natural", *SMALL, "run.figures=false", f"hydra.run.dir={out}", cwd=tmp_path)

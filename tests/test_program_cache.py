@@ -312,6 +312,7 @@ print({k: v for k, v in program_cache.stats().items() if k in ("hits", "misses",
 """
 
 
+@pytest.mark.integration
 def test_a_later_process_survives_a_flipped_bit(tmp_path):
     def run():
         proc = subprocess.run([sys.executable, "-c", END_TO_END, str(tmp_path / "programs")], capture_output=True,

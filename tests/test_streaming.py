@@ -493,6 +493,7 @@ def test_a_streamed_run_with_a_chunk_past_its_saccades_counts_as_one_chunk(tmp_p
     assert streamed.metrics["uniform_view_fraction"] == whole.metrics["uniform_view_fraction"]
 
 
+@pytest.mark.integration
 def test_a_streamed_run_needs_memory_for_a_slab_not_for_the_whole_table(tmp_path, monkeypatch):
     """The point of streaming: a run whose (Q, S, S) table would not fit runs in slabs. (It was
     refused before counting: the full-size counter was built for its kernel's name.)"""
