@@ -189,13 +189,6 @@ def _int(cfg: DictConfig, key: str, lo: int | None = None, hi: int | None = None
     return value
 
 
-def _str(cfg: DictConfig, key: str) -> str:
-    value = _value(cfg, key)
-    if not isinstance(value, str):
-        raise ValueError(f"{key} must be a string; got {value!r}.")
-    return value
-
-
 def run_seed(cfg: DictConfig) -> int:
     """The ``seed`` key, checked: an integer that ``jax.random.key`` takes (int64)."""
     return _int(cfg, "seed", -(2**63), 2**63 - 1)
