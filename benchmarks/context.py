@@ -27,12 +27,18 @@ from sensorimotor_jax.worlds import image_pixels
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
-# Targets from issue 5 (2-core CPU, paper layout, 1e6 transitions).
+# Targets of issues 5 and 23 (2-core CPU, paper layout, counts per 1e6 saccades).
 TARGETS = {
-    "kmeans": {"ratio_min": 3.0},
-    "counts": {"ratio_min": 3.0, "steady_max_s": 2.0},
+    "environments": {"steady_max_s": 0.1},
+    "kmeans": {"ratio_min": 5.0},
+    "counts": {"ratio_min": 3.0, "steady_max_s": 1.2},
     "information": {"steady_max_s": 0.2},
-    "end_to_end": {"ratio_min": 3.0, "steady_max_s": 30.0},
+    "grounding": {"steady_max_s": 0.5},
+    "end_to_end": {"ratio_min": 10.0, "steady_max_s": 5.0},
+    "end_to_end_cold": {"steady_max_s": 15.0},
+    "end_to_end_no_figures": {"steady_max_s": 3.5},
+    "figures_on_wall": {"steady_max_s": 0.5},
+    "sweep": {"steady_max_s": 1.3},  # sweep wall / (8 warm runs / 2 cores)
 }
 
 
@@ -53,7 +59,7 @@ class Sizes:
     heavy_repeats: int = 1  # warm calls of K-means and the 1e6 counts
     e2e_quick: bool = False
     e2e_tiny: bool = False  # end to end at the lean pipeline's --tiny sizes (implies e2e_quick)
-    e2e_pairs: int = 2  # extra (warm ours, lean) pairs, alternated, for a median ratio
+    e2e_pairs: int = 4  # extra (warm ours, warm ours without figures, lean) triples, alternated, for medians
     memory_check: bool = True
     eager_rows: bool = True  # also time the eager (un-jitted) one-off calls; their compile is slow
 

@@ -4,7 +4,8 @@ and peak memory.
 
 Ours runs first with empty caches (``cold``: every trace and compile counted), then, at full
 scale, again with the caches that run left (``warm``: what every later default run costs),
-alternated with more lean runs for a median ratio, and once with 10x fewer saccades to see
+alternated with more lean runs and with warm runs without figures (``run.figures=false``) for
+median ratios and the figures' cost on the wall, and once with 10x fewer saccades to see
 whether memory grows.
 """
 
@@ -65,17 +66,40 @@ def bench(ctx: Context, timer: StageTimer) -> dict:
     if s.memory_check:
         runs["ours_10x_fewer_saccades"] = ours_run("ours_small", [*overrides, "exploration.n_saccades=10000"])
     pair_walls = []  # (ours warm, lean): the machine's speed drifts, so alternate and take medians
+    figure_walls = []  # (ours warm, ours warm without figures), alternated the same way
     if not s.e2e_quick:
         pair_walls.append((runs["ours_warm"]["wall_s"], runs["lean"]["wall_s"]))
         for i in range(s.e2e_pairs):
             w_i = ours_run(f"ours_warm_{i + 2}", overrides)
+            n_i = ours_run(f"ours_nofig_{i + 2}", [*overrides, "run.figures=false"])
             b_i = run_subprocess(lean_cmd, log_path=str(workdir / f"lean_{i + 2}.log"), env=env)
             print(f"[bench]   lean: {b_i['wall_s']:.1f} s wall", flush=True)
-            runs[f"ours_warm_{i + 2}"], runs[f"lean_{i + 2}"] = w_i, b_i
+            runs[f"ours_warm_{i + 2}"], runs[f"ours_nofig_{i + 2}"], runs[f"lean_{i + 2}"] = w_i, n_i, b_i
             pair_walls.append((w_i["wall_s"], b_i["wall_s"]))
+            figure_walls.append((w_i["wall_s"], n_i["wall_s"]))
     info["runs"] = runs
     _rows(timer, s, runs, pair_walls, info["via"])
+    _figure_rows(timer, figure_walls)
     return info
+
+
+def _median(x) -> float:
+    x = sorted(x)
+    return x[len(x) // 2] if len(x) % 2 else (x[len(x) // 2 - 1] + x[len(x) // 2]) / 2
+
+
+def _figure_rows(timer: StageTimer, figure_walls: list) -> None:
+    """The warm run without its figures, and what drawing them adds to the wall (medians of
+    alternated pairs: with, without, with, ...)."""
+    if not figure_walls:
+        return
+    with_f, without = zip(*figure_walls)
+    timer.row(f"whole run, warm caches, run.figures=false, median of {len(without)}", _wall(_median(without),
+              times=list(without)), None, target=TARGETS["end_to_end_no_figures"])
+    extra = [w - n for w, n in figure_walls]
+    timer.row(f"  figures' cost on the wall (with - without, median of {len(extra)} alternated pairs)",
+              _wall(max(_median(extra), 0.0), times=extra), None, target=TARGETS["figures_on_wall"],
+              checks={"with_figures_s": list(with_f), "without_figures_s": list(without)})
 
 
 def _app_key(name: str) -> str:
@@ -111,8 +135,8 @@ def _rows(timer: StageTimer, s, runs: dict, pair_walls: list, via: str) -> None:
                       "structure_recovery_lean": bm.get("structure_recovery"),
                       "search_success": om.get("search_success_rate"),
                       "search_success_lean": bm.get("search_success_rate")},
-              target=target, note="imports, compile, figures and saving included on both sides; "
-              "compile column = cold wall - warm wall")
+              target=TARGETS["end_to_end_cold"] if not s.e2e_quick else {},
+              note="imports, compile, figures and saving included on both sides; compile = cold wall - warm wall")
     if w:
         timer.row(f"whole run, process wall, warm compile cache ({scale})", _wall(w["wall_s"]), lean_m,
                   baseline=LEAN_BASELINE, checks={"ours_maxrss_mib": w["maxrss_mib"]}, target=target)
