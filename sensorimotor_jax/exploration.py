@@ -167,6 +167,14 @@ _staged_view_draws = stage(_view_draws, static_argnames=("n_env", "n", "lo"))
 
 
 _encode = stage(encode)
+_STACKED_BYTES = 256 << 20  # images of one shape up to this size are sampled on the device, stacked
+
+
+@functools.partial(stage, static_argnames=("n", "lo"))
+def _stacked_views(key: PRNGKeyArray, images: UInt8[Array, "e h w"], readout: Readout, hi: Int[Array, "e 2"], *,
+                   n: int, lo: int) -> tuple[Float[Array, "rf n d"], ...]:
+    """:func:`sample_views` of (E, H, W) images: the same draws, gathered on the device."""
+    return sense(readout, images, *_view_draws(key, images.shape[0], hi, n=n, lo=lo))
 
 
 def sample_views(
@@ -186,17 +194,27 @@ def sample_views(
     Returns:
       Per layer, (A_l, n_samples, d_l) float32.
     """
+    shapes = np.asarray(environments.shapes)
+    if getattr(environments, "in_memory", True) and (shapes == shapes[0]).all() and \
+            environments.n * int(np.prod(shapes[0])) <= _STACKED_BYTES:  # one program on the stacked images
+        images = np.stack([np.asarray(environments.image(e)) for e in range(environments.n)])
+        return _stacked_views(key, jnp.asarray(images), readout, jnp.asarray(hi, jnp.int32), n=n_samples, lo=lo)
     env_index, pos = (np.asarray(x) for x in _staged_view_draws(key, environments.n, jnp.asarray(hi, jnp.int32),
                                                                  n=n_samples, lo=lo))
-    rows = [np.asarray(r) for r in readout.rows]
-    cols = [np.asarray(c) for c in readout.cols]
+    rows = [np.asarray(r, np.int64) for r in readout.rows]
+    cols = [np.asarray(c, np.int64) for c in readout.cols]
     pixels = [np.empty((r.shape[0], n_samples, r.shape[1]), np.uint8) for r in rows]
-    for e in np.unique(env_index):
-        sel = np.flatnonzero(env_index == e)
-        image = np.asarray(environments.image(int(e)))
-        pr, pc = pos[sel, 0][None, :, None], pos[sel, 1][None, :, None]
+    order = np.argsort(env_index, kind="stable")  # the samples of each image together, in their order
+    starts = np.searchsorted(env_index[order], np.arange(environments.n + 1))
+    for e in range(environments.n):
+        sel = order[starts[e]:starts[e + 1]]
+        if not len(sel):
+            continue
+        image = np.ascontiguousarray(environments.image(e))
+        w = image.shape[1]
+        base = pos[sel, 0].astype(np.int64) * w + pos[sel, 1]  # one flat gather per layer (no 2-D fancy index)
         for out, r, c in zip(pixels, rows, cols):
-            out[:, sel, :] = image[pr + r[:, None, :], pc + c[:, None, :]]
+            out[:, sel, :] = np.take(image.reshape(-1), base[None, :, None] + (r * w + c)[:, None, :])
     return _encode(readout, tuple(pixels))
 
 

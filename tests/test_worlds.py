@@ -135,6 +135,28 @@ def test_sample_views_draws_what_sample_sensory_vectors_draws():
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
 
 
+@pytest.mark.parametrize("stacked", [True, False])
+def test_sample_views_gathers_the_pixels_that_numpy_indexing_reads(stacked, monkeypatch):
+    # Both paths (stacked on the device; one image at a time on the host) against a plain NumPy read.
+    from sensorimotor_jax import exploration
+
+    if not stacked:
+        monkeypatch.setattr(exploration, "_STACKED_BYTES", 0)
+    images = _squares(3)
+    readout = readout_tables(init_sensor(jax.random.key(1), LAYOUT), LAYOUT)
+    his = np.array([[25, 20], [18, 25], [25, 25]])
+    got = sample_views(jax.random.key(5), ImageStack(images), readout, n_samples=700, lo=6, hi=his)
+    env_index, pos = (np.asarray(x) for x in exploration._view_draws(jax.random.key(5), 3, jnp.asarray(his), n=700,
+                                                                      lo=6))
+    assert (pos <= his[env_index]).all() and (pos >= 6).all()
+    for g, r, c, a, b in zip(got, readout.rows, readout.cols, readout.alpha, readout.beta, strict=True):
+        r, c, a, b = (np.asarray(v) for v in (r, c, a, b))
+        e, pr, pc = env_index[None, :, None], pos[None, :, None, 0], pos[None, :, None, 1]
+        pix = images[e, pr + r[:, None, :], pc + c[:, None, :]]
+        want = a[:, None, :] * pix.astype(np.float32) + b[:, None, :]
+        np.testing.assert_allclose(np.asarray(g), want, rtol=1e-6, atol=1e-4)
+
+
 def test_a_smaller_n_environments_takes_a_seeded_sorted_sample_without_replacement():
     images = _squares(5)
     world = ImageStack(images)
