@@ -405,7 +405,6 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     images = explored_environments(config, jax.random.key(seed))
     check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
     fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images.digest()}
-    del images
     if write:
         _remove_temporary_files(out_dir)
     restored = load_checkpoint(out_dir, fingerprint, layout=config.layout,
@@ -427,6 +426,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
                      on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
                      progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
                      warm=warm, checked=checked)
+    del images  # alive until here, the run explored these (a generated world paints them once: Generated.environments)
     payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write)
     del result  # its counts' lock on the work dir goes with it
     if write:

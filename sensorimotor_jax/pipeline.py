@@ -200,7 +200,7 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     layout = config.layout
     jobs = []
     if fit_prototypes:
-        k_kmeans = stage_keys(jax.random.key(0)).kmeans  # only its shape and dtype matter here
+        k_kmeans = jax.eval_shape(jax.random.key, 0)  # only its shape and dtype matter here (nothing compiled)
         samples = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)), jnp.float32)
                         for layer, rfs in enumerate(layout.rfs_of_layer))
         jobs.append(("kmeans", lambda: _fit.prepare(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter,
@@ -247,7 +247,13 @@ def stage_keys(key: jax.Array) -> Keys:
     Under JAX's default (partitionable) threefry, a split's keys do not depend on how many
     are split off, so the first seven are those the run has always drawn with.
     """
-    return Keys(*jax.random.split(key, len(Keys._fields)))
+    return Keys(*_split_keys(key, n=len(Keys._fields)))
+
+
+@functools.partial(stage, static_argnames="n")
+def _split_keys(key: jax.Array, *, n: int) -> tuple[jax.Array, ...]:
+    """``jax.random.split(key, n)`` as n keys, one program (op by op, the split and its unstacking compiled 3)."""
+    return tuple(jax.random.split(key, n))
 
 
 class Setup(NamedTuple):
@@ -306,7 +312,8 @@ def _fit_prototypes(config: ExperimentConfig, keys: Keys, setup: Setup) -> tuple
     n_positions = int(np.prod(setup.his - setup.margin + 1, axis=1).min())
     check_distinct_samples(samples, layout, n_positions)  # on the host while K-means computes
     jax.block_until_ready(states)
-    log.info("k-means done (inertia per layer: %s)", [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
+    log.info("k-means done (inertia per layer: %s)", [f"{np.asarray(s.inertia).sum(dtype=np.float64):.4g}"
+                                                       for s in states])  # on the host: no op-by-op compile
     return tuple(s.centroids for s in states)
 
 

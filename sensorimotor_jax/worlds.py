@@ -28,6 +28,7 @@ import dataclasses
 import functools
 import hashlib
 import inspect
+import weakref
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -282,6 +283,7 @@ def _one_environment(key, *, make_one, index: int):
 
 
 _make_environments = stage(make_environments, static_argnames=("make_one", "n"))
+_painted: tuple[tuple, weakref.ref] | None = None  # (what, the images) of the last Generated.environments
 _search_environment = stage(_one_environment, static_argnames=("make_one", "index"))
 
 
@@ -328,10 +330,23 @@ class Generated:
         object.__setattr__(self, "make_one", _same_arguments(self.make_one))
 
     def environments(self, key: PRNGKeyArray, n: int | None) -> ImageStack:
+        """The ``n`` images of ``key``; while the last ones made are alive (e.g. the app's, which
+        fingerprint a checkpoint, during its run), the same call gives them again, unpainted."""
+        global _painted
         if n is None:
             raise ValueError("a generated world needs its number of environments (n_environments).")
+        try:
+            tag = (self.make_one, self.name, int(n), str(key.dtype), np.asarray(jax.random.key_data(key)).tobytes())
+            hash(tag)
+        except TypeError:  # an unhashable generator, or a raw uint32 key: made each time
+            tag = None
+        if tag is not None and _painted is not None and _painted[0] == tag and _painted[1]() is not None:
+            return _painted[1]()
         stack = np.asarray(_make_environments(key, make_one=self.make_one, n=int(n)))
-        return ImageStack(stack, name=self.name)
+        envs = ImageStack(stack, name=self.name)
+        if tag is not None:
+            _painted = (tag, weakref.ref(envs))
+        return envs
 
     def search_image(self, key: PRNGKeyArray, index: int = 0) -> np.ndarray:
         return np.asarray(_search_environment(key, make_one=self.make_one, index=int(index)))
@@ -342,8 +357,8 @@ class Generated:
         Raises:
           ValueError: when the generator does not give an (H, W) image.
         """
-        shape = tuple(jax.eval_shape(lambda k: _one_environment(k, make_one=self.make_one, index=0),
-                                     jax.random.key(0)).shape)
+        key = jax.eval_shape(jax.random.key, 0)  # abstract: traced, nothing compiled
+        shape = tuple(jax.eval_shape(lambda k: _one_environment(k, make_one=self.make_one, index=0), key).shape)
         if len(shape) != 2:
             raise ValueError(f"the environment generator must give an (H, W) image; it gives shape {shape}.")
         shapes = np.asarray([shape], np.int64)  # one row: every environment's

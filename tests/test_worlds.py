@@ -289,3 +289,26 @@ def test_equal_generator_partials_share_their_programs_and_outside_ones_do_not(t
 
     d, e = (Generated(functools.partial(outside_world.make, size=40)) for _ in range(2))
     assert d.make_one != e.make_one
+
+
+def test_a_generated_world_paints_a_runs_images_once_while_they_are_alive(monkeypatch):
+    from sensorimotor_jax import worlds
+
+    painted = []
+    make = worlds._make_environments
+    monkeypatch.setattr(worlds, "_make_environments", lambda *a, **kw: painted.append(kw["n"]) or make(*a, **kw))
+    world = as_world(functools.partial(squares_environment, size=48))
+    key = jax.random.key(3)
+    first = explored_environments(_config(world, n_environments=2), key)  # as the app fingerprints them
+    again = as_world(functools.partial(squares_environment, size=48)).environments(
+        jax.random.split(key, 10)[1], 2)  # an equal world, the same key (as set_up draws it)
+    assert again is first and painted == [2]
+    want = np.stack([np.asarray(squares_environment(k, size=48)) for k in jax.random.split(jax.random.split(key, 10)[1],
+                                                                                            2)])
+    np.testing.assert_array_equal(np.stack([again.image(e) for e in range(2)]), want)
+    other = world.environments(jax.random.key(4), 2)  # another key, another n: painted
+    assert world.environments(jax.random.key(4), 3).n == 3 and painted == [2, 2, 3]
+    assert other.digest() != first.digest()
+    del first, again, other
+    world.environments(jax.random.key(3), 2)  # none alive: painted again
+    assert painted[-1] == 2 and len(painted) == 4
