@@ -198,8 +198,8 @@ def sample_views(
     if getattr(environments, "in_memory", True) and (shapes == shapes[0]).all() and \
             environments.n * int(np.prod(shapes[0])) <= _STACKED_BYTES:  # one program on the stacked images
         images = np.stack([np.asarray(environments.image(e)) for e in range(environments.n)])
-        return _stacked_views(key, jnp.asarray(images), readout, jnp.asarray(hi, jnp.int32), n=n_samples, lo=lo)
-    env_index, pos = (np.asarray(x) for x in _staged_view_draws(key, environments.n, jnp.asarray(hi, jnp.int32),
+        return _stacked_views(key, jnp.asarray(images), readout, np.asarray(hi, np.int32), n=n_samples, lo=lo)
+    env_index, pos = (np.asarray(x) for x in _staged_view_draws(key, environments.n, np.asarray(hi, np.int32),
                                                                  n=n_samples, lo=lo))
     rows = [np.asarray(r, np.int64) for r in readout.rows]
     cols = [np.asarray(c, np.int64) for c in readout.cols]

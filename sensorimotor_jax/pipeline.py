@@ -190,20 +190,27 @@ class Warmup:
 def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_prototypes: bool = True) -> Warmup:
     """Start preparing a run's slow programs in the background; pass the result to :func:`run`.
 
-    Prepares K-means (the largest program; not when ``fit_prototypes`` is False, e.g.
-    when prototypes come from a checkpoint), loads the numba counting kernel when the run
-    may count with it, and prepares the information stage's programs.
+    Prepares the sensor's programs (the first stage's), K-means (the largest program; not
+    when ``fit_prototypes`` is False, e.g. when prototypes come from a checkpoint), loads the
+    numba counting kernel when the run may count with it, and prepares the information stage's
+    programs.
 
     Returns:
       A :class:`Warmup`; :func:`run` joins it at its end and reports its times.
     """
     layout = config.layout
-    jobs = []
+    k_struct = jax.eval_shape(jax.random.key, 0)  # only the keys' shape and dtype matter here (nothing compiled)
+
+
+    def sensor():  # the first stage's programs, while the caller paints the images
+        _init_sensor.prepare(k_struct, layout=layout)
+        _readout_tables.prepare(jax.eval_shape(functools.partial(init_sensor, layout=layout), k_struct), layout=layout)
+
+    jobs = [("sensor", sensor)]
     if fit_prototypes:
-        k_kmeans = jax.eval_shape(jax.random.key, 0)  # only its shape and dtype matter here (nothing compiled)
         samples = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)), jnp.float32)
                         for layer, rfs in enumerate(layout.rfs_of_layer))
-        jobs.append(("kmeans", lambda: _fit.prepare(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter,
+        jobs.append(("kmeans", lambda: _fit.prepare(k_struct, samples, layout=layout, max_iter=config.kmeans_max_iter,
                                                     tol=config.kmeans_tol)))
     if options.devices == 1 and (options.counts_backend == "auto"
                                  or getattr(BACKENDS.get(str(options.counts_backend)), "needs_warmup", False)):
