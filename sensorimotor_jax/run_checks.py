@@ -145,6 +145,9 @@ def _projection(d: int) -> np.ndarray:
     return np.sqrt(np.arange(2, d + 2, dtype=np.float64)) % 1.0 + 0.5
 
 
+_FIRST_SAMPLES = 2048  # check_distinct_samples looks at these first
+
+
 def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | None = None) -> None:
     """Refuse K-means when an RF saw fewer distinct sensory vectors than it has states.
 
@@ -158,12 +161,16 @@ def check_distinct_samples(samples, layout: RetinaLayout, n_positions: int | Non
     """
     for layer, x in enumerate(samples):
         k = layout.n_states[layer]
-        x = np.asarray(x, np.float64)
-        # Distinct rows via a projection (equal rows project equal, so never more than distinct), exact if low.
-        h = np.sort(x @ _projection(x.shape[-1]), axis=1)
-        n_hashed = 1 + np.count_nonzero(np.diff(h, axis=1), axis=1)
-        for pos in np.flatnonzero(n_hashed < k):
-            n_distinct = len(np.unique(x[pos], axis=0))
+        x = np.asarray(x)
+        # Distinct rows via a projection (equal rows project equal, so never more than distinct), exact if low;
+        # first of the first samples only (as many distinct there are as many in all), which nearly always pass.
+        for m in dict.fromkeys((min(_FIRST_SAMPLES, x.shape[1]), x.shape[1])):
+            h = np.sort(np.asarray(x[:, :m], np.float64) @ _projection(x.shape[-1]), axis=1)
+            few = np.flatnonzero(1 + np.count_nonzero(np.diff(h, axis=1), axis=1) < k)
+            if not len(few):
+                break
+        for pos in few:
+            n_distinct = len(np.unique(np.asarray(x[pos], np.float64), axis=0))
             if n_distinct < k:
                 rf = layout.rfs_of_layer[layer][pos]
                 where = f" (the environment allows only {n_positions} retina positions)" if n_positions else ""
