@@ -159,7 +159,8 @@ _run_search = run_search  # staged where it is defined
 
 
 class Warmup:
-    """Programs being compiled (or loaded) ahead of their stages, on one background thread.
+    """Programs being compiled (or loaded) ahead of their stages, on background threads (one, and
+    one for the ``aside`` jobs).
 
     XLA releases the GIL while it compiles or deserialises an executable, so the stages
     before them go on meanwhile; a stage whose program is still being prepared waits for
@@ -167,10 +168,13 @@ class Warmup:
     compiles on a daemon thread can abort the interpreter.
     """
 
-    def __init__(self, jobs: list[tuple[str, Callable[[], Any]]]):
+    def __init__(self, jobs: list[tuple[str, Callable[[], Any]]], aside: list[tuple[str, Callable[[], Any]]] = ()):
         self.seconds: dict[str, float] = {}
-        self._thread = threading.Thread(target=self._work, args=(jobs,), name="warmup")
-        self._thread.start()
+        # ``aside``: jobs on a second thread, e.g. the first stage's, not to wait behind K-means
+        self._threads = [threading.Thread(target=self._work, args=(j,), name=name)
+                         for j, name in ((jobs, "warmup"), (aside, "warmup-aside")) if j]
+        for thread in self._threads:
+            thread.start()
 
     def _work(self, jobs) -> None:
         for name, job in jobs:
@@ -182,8 +186,9 @@ class Warmup:
             self.seconds[name] = time.perf_counter() - t0
 
     def join(self) -> dict[str, float]:
-        """Wait for the thread; seconds each job took (they overlapped the stages)."""
-        self._thread.join()
+        """Wait for the threads; seconds each job took (they overlapped the stages)."""
+        for thread in self._threads:
+            thread.join()
         return dict(self.seconds)
 
 
@@ -201,12 +206,11 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     layout = config.layout
     k_struct = jax.eval_shape(jax.random.key, 0)  # only the keys' shape and dtype matter here (nothing compiled)
 
-
     def sensor():  # the first stage's programs, while the caller paints the images
         _init_sensor.prepare(k_struct, layout=layout)
         _readout_tables.prepare(jax.eval_shape(functools.partial(init_sensor, layout=layout), k_struct), layout=layout)
 
-    jobs = [("sensor", sensor)]
+    jobs = []
     if fit_prototypes:
         samples = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)), jnp.float32)
                         for layer, rfs in enumerate(layout.rfs_of_layer))
@@ -221,7 +225,7 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     table = jax.ShapeDtypeStruct((table_rows(config, options), s, s), jnp.int32)
     jobs.append(("information", lambda: (_mutual_information.prepare(table, n_states=layout.rf_n_states),
                                          _block_statistics.prepare(table, n_states=layout.rf_n_states))))
-    return Warmup(jobs)
+    return Warmup(jobs, aside=[("sensor", sensor)])
 
 
 class Keys(NamedTuple):
