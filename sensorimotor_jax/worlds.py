@@ -330,16 +330,19 @@ class Generated:
         object.__setattr__(self, "make_one", _same_arguments(self.make_one))
 
     def environments(self, key: PRNGKeyArray, n: int | None) -> ImageStack:
-        """The ``n`` images of ``key``; while the last ones made are alive (e.g. the app's, which
-        fingerprint a checkpoint, during its run), the same call gives them again, unpainted."""
+        """The ``n`` images of ``key``. For a generator of this package (a pure function of its
+        source), while the last images made are alive (e.g. the app's, which fingerprint a
+        checkpoint, during its run), the same call gives them again, unpainted."""
         global _painted
         if n is None:
             raise ValueError("a generated world needs its number of environments (n_environments).")
-        try:
-            tag = (self.make_one, self.name, int(n), str(key.dtype), np.asarray(jax.random.key_data(key)).tobytes())
-            hash(tag)
-        except TypeError:  # an unhashable generator, or a raw uint32 key: made each time
-            tag = None
+        tag = None
+        what = getattr(self.make_one, "description", None) or describe(self.make_one)
+        if what is not None:  # only the package's own generators: one from outside may read a file that changed
+            try:
+                tag = (what, self.name, int(n), str(key.dtype), np.asarray(jax.random.key_data(key)).tobytes())
+            except TypeError:  # a traced key: made each time
+                tag = None
         if tag is not None and _painted is not None and _painted[0] == tag and _painted[1]() is not None:
             return _painted[1]()
         stack = np.asarray(_make_environments(key, make_one=self.make_one, n=int(n)))

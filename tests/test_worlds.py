@@ -312,3 +312,6 @@ def test_a_generated_world_paints_a_runs_images_once_while_they_are_alive(monkey
     del first, again, other
     world.environments(jax.random.key(3), 2)  # none alive: painted again
     assert painted[-1] == 2 and len(painted) == 4
+    outside = as_world(lambda k: squares_environment(k, size=48))  # may read a file that changed: never reused
+    kept = outside.environments(jax.random.key(3), 2)
+    assert outside.environments(jax.random.key(3), 2) is not kept
