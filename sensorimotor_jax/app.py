@@ -401,12 +401,9 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
-    warm = None
-    if checked.fewest_views > config.kmeans_samples:  # check_views passes any images: warm up while they are painted
-        warm = warmup(config, options, fit_prototypes=not (out_dir / CHECKPOINT_NAME).exists())
     # The images too: the same science may explore other images (a generator's files or code changed).
     images = explored_environments(config, jax.random.key(seed))
-    check_views(config, images)  # else before the warm-up: a refused run does not wait for its compiles
+    check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
     fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images.digest()}
     if write:
         _remove_temporary_files(out_dir)
@@ -418,8 +415,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     distributed.same_on_every_process(
         _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
         f"must see the same run dir (a shared filesystem)")
-    if warm is None:
-        warm = warmup(config, options, fit_prototypes=prototypes is None)
+    warm = warmup(config, options, fit_prototypes=prototypes is None)
     if figures and write:  # import matplotlib while the run computes, not after it (not a daemon: see _fail)
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
     writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)

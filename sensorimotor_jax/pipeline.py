@@ -206,7 +206,7 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     layout = config.layout
     k_struct = jax.eval_shape(jax.random.key, 0)  # only the keys' shape and dtype matter here (nothing compiled)
 
-    def sensor():  # the first stage's programs, while the caller paints the images
+    def sensor():  # the first stage's programs, beside K-means's
         _init_sensor.prepare(k_struct, layout=layout)
         _readout_tables.prepare(jax.eval_shape(functools.partial(init_sensor, layout=layout), k_struct), layout=layout)
 

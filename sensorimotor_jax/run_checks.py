@@ -34,16 +34,11 @@ _init_sensor = stage(init_sensor, static_argnames=("layout",))
 _readout_tables = stage(readout_tables, static_argnames=("layout",))
 
 
-def check_config(config: ExperimentConfig, options: RunOptions | None = None) -> int:
+def check_config(config: ExperimentConfig, options: RunOptions | None = None) -> None:
     """Fail fast, before any heavy work, on a configuration that cannot run.
 
     Refuses non-integer sizes, values out of range, and runs whose estimated memory
     (:func:`estimate_memory`) exceeds :func:`memory_budget`.
-
-    Returns:
-      The fewest retina positions (environment, position) that any ``n_environments`` of the
-      world's images allow (:func:`check_views` passes without looking when they are more than
-      ``kmeans_samples``).
 
     Raises:
       ValueError: with one line saying what to change.
@@ -82,8 +77,7 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
     sizes = world.sizes(config.n_environments)
     margin = saccade_geometry(config.layout, config.saccades).margin
     position_bounds(sizes.extents, config.layout, margin, sizes.names)
-    positions = position_bounds(sizes.images, config.layout, margin, sizes.names) - margin + 1
-    n_views = _check_sizes(config, sizes, positions)
+    _check_sizes(config, sizes, position_bounds(sizes.images, config.layout, margin, sizes.names) - margin + 1)
     if not getattr(world, "state_maps", True) and options is not None and options.state_map:
         n_pos = float(np.prod(sizes.extents[0] - config.layout.size_px + 1))
         raise ValueError(f"the {getattr(world, 'name', 'world')} environments have {n_pos:.3g} retina positions each, "
@@ -96,14 +90,12 @@ def check_config(config: ExperimentConfig, options: RunOptions | None = None) ->
             f"this run needs about {sum(need.values()) / 2**30:.3g} GiB, more than the {budget / 2**30:.3g} GiB "
             f"here; most of it ({top / 2**30:.3g} GiB) is set by {key}: lower it."
         )
-    return n_views
 
 
-def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) -> int:
+def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) -> None:
     """The bounds that do not depend on the memory: an image's pixels, the search's saccades,
     and the states an RF can take in the views K-means samples from (``positions``: (K, 2)
-    the rows and columns of retina positions in each image); returns the fewest views that
-    ``n_environments`` of the images allow."""
+    the rows and columns of retina positions in each image)."""
     lay, n_env = config.layout, int(config.n_environments)
     h, w = (int(v) for v in sizes.images.max(axis=0))
     if h * w > MAX_ENVIRONMENT_PIXELS:
@@ -135,7 +127,6 @@ def _check_sizes(config: ExperimentConfig, sizes: Sizes, positions: np.ndarray) 
                 f"sensory vectors ({why}): lower RetinaLayout.n_states[{layer}], or use more or larger environments "
                 f"(ExperimentConfig.n_environments, or the environment's size)."
             )
-    return n_views
 
 
 def _projection(d: int) -> np.ndarray:
@@ -240,13 +231,11 @@ def check_views(config: ExperimentConfig, envs: Environments | np.ndarray) -> No
 
 
 class Checked(NamedTuple):
-    """Proof that :func:`check_run` accepted ``config`` under ``options``, on ``n_devices`` devices;
-    ``fewest_views``: what :func:`check_config` returns (0: not known)."""
+    """Proof that :func:`check_run` accepted ``config`` under ``options``, on ``n_devices`` devices."""
 
     config: ExperimentConfig
     options: RunOptions
     n_devices: int
-    fewest_views: int = 0
 
 
 def check_run(config: ExperimentConfig, options: RunOptions | None = None) -> Checked:
@@ -257,7 +246,8 @@ def check_run(config: ExperimentConfig, options: RunOptions | None = None) -> Ch
     """
     options = RunOptions() if options is None else options
     n_devices = check_options(options)
-    return Checked(config, options, n_devices, check_config(config, options))
+    check_config(config, options)
+    return Checked(config, options, n_devices)
 
 
 def check_options(options: RunOptions) -> int:
