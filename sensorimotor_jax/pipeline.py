@@ -159,7 +159,8 @@ _run_search = run_search  # staged where it is defined
 
 
 class Warmup:
-    """Programs being compiled (or loaded) ahead of their stages, on one background thread.
+    """Programs being compiled (or loaded) ahead of their stages, on background threads (one, and
+    one for the ``aside`` jobs).
 
     XLA releases the GIL while it compiles or deserialises an executable, so the stages
     before them go on meanwhile; a stage whose program is still being prepared waits for
@@ -167,10 +168,13 @@ class Warmup:
     compiles on a daemon thread can abort the interpreter.
     """
 
-    def __init__(self, jobs: list[tuple[str, Callable[[], Any]]]):
+    def __init__(self, jobs: list[tuple[str, Callable[[], Any]]], aside: list[tuple[str, Callable[[], Any]]] = ()):
         self.seconds: dict[str, float] = {}
-        self._thread = threading.Thread(target=self._work, args=(jobs,), name="warmup")
-        self._thread.start()
+        # ``aside``: jobs on a second thread, e.g. the first stage's, not to wait behind K-means
+        self._threads = [threading.Thread(target=self._work, args=(j,), name=name)
+                         for j, name in ((jobs, "warmup"), (aside, "warmup-aside")) if j]
+        for thread in self._threads:
+            thread.start()
 
     def _work(self, jobs) -> None:
         for name, job in jobs:
@@ -182,28 +186,35 @@ class Warmup:
             self.seconds[name] = time.perf_counter() - t0
 
     def join(self) -> dict[str, float]:
-        """Wait for the thread; seconds each job took (they overlapped the stages)."""
-        self._thread.join()
+        """Wait for the threads; seconds each job took (they overlapped the stages)."""
+        for thread in self._threads:
+            thread.join()
         return dict(self.seconds)
 
 
 def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_prototypes: bool = True) -> Warmup:
     """Start preparing a run's slow programs in the background; pass the result to :func:`run`.
 
-    Prepares K-means (the largest program; not when ``fit_prototypes`` is False, e.g.
-    when prototypes come from a checkpoint), loads the numba counting kernel when the run
-    may count with it, and prepares the information stage's programs.
+    Prepares the sensor's programs (the first stage's), K-means (the largest program; not
+    when ``fit_prototypes`` is False, e.g. when prototypes come from a checkpoint), loads the
+    numba counting kernel when the run may count with it, and prepares the information stage's
+    programs.
 
     Returns:
       A :class:`Warmup`; :func:`run` joins it at its end and reports its times.
     """
     layout = config.layout
+    k_struct = jax.eval_shape(jax.random.key, 0)  # only the keys' shape and dtype matter here (nothing compiled)
+
+    def sensor():  # the first stage's programs, beside K-means's
+        _init_sensor.prepare(k_struct, layout=layout)
+        _readout_tables.prepare(jax.eval_shape(functools.partial(init_sensor, layout=layout), k_struct), layout=layout)
+
     jobs = []
     if fit_prototypes:
-        k_kmeans = stage_keys(jax.random.key(0)).kmeans  # only its shape and dtype matter here
         samples = tuple(jax.ShapeDtypeStruct((len(rfs), config.kmeans_samples, layout.layer_dim(layer)), jnp.float32)
                         for layer, rfs in enumerate(layout.rfs_of_layer))
-        jobs.append(("kmeans", lambda: _fit.prepare(k_kmeans, samples, layout=layout, max_iter=config.kmeans_max_iter,
+        jobs.append(("kmeans", lambda: _fit.prepare(k_struct, samples, layout=layout, max_iter=config.kmeans_max_iter,
                                                     tol=config.kmeans_tol)))
     if options.devices == 1 and (options.counts_backend == "auto"
                                  or getattr(BACKENDS.get(str(options.counts_backend)), "needs_warmup", False)):
@@ -214,7 +225,7 @@ def warmup(config: ExperimentConfig, options: RunOptions = RunOptions(), *, fit_
     table = jax.ShapeDtypeStruct((table_rows(config, options), s, s), jnp.int32)
     jobs.append(("information", lambda: (_mutual_information.prepare(table, n_states=layout.rf_n_states),
                                          _block_statistics.prepare(table, n_states=layout.rf_n_states))))
-    return Warmup(jobs)
+    return Warmup(jobs, aside=[("sensor", sensor)])
 
 
 class Keys(NamedTuple):
@@ -247,7 +258,13 @@ def stage_keys(key: jax.Array) -> Keys:
     Under JAX's default (partitionable) threefry, a split's keys do not depend on how many
     are split off, so the first seven are those the run has always drawn with.
     """
-    return Keys(*jax.random.split(key, len(Keys._fields)))
+    return Keys(*_split_keys(key, n=len(Keys._fields)))
+
+
+@functools.partial(stage, static_argnames="n")
+def _split_keys(key: jax.Array, *, n: int) -> tuple[jax.Array, ...]:
+    """``jax.random.split(key, n)`` as n keys, one program (op by op, the split and its unstacking compiled 3)."""
+    return tuple(jax.random.split(key, n))
 
 
 class Setup(NamedTuple):
@@ -306,7 +323,8 @@ def _fit_prototypes(config: ExperimentConfig, keys: Keys, setup: Setup) -> tuple
     n_positions = int(np.prod(setup.his - setup.margin + 1, axis=1).min())
     check_distinct_samples(samples, layout, n_positions)  # on the host while K-means computes
     jax.block_until_ready(states)
-    log.info("k-means done (inertia per layer: %s)", [f"{float(jnp.sum(s.inertia)):.4g}" for s in states])
+    log.info("k-means done (inertia per layer: %s)", [f"{np.asarray(s.inertia).sum(dtype=np.float64):.4g}"
+                                                       for s in states])  # on the host: no op-by-op compile
     return tuple(s.centroids for s in states)
 
 

@@ -135,6 +135,28 @@ def test_sample_views_draws_what_sample_sensory_vectors_draws():
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
 
 
+@pytest.mark.parametrize("stacked", [True, False])
+def test_sample_views_gathers_the_pixels_that_numpy_indexing_reads(stacked, monkeypatch):
+    # Both paths (stacked on the device; one image at a time on the host) against a plain NumPy read.
+    from sensorimotor_jax import exploration
+
+    if not stacked:
+        monkeypatch.setattr(exploration, "_STACKED_BYTES", 0)
+    images = _squares(3)
+    readout = readout_tables(init_sensor(jax.random.key(1), LAYOUT), LAYOUT)
+    his = np.array([[25, 20], [18, 25], [25, 25]])
+    got = sample_views(jax.random.key(5), ImageStack(images), readout, n_samples=700, lo=6, hi=his)
+    env_index, pos = (np.asarray(x) for x in exploration._view_draws(jax.random.key(5), 3, jnp.asarray(his), n=700,
+                                                                      lo=6))
+    assert (pos <= his[env_index]).all() and (pos >= 6).all()
+    for g, r, c, a, b in zip(got, readout.rows, readout.cols, readout.alpha, readout.beta, strict=True):
+        r, c, a, b = (np.asarray(v) for v in (r, c, a, b))
+        e, pr, pc = env_index[None, :, None], pos[None, :, None, 0], pos[None, :, None, 1]
+        pix = images[e, pr + r[:, None, :], pc + c[:, None, :]]
+        want = a[:, None, :] * pix.astype(np.float32) + b[:, None, :]
+        np.testing.assert_allclose(np.asarray(g), want, rtol=1e-6, atol=1e-4)
+
+
 def test_a_smaller_n_environments_takes_a_seeded_sorted_sample_without_replacement():
     images = _squares(5)
     world = ImageStack(images)
@@ -267,3 +289,29 @@ def test_equal_generator_partials_share_their_programs_and_outside_ones_do_not(t
 
     d, e = (Generated(functools.partial(outside_world.make, size=40)) for _ in range(2))
     assert d.make_one != e.make_one
+
+
+def test_a_generated_world_paints_a_runs_images_once_while_they_are_alive(monkeypatch):
+    from sensorimotor_jax import worlds
+
+    painted = []
+    make = worlds._make_environments
+    monkeypatch.setattr(worlds, "_make_environments", lambda *a, **kw: painted.append(kw["n"]) or make(*a, **kw))
+    world = as_world(functools.partial(squares_environment, size=48))
+    key = jax.random.key(3)
+    first = explored_environments(_config(world, n_environments=2), key)  # as the app fingerprints them
+    again = as_world(functools.partial(squares_environment, size=48)).environments(
+        jax.random.split(key, 10)[1], 2)  # an equal world, the same key (as set_up draws it)
+    assert again is first and painted == [2]
+    want = np.stack([np.asarray(squares_environment(k, size=48)) for k in jax.random.split(jax.random.split(key, 10)[1],
+                                                                                            2)])
+    np.testing.assert_array_equal(np.stack([again.image(e) for e in range(2)]), want)
+    other = world.environments(jax.random.key(4), 2)  # another key, another n: painted
+    assert world.environments(jax.random.key(4), 3).n == 3 and painted == [2, 2, 3]
+    assert other.digest() != first.digest()
+    del first, again, other
+    world.environments(jax.random.key(3), 2)  # none alive: painted again
+    assert painted[-1] == 2 and len(painted) == 4
+    outside = as_world(lambda k: squares_environment(k, size=48))  # may read a file that changed: never reused
+    kept = outside.environments(jax.random.key(3), 2)
+    assert outside.environments(jax.random.key(3), 2) is not kept
