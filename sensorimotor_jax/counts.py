@@ -128,6 +128,13 @@ def _numba_kernel():
     return count_rows
 
 
+def _numba_mapped_kernel():
+    _numba_kernel()  # loads both kernels
+    from sensorimotor_jax._kernels.numba_counts import count_mapped
+
+    return count_mapped
+
+
 def _numba_available() -> bool:
     try:
         _numba_kernel()
@@ -613,6 +620,37 @@ class Counter:
         need = state.since_carry + jnp.minimum(total, _CARRY_LIMIT - 1) >= _CARRY_LIMIT  # no int32 overflow
         return jax.lax.cond(need, carry, lambda s: CountsState(*(jnp.asarray(v) for v in s)), state)
 
+    def update_mapped(
+        self, state: CountsState, states: np.ndarray, motor: np.ndarray, y: np.ndarray, x: np.ndarray,
+        weight: np.ndarray, shifts: np.ndarray, *, block: int,
+    ) -> CountsState:
+        """Add weighted saccades whose states are looked up in a state map (trusted input).
+
+        Saccade ``t`` (``weight[t]`` times) goes from position ``(y[t], x[t])`` to that plus
+        ``shifts[motor[t]]``, and ``states[p]`` holds every RF's state at position ``p``: the
+        same totals as :meth:`update` with ``pre = states[y, x]``, ``post`` the states at the
+        shifted positions and ``validate=False``, in batches of ``block`` rows. Consumes ``state``.
+
+        Args:
+          state: as :meth:`update`.
+          states: (PH, PW, A) integer states (e.g. :func:`~sensorimotor_jax.exploration.state_map`).
+          motor, y, x, weight: (T,) integers: saccade, pre-saccadic row and column, multiplicity
+            (every post-saccadic position inside the map).
+          shifts: (Q, 2) integer displacement of each saccade, in positions.
+          block: rows per batch (each batch's total weight below 2^30).
+
+        Returns:
+          The new :class:`CountsState`.
+        """
+        shifts = np.asarray(shifts)
+        for b in range(0, len(motor), block):
+            sl = slice(b, b + block)
+            m, yb, xb = motor[sl], y[sl], x[sl]
+            sh = shifts[m]
+            state = self.update(state, states[yb, xb], states[yb + sh[:, 0], xb + sh[:, 1]], m, weight=weight[sl],
+                                validate=False)
+        return state
+
     def total(self, state: CountsState) -> np.ndarray:
         """The exact totals as a (Q, S, S) int64 NumPy array."""
         total = host_array(state.low).astype(np.int64)
@@ -702,6 +740,27 @@ class NumbaCounter(Counter):
     def _zeros(self):
         _numba_kernel()  # load it now, e.g. while the device computes something else
         return super()._zeros()
+
+    def update_mapped(self, state, states, motor, y, x, weight, shifts, *, block):
+        # One fused kernel: the rows and columns are read from the map, never gathered (NOTES.md v17).
+        states = np.asarray(states)
+        if states.ndim != 3 or states.shape[2] != len(self.n_states):
+            raise ValueError(f"states must have shape (PH, PW, A) with A = {len(self.n_states)}; got {states.shape}.")
+        index = np.add(states, state_offsets(self.n_states), dtype=np.int32)
+        motor, y, x, weight = (np.ascontiguousarray(v, np.int32) for v in (motor, y, x, weight))
+        shifts = np.ascontiguousarray(shifts, np.int32)
+        kernel = _numba_mapped_kernel()
+        low = state.low if isinstance(state.low, np.ndarray) else np.array(state.low)
+        state = CountsState(low, state.high, state.since_carry)
+        for b in range(0, len(motor), block):
+            sl = slice(b, b + block)
+            total = total_weight(weight[sl])
+            if total >= _CARRY_LIMIT:
+                raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
+            state = self._carry_before(state, total, False)
+            kernel(index, y[sl], x[sl], motor[sl], weight[sl], shifts, state.low)
+            state = CountsState(state.low, state.high, np.asarray(int(state.since_carry) + total, np.int32))
+        return state
 
 
 @register_backend

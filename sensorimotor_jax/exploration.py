@@ -548,8 +548,14 @@ class _EnvironmentData:
             smap = state_map(world[None], jnp.int32(0), readout, centroids, layout=layout, block=block) \
                 if with_map else None
             uniform = uniform_view_map(world, size=layout.size_px) if envs.uniform_views else None
-            self._cache[e] = (place(jax.random.fold_in(key, e)), world, place(uniform), smap)
+            self._cache[e] = (place(_environment_key(key, np.int32(e))), world, place(uniform), smap)
         return self._cache[e]
+
+
+@stage
+def _environment_key(key: PRNGKeyArray, e: Int[Array, ""]) -> PRNGKeyArray:
+    """Environment ``e``'s exploration key, ``fold_in(key, e)`` (one program, not op by op)."""
+    return jax.random.fold_in(key, e)
 
 
 def _report_points(plan: Schedule, every: int | None):
@@ -635,29 +641,44 @@ def explore_mapped(
     data = _EnvironmentData(key, envs, readout, centroids, layout, plan.chunk_size, True, place)
     report = _report_points(plan, progress_every)
     shifts_px = np.asarray(shifts_px)
-    his = jnp.asarray(plan.hi, jnp.int32)
+    # Host scalars and rows, not device ones: no op-by-op program per chunk (nor its compile in a new process).
+    his = np.asarray(plan.hi, np.int32)
     state, n_uniform, n_views = progress.counts, progress.n_uniform, progress.n_views
     hist = None
     for e, c in plan.chunks((progress.env, progress.chunk)):
         env_key, _, uniform, smap = data(e)
         if hist is None:
-            hist = jnp.zeros((len(shifts_px), *uniform.shape), jnp.int32)
-        hist = saccade_histogram(env_key, hist, jnp.int32(c * plan.chunk_size), jnp.int32(plan.n_valid(c)), his[e],
+            hist = np.zeros((len(shifts_px), *uniform.shape), np.int32)
+        hist = saccade_histogram(env_key, hist, np.int32(c * plan.chunk_size), np.int32(plan.n_valid(c)), his[e],
                                  chunk_size=plan.chunk_size, lo=plan.lo)
         n_views += 2 * plan.n_valid(c)
         if not report(c):
             continue
         if c == plan.n_chunks - 1 and e + 1 < plan.n_environments:
             data(e + 1)  # the next map computes while this one is counted
-        pre, post, motor, weight, pos = histogram_transitions(hist, np.asarray(smap), shifts_px)
+        motor, pos, weight = _histogram_pairs(hist)
         hist = None
         u, sh = np.asarray(uniform), shifts_px[motor]
         n_uniform += int(np.sum(weight * (u[pos[:, 0], pos[:, 1]].astype(np.int64)
                                           + u[pos[:, 0] + sh[:, 0], pos[:, 1] + sh[:, 1]])))
-        for b in range(0, len(motor), plan.chunk_size):  # bounded memory on any kernel
-            sl = slice(b, b + plan.chunk_size)
-            state = sink.update(state, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
+        states = np.asarray(smap)
+        if hasattr(sink, "update_mapped"):  # the rows looked up by the kernel (a Counter)
+            state = sink.update_mapped(state, states, motor, pos[:, 0], pos[:, 1], weight, shifts_px,
+                                       block=plan.chunk_size)
+        else:
+            pre, post = states[pos[:, 0], pos[:, 1]], states[pos[:, 0] + sh[:, 0], pos[:, 1] + sh[:, 1]]
+            for b in range(0, len(motor), plan.chunk_size):  # bounded memory on any kernel
+                sl = slice(b, b + plan.chunk_size)
+                state = sink.update(state, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
         yield Progress(*_next_chunk(plan, e, c), state, n_uniform, n_views)
+
+
+def _histogram_pairs(hist) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nonzero cells of a (Q, ph, pw) tally: (T,) int32 saccades (increasing), (T, 2)
+    positions and (T,) int32 multiplicities, in :func:`histogram_transitions`' order."""
+    hist = np.asarray(hist)
+    motor, y, x = np.nonzero(hist)
+    return motor.astype(np.int32), np.stack([y, x], axis=1), hist[motor, y, x].astype(np.int32)
 
 
 def _next_chunk(plan: Schedule, e: int, c: int) -> tuple[int, int]:
