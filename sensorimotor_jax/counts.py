@@ -128,13 +128,6 @@ def _numba_kernel():
     return count_rows
 
 
-def _numba_mapped_kernel():
-    _numba_kernel()  # loads both kernels
-    from sensorimotor_jax._kernels.numba_counts import count_mapped
-
-    return count_mapped
-
-
 def _numba_available() -> bool:
     try:
         _numba_kernel()
@@ -742,23 +735,30 @@ class NumbaCounter(Counter):
         return super()._zeros()
 
     def update_mapped(self, state, states, motor, y, x, weight, shifts, *, block):
-        # One fused kernel: the rows and columns are read from the map, never gathered (NOTES.md v17).
+        # The map's global indices once, then each batch's rows taken from it into two reused
+        # buffers: no (T, A) pre/post gathers, no offsets added per batch (NOTES.md v17).
         states = np.asarray(states)
         if states.ndim != 3 or states.shape[2] != len(self.n_states):
             raise ValueError(f"states must have shape (PH, PW, A) with A = {len(self.n_states)}; got {states.shape}.")
-        index = np.add(states, state_offsets(self.n_states), dtype=np.int32)
-        motor, y, x, weight = (np.ascontiguousarray(v, np.int32) for v in (motor, y, x, weight))
-        shifts = np.ascontiguousarray(shifts, np.int32)
-        kernel = _numba_mapped_kernel()
+        ph, pw, n_rf = states.shape
+        index = np.add(states, state_offsets(self.n_states), dtype=np.int32).reshape(ph * pw, n_rf)
+        motor, weight = np.ascontiguousarray(motor, np.int32), np.ascontiguousarray(weight, np.int32)
+        y, x, sh = np.asarray(y, np.int64), np.asarray(x, np.int64), np.asarray(shifts, np.int64)[motor]
+        src, dst = y * pw + x, (y + sh[:, 0]) * pw + (x + sh[:, 1])
+        step = min(len(motor), block)
+        rows, cols = np.empty((step, n_rf), np.int32), np.empty((step, n_rf), np.int32)
+        kernel = _numba_kernel()
         low = state.low if isinstance(state.low, np.ndarray) else np.array(state.low)
         state = CountsState(low, state.high, state.since_carry)
-        for b in range(0, len(motor), block):
-            sl = slice(b, b + block)
-            total = total_weight(weight[sl])
+        for b in range(0, len(motor), step):
+            n = min(step, len(motor) - b)
+            total = total_weight(weight[b : b + n])
             if total >= _CARRY_LIMIT:
                 raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
             state = self._carry_before(state, total, False)
-            kernel(index, y[sl], x[sl], motor[sl], weight[sl], shifts, state.low)
+            np.take(index, src[b : b + n], axis=0, out=rows[:n])
+            np.take(index, dst[b : b + n], axis=0, out=cols[:n])
+            kernel(rows[:n], cols[:n], motor[b : b + n], weight[b : b + n], state.low)
             state = CountsState(state.low, state.high, np.asarray(int(state.since_carry) + total, np.int32))
         return state
 

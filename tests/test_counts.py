@@ -714,3 +714,48 @@ def test_a_fresh_host_state_is_not_resident_until_counted():
     grown = _resident_mib() - before
     assert state.high.shape == (2, s, s) and not state.high.any()
     assert grown < 32, f"a fresh state made {grown:.0f} MiB resident"
+
+
+# --------------------------------------------------------------------- state-map lookups
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_update_mapped_counts_the_map_lookups(rng, backend):
+    """update_mapped (rows looked up in a state map, in batches) against a float64-free loop over
+    the saccades: each (motor, y, x, weight) row adds weight to every (pre a, post b) cell."""
+    n_states, q, ph, pw = (3, 5, 2), 4, 7, 6
+    states = np.stack([rng.integers(0, n, (ph, pw)) for n in n_states], axis=-1).astype(np.int16)
+    shifts = np.array([[0, 1], [1, 0], [-1, -1], [2, -2]], np.int32)
+    t = 40
+    motor = rng.integers(0, q, t).astype(np.int32)
+    y = np.array([rng.integers(max(0, -shifts[m, 0]), ph - max(0, shifts[m, 0])) for m in motor])
+    x = np.array([rng.integers(max(0, -shifts[m, 1]), pw - max(0, shifts[m, 1])) for m in motor])
+    weight = rng.integers(1, 9, t).astype(np.int32)
+    off = np.concatenate([[0], np.cumsum(n_states)[:-1]])
+    s = sum(n_states)
+    want = np.zeros((q, s, s), np.int64)
+    for m, yy, xx, w in zip(motor, y, x, weight, strict=True):
+        pre, post = states[yy, xx], states[yy + shifts[m, 0], xx + shifts[m, 1]]
+        for a in range(len(n_states)):
+            for b in range(len(n_states)):
+                want[m, off[a] + pre[a], off[b] + post[b]] += w
+    c = counter(n_states, q, backend=backend)
+    state = c.update_mapped(c.init(), states, motor, y, x, weight, shifts, block=7)  # a ragged last batch
+    np.testing.assert_array_equal(c.total(state), want)
+    # On top of earlier totals.
+    again = c.update_mapped(state, states, motor, y, x, weight, shifts, block=t)
+    np.testing.assert_array_equal(c.total(again), 2 * want)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_update_mapped_carries_before_a_low_word_would_wrap(backend):
+    """A cell at 2^31 - 3 in the low words with the carry budget spent: update_mapped carries into
+    the high words before adding (the exact total, not a wrapped int32)."""
+    c = counter((2,), 1, backend=backend)
+    low = np.zeros((1, 2, 2), np.int32)
+    low[0, 1, 0] = 2**31 - 3
+    xp = np if backend == "numba" else jnp
+    state = CountsState(xp.asarray(low), xp.zeros((1, 2, 2), np.int32), xp.asarray(2**30 - 1, np.int32))
+    states = np.array([[[1], [0]]], np.int16)  # (1, 2, 1): state 1 at x = 0, state 0 at x = 1
+    one = np.zeros(1, np.int32)
+    state = c.update_mapped(state, states, one, one, one, np.array([10], np.int32), np.array([[0, 1]]), block=1)
+    total = c.total(state)
+    assert total[0, 1, 0] == 2**31 - 3 + 10 and total.sum() == 2**31 - 3 + 10

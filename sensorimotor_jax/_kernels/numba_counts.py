@@ -46,54 +46,8 @@ def count_rows(rows, cols, motor, weight, out):
     return out
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
-def count_mapped(index, y, x, motor, weight, shifts, out):
-    """out[motor[t], index[y, x, a], index[y + dy, x + dx, b]] += weight[t] for all t, a, b,
-    in place, with (dy, dx) = shifts[motor[t]]: :func:`count_rows` with its rows and columns
-    looked up in a map of global state indices instead of gathered first.
-
-    Threads and tiles as :func:`count_rows`. A saccade whose motor is not in [0, Q) (shifts'
-    rows) or whose pre- or post-saccadic position is outside the map counts nothing, and an
-    index outside ``out`` skips that write, as in :func:`count_rows`.
-
-    Args:
-      index: (PH, PW, A) int32 global state (state + offset of its RF) of every RF at every position.
-      y, x: (T,) int32 pre-saccadic positions; motor: (T,) int32 saccades; weight: (T,) int32.
-      shifts: (Q', 2) int32 displacement of each saccade, in map cells.
-      out: (Q, S, S) int32 accumulator, updated in place.
-    """
-    t_len = y.shape[0]
-    n_y, n_x, n_rf = index.shape
-    n_q, n_row, n_col = out.shape
-    n_shift = shifts.shape[0]
-    for start in range(0, t_len, TILE):
-        stop = min(start + TILE, t_len)
-        for a in numba.prange(n_rf):
-            for t in range(start, stop):
-                m = np.uint32(motor[t])
-                if m >= n_q or m >= n_shift:
-                    continue
-                y0, x0 = np.uint32(y[t]), np.uint32(x[t])
-                y1, x1 = np.uint32(y[t] + shifts[m, 0]), np.uint32(x[t] + shifts[m, 1])
-                if y0 >= n_y or x0 >= n_x or y1 >= n_y or x1 >= n_x:
-                    continue
-                r = np.uint32(index[y0, x0, a])
-                if r >= n_row:
-                    continue
-                w = weight[t]
-                slab = out[m, r]
-                cols = index[y1, x1]
-                for b in range(n_rf):
-                    c = np.uint32(cols[b])
-                    if c < n_col:
-                        slab[c] += w
-    return out
-
-
 def _warmup():
-    """One call of each kernel on a single saccade, which loads (or compiles) them."""
+    """One call on a single saccade, which loads (or compiles) the kernel."""
     out = np.zeros((1, 2, 2), np.int32)
     one = np.zeros((1, 1), np.int32)
     count_rows(one, one, np.zeros(1, np.int32), np.ones(1, np.int32), out)
-    count_mapped(np.zeros((1, 1, 1), np.int32), np.zeros(1, np.int32), np.zeros(1, np.int32), np.zeros(1, np.int32),
-                 np.ones(1, np.int32), np.zeros((1, 2), np.int32), out)
