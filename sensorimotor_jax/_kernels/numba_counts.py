@@ -22,7 +22,7 @@ def count_rows(rows, cols, motor, weight, out):
     wraparound.
 
     Args:
-      rows, cols: (T, A) int32 global state indices (state + offset of its RF).
+      rows, cols: (T, A) int32 (or uint16) global state indices (state + offset of its RF).
       motor: (T,) int32 saccade indices.
       weight: (T,) int32 times each transition is counted (ones for plain counts).
       out: (Q, S, S) int32 accumulator, updated in place.
@@ -47,7 +47,9 @@ def count_rows(rows, cols, motor, weight, out):
 
 
 def _warmup():
-    """One call on a single saccade, which loads (or compiles) the kernel."""
+    """One call on a single saccade per index dtype (int32; uint16, the state maps'), which
+    loads (or compiles) the kernel."""
     out = np.zeros((1, 2, 2), np.int32)
-    one = np.zeros((1, 1), np.int32)
-    count_rows(one, one, np.zeros(1, np.int32), np.ones(1, np.int32), out)
+    for dtype in (np.int32, np.uint16):
+        one = np.zeros((1, 1), dtype)
+        count_rows(one, one, np.zeros(1, np.int32), np.ones(1, np.int32), out)
