@@ -95,3 +95,16 @@ def _variants(ctx: Context, timer: StageTimer, pre, post, motor, *, realistic: b
     timer.row(f"  {tag} numba count_rows kernel alone, per 1e6", k, base, per=per, baseline=bname,
               checks={"exact": bool(np.array_equal(k["out"], ref)),
                       "ns_per_increment_per_core": k["steady_s"] / (t * 49 * 49) * 1e9 * os.cpu_count()})
+
+    # As Counter.update_mapped feeds it (the pipeline's state-map path): rows in increasing motor
+    # order (a tally's nonzero cells) and uint16 indices (every one below 2^16 here).
+    order = np.argsort(motor, kind="stable")
+    rows_u, cols_u, motor_s = rows_i[order].astype(np.uint16), cols_i[order].astype(np.uint16), motor[order]
+
+    def kernel_mapped():
+        return count_rows(rows_u, cols_u, motor_s, ones, np.zeros((q, s_tot, s_tot), np.int32))
+
+    k = timer.one(kernel_mapped, repeats=s.heavy_repeats)
+    timer.row(f"  {tag} numba count_rows kernel, uint16 indices in motor order (as update_mapped), per 1e6", k, base,
+              per=per, baseline=bname, checks={"exact": bool(np.array_equal(k["out"], ref))},
+              target={**TARGETS["counts"], "steady_max_s": 1.2}, note="issue 23's counting goal: <= 1.2 s per 1e6")
