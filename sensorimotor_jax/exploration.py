@@ -446,13 +446,10 @@ def histogram_transitions(
       (T,) int32 multiplicities and (T, 2) pre-saccadic positions, T = the number of
       nonzero cells of ``hist``.
     """
-    hist = np.asarray(hist)
-    motor, y, x = np.nonzero(hist)
-    weight = hist[motor, y, x].astype(np.int32)
+    motor, pos, weight = _histogram_pairs(hist)
     shifts = np.asarray(shifts_px)
-    pre = states[y, x]
-    post = states[y + shifts[motor, 0], x + shifts[motor, 1]]
-    return pre, post, motor.astype(np.int32), weight, np.stack([y, x], axis=1)
+    y, x = pos[:, 0], pos[:, 1]
+    return states[y, x], states[y + shifts[motor, 0], x + shifts[motor, 1]], motor, weight, pos
 
 
 def _replicate_on(mesh) -> Callable:
@@ -633,8 +630,10 @@ def explore_mapped(
 
     The chunks only tally their (saccade, position) pairs (:func:`saccade_histogram`);
     at each report point the distinct pairs are counted with their multiplicities
-    (:func:`histogram_transitions`), in pieces of ``chunk_size`` rows. Same arguments and
-    reports as :func:`explore_sensed`, and the same counts.
+    (:func:`histogram_transitions`), in pieces of ``chunk_size`` rows: by the sink's
+    ``update_mapped`` when it has one (:meth:`~sensorimotor_jax.counts.Counter.update_mapped`,
+    the rows looked up in the map), else by its ``update``. Same arguments and reports as
+    :func:`explore_sensed`, and the same counts.
     """
     place = _replicate_on(getattr(sink, "mesh", None))
     readout, centroids = place((readout, centroids))
