@@ -613,6 +613,37 @@ class Counter:
         need = state.since_carry + jnp.minimum(total, _CARRY_LIMIT - 1) >= _CARRY_LIMIT  # no int32 overflow
         return jax.lax.cond(need, carry, lambda s: CountsState(*(jnp.asarray(v) for v in s)), state)
 
+    def update_mapped(
+        self, state: CountsState, states: np.ndarray, motor: np.ndarray, y: np.ndarray, x: np.ndarray,
+        weight: np.ndarray, shifts: np.ndarray, *, block: int,
+    ) -> CountsState:
+        """Add weighted saccades whose states are looked up in a state map (trusted input).
+
+        Saccade ``t`` (``weight[t]`` times) goes from position ``(y[t], x[t])`` to that plus
+        ``shifts[motor[t]]``, and ``states[p]`` holds every RF's state at position ``p``: the
+        same totals as :meth:`update` with ``pre = states[y, x]``, ``post`` the states at the
+        shifted positions and ``validate=False``, in batches of ``block`` rows. Consumes ``state``.
+
+        Args:
+          state: as :meth:`update`.
+          states: (PH, PW, A) integer states (e.g. :func:`~sensorimotor_jax.exploration.state_map`).
+          motor, y, x, weight: (T,) integers: saccade, pre-saccadic row and column, multiplicity
+            (every post-saccadic position inside the map).
+          shifts: (Q, 2) integer displacement of each saccade, in positions.
+          block: rows per batch (each batch's total weight below 2^30).
+
+        Returns:
+          The new :class:`CountsState`.
+        """
+        shifts = np.asarray(shifts)
+        for b in range(0, len(motor), block):
+            sl = slice(b, b + block)
+            m, yb, xb = motor[sl], y[sl], x[sl]
+            sh = shifts[m]
+            state = self.update(state, states[yb, xb], states[yb + sh[:, 0], xb + sh[:, 1]], m, weight=weight[sl],
+                                validate=False)
+        return state
+
     def total(self, state: CountsState) -> np.ndarray:
         """The exact totals as a (Q, S, S) int64 NumPy array."""
         total = host_array(state.low).astype(np.int64)
@@ -702,6 +733,37 @@ class NumbaCounter(Counter):
     def _zeros(self):
         _numba_kernel()  # load it now, e.g. while the device computes something else
         return super()._zeros()
+
+    def update_mapped(self, state, states, motor, y, x, weight, shifts, *, block):
+        # The map's global indices once, then each batch's rows taken from it into two reused
+        # buffers: no (T, A) pre/post gathers, no offsets added per batch (NOTES.md v17).
+        states = np.asarray(states)
+        if states.ndim != 3 or states.shape[2] != len(self.n_states):
+            raise ValueError(f"states must have shape (PH, PW, A) with A = {len(self.n_states)}; got {states.shape}.")
+        ph, pw, n_rf = states.shape
+        off = state_offsets(self.n_states)
+        # uint16 indices where every one fits: half the bytes the kernel streams (~10% faster).
+        narrow = states.size and int(states.min()) >= 0 and int(states.max()) + int(off[-1]) < 2**16
+        index = np.add(states, off, dtype=np.uint16 if narrow else np.int32, casting="unsafe").reshape(ph * pw, n_rf)
+        motor, weight = np.ascontiguousarray(motor, np.int32), np.ascontiguousarray(weight, np.int32)
+        y, x, sh = np.asarray(y, np.int64), np.asarray(x, np.int64), np.asarray(shifts, np.int64)[motor]
+        src, dst = y * pw + x, (y + sh[:, 0]) * pw + (x + sh[:, 1])
+        step = min(len(motor), block)
+        rows, cols = np.empty((step, n_rf), index.dtype), np.empty((step, n_rf), index.dtype)
+        kernel = _numba_kernel()
+        low = state.low if isinstance(state.low, np.ndarray) else np.array(state.low)
+        state = CountsState(low, state.high, state.since_carry)
+        for b in range(0, len(motor), step):
+            n = min(step, len(motor) - b)
+            total = total_weight(weight[b : b + n])
+            if total >= _CARRY_LIMIT:
+                raise ValueError(f"at most 2^30 - 1 transitions (total weight) per update; got {total}.")
+            state = self._carry_before(state, total, False)
+            np.take(index, src[b : b + n], axis=0, out=rows[:n])
+            np.take(index, dst[b : b + n], axis=0, out=cols[:n])
+            kernel(rows[:n], cols[:n], motor[b : b + n], weight[b : b + n], state.low)
+            state = CountsState(state.low, state.high, np.asarray(int(state.since_carry) + total, np.int32))
+        return state
 
 
 @register_backend
