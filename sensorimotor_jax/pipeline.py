@@ -237,8 +237,43 @@ class Keys(NamedTuple):
 
 
 def host_seed(key: jax.Array) -> int:
-    """A NumPy seed (an int in [0, 2^32)) drawn from ``key``, for the stages that draw on the host."""
-    return int(jax.random.bits(key, dtype=jnp.uint32))
+    """A NumPy seed (an int in [0, 2^32)) drawn from ``key``, for the stages that draw on the host.
+
+    ``int(jax.random.bits(key, dtype=jnp.uint32))``; for a threefry key (JAX's default) it is
+    hashed on the host (:func:`_threefry2x32`), without the five tiny programs JAX compiles for it.
+    """
+    data = _threefry_key_data(key)
+    if data is None:
+        return int(jax.random.bits(key, dtype=jnp.uint32))
+    x0, x1 = _threefry2x32(int(data[0]), int(data[1]), 0, 0)
+    return x0 ^ x1  # the partitionable bits of shape (): counter 0, both words xor-ed
+
+
+def _threefry_key_data(key) -> np.ndarray | None:
+    """The (2,) uint32 data of a concrete threefry key (typed or raw), or None for anything else."""
+    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable:
+        return None
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != () or str(jax.random.key_impl(key)) != "threefry2x32":
+            return None
+        key = jax.random.key_data(key)
+    elif jax.config.jax_default_prng_impl != "threefry2x32":
+        return None
+    data = np.asarray(key)
+    return data if data.shape == (2,) and data.dtype == np.uint32 else None
+
+
+def _threefry2x32(k0: int, k1: int, x0: int, x1: int) -> tuple[int, int]:
+    """The Threefry-2x32 hash of the counter words (x0, x1) under the key (k0, k1), as JAX computes it."""
+    mask, rotations = 0xFFFFFFFF, ((13, 15, 26, 6), (17, 29, 16, 24))
+    ks = (k0, k1, k0 ^ k1 ^ 0x1BD11BDA)
+    x0, x1 = (x0 + ks[0]) & mask, (x1 + ks[1]) & mask
+    for i in range(5):
+        for r in rotations[i % 2]:
+            x0 = (x0 + x1) & mask
+            x1 = (((x1 << r) | (x1 >> (32 - r))) & mask) ^ x0
+        x0, x1 = (x0 + ks[(i + 1) % 3]) & mask, (x1 + ks[(i + 2) % 3] + i + 1) & mask
+    return x0, x1
 
 
 def stage_keys(key: jax.Array) -> Keys:

@@ -70,3 +70,19 @@ def test_sequential_search_extra_environments_are_not_the_training_ones():
     for k in env_keys:
         image = np.asarray(world.search_image(k))
         assert not any(np.array_equal(image, t) for t in train)
+
+
+def test_host_seed_is_jax_random_bits_of_the_key():
+    """The host-side threefry gives the seed JAX's own bits do, for typed and raw keys, and keys
+    JAX cannot hash on the host (another implementation) still go through jax.random.bits."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(7)
+    typed = list(jax.random.split(jax.random.key(int(rng.integers(2**31))), 40))
+    raw = [jax.random.PRNGKey(int(s)) for s in rng.integers(0, 2**31, 10)]
+    raw += [jnp.asarray(rng.integers(0, 2**32, 2, dtype=np.uint64).astype(np.uint32)) for _ in range(10)]
+    for key in typed + raw:
+        assert pipeline.host_seed(key) == int(jax.random.bits(key, dtype=jnp.uint32))
+    assert pipeline._threefry_key_data(jax.random.key(3, impl="rbg")) is None
+    rbg = jax.random.key(3, impl="rbg")
+    assert pipeline.host_seed(rbg) == int(jax.random.bits(rbg, dtype=jnp.uint32))
