@@ -256,7 +256,8 @@ def embed_distance(
     knots = np.quantile(pairs, np.linspace(0.0, 1.0, int(n_knots) + 1))
     knots[0] = 0.0
     knots = np.maximum.accumulate(knots)
-    args = (jnp.asarray(pairs, jnp.float32), jnp.asarray(i), jnp.asarray(j), jnp.asarray(knots, jnp.float32))
+    # NumPy in, cast on the host: jnp.asarray of a host array (or a device cast) is a tiny program of its own.
+    args = (pairs.astype(np.float32), i.astype(np.int32), j.astype(np.int32), knots.astype(np.float32))
     fit = functools.partial(_stress_fit, steps=int(steps), learning_rate=float(learning_rate), n_knots=int(n_knots))
 
     starts = {}
@@ -266,9 +267,9 @@ def embed_distance(
         starts["isomap"] = _unit_rms(classical_mds(isomap_distance(d, min(int(n_neighbors), n - 1))))
     if init in ("auto", "mds"):
         starts["mds"] = _unit_rms(classical_mds(d))
-    scored = {name: float(fit(*args, jnp.asarray(x, jnp.float32), move=False)[2]) for name, x in starts.items()}
+    scored = {name: float(fit(*args, x.astype(np.float32), move=False)[2]) for name, x in starts.items()}
     chosen = min(scored, key=lambda k: (scored[k], k != "isomap"))
-    x, _, s2 = fit(*args, jnp.asarray(starts[chosen], jnp.float32), move=True)
+    x, _, s2 = fit(*args, starts[chosen].astype(np.float32), move=True)
     stress, initial = float(np.sqrt(max(float(s2), 0.0))), float(np.sqrt(max(scored[chosen], 0.0)))
     return ContinuityMap(_unit_rms(np.asarray(x, np.float64)), starts[chosen], stress, initial, stress < initial,
                          chosen, d)
