@@ -151,7 +151,9 @@ def predictive_block(
       n_states: A ints.
 
     Returns:
-      (N^a, N^b) float32; rows never observed hold 1 / N^b.
+      (N^a, N^b) float32; rows never observed hold 1 / N^b. For host counts (a NumPy array, or a
+      streamed table's blocks) a NumPy array with the same values, computed on the host: each
+      block shape would otherwise be its own few device programs.
     """
     n_states = _check_shape(counts, n_states)
     traced_q = isinstance(q, jax.core.Tracer)
@@ -163,6 +165,14 @@ def predictive_block(
     off = np.concatenate([[0], np.cumsum(n_states)])
     block = counts[q, off[a] : off[a + 1], off[b] : off[b + 1]]
     check_count_values(block[None], (0 if traced_q else int(q), int(off[a]), int(off[b])))
+    if isinstance(block, np.ndarray) and block.size and block.sum(axis=1, dtype=np.float64).max() < 2**24:
+        # Whole numbers whose row sums stay below 2^24: every float32 partial sum is exact in any order.
+        # XLA divides by a broadcast row as it multiplies by the row's reciprocal (a row that needs no
+        # broadcast, N^b = 1, it divides by); so does this, bit for bit.
+        block = block.astype(np.float32)
+        row = np.maximum(block.sum(axis=1, keepdims=True), np.float32(1.0))
+        p = block / row if block.shape[1] == 1 else block * (np.float32(1.0) / row)
+        return np.where(block.sum(axis=1, keepdims=True) > 0, p, np.float32(1.0 / n_states[b]))
     block = block.astype(jnp.float32)
     row = jnp.sum(block, axis=1, keepdims=True)
     return jnp.where(row > 0, block / jnp.maximum(row, 1.0), 1.0 / n_states[b])

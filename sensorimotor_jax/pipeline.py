@@ -477,7 +477,8 @@ def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, c
     search_env = np.asarray(as_world(config.environment).search_image(keys.search_env))
     hi = position_bounds(search_env.shape, layout, setup.margin, ["the search image"])[0]
     policy = search_policy(mi, counts, layout, setup.saccades)
-    trials = _run_search(keys.search, jnp.asarray(search_env), setup.readout, centroids, jnp.asarray(setup.shifts),
+    env, shifts = jax.device_put((search_env, setup.shifts))  # jnp.asarray compiles a program per host array
+    trials = _run_search(keys.search, env, setup.readout, centroids, shifts,
                          policy, layout=layout, n_trials=config.search_trials, lo=setup.margin,
                          hi=int(hi[0]) if hi[0] == hi[1] else (int(hi[0]), int(hi[1])),
                          max_saccades=config.search_max_saccades)

@@ -126,7 +126,8 @@ def search_policy(
     for c, (a, q) in enumerate(zip(candidates, saccade)):
         block = predictive_block(counts, int(q), int(a), fovea, n_states=layout.rf_n_states)
         prob[c, : block.shape[0]] = np.asarray(block)
-    return SearchPolicy(jnp.asarray(candidates, jnp.int32), jnp.asarray(saccade, jnp.int32), jnp.asarray(prob))
+    # device_put, not jnp.asarray: that compiles a tiny program per host array.
+    return SearchPolicy(*jax.device_put((candidates.astype(np.int32), saccade.astype(np.int32), prob)))
 
 
 @functools.partial(stage, static_argnames=("layout", "n_trials", "lo", "hi", "max_saccades"))

@@ -300,6 +300,29 @@ def test_predictive_block_equals_slice(rng):
 
 
 # --------------------------------------------------------------------- invalid counts
+def test_predictive_block_of_host_counts_is_the_device_programs_bit_for_bit(rng):
+    """Host counts are read on the host (a NumPy array, no device program per block shape) with the
+    device program's values bit for bit: skewed counts, never-seen rows, float and int tables; row
+    sums past 2^24 (where float32 sums round by order) keep the device program."""
+    device_block = jax.jit(predictive_block, static_argnums=(1, 2, 3), static_argnames="n_states")  # one program each
+    for trial, n_states in enumerate([(1, 7, 23), tuple(int(v) for v in rng.integers(2, 40, 3))]):
+        s = sum(n_states)
+        counts = rng.integers(0, int(10 ** rng.integers(2, 6)), (2, s, s)) * (rng.random((2, s, s)) < 0.6)
+        counts[:, 1 : 1 + n_states[1] // 2] = 0  # rows never seen
+        host = counts.astype(np.float32) if trial % 2 else counts
+        for q in (trial,):
+            for a in range(3):
+                for b in range(3):
+                    got = predictive_block(host, q, a, b, n_states=n_states)
+                    want = np.asarray(device_block(jnp.asarray(host), q, a, b, n_states=n_states))
+                    assert isinstance(got, np.ndarray) and got.dtype == np.float32
+                    np.testing.assert_array_equal(got, want)
+    big = np.full((1, 4, 4), 2**23, np.int64)  # row sums of 2^24
+    out = predictive_block(big, 0, 0, 0, n_states=(4,))
+    assert isinstance(out, jax.Array)
+    np.testing.assert_array_equal(np.asarray(out), np.full((4, 4), 0.25, np.float32))
+
+
 def _valid_counts(rng):
     n_states, q = (2, 3), 2
     return counts_from_transitions(*dependent_transitions(rng, 200, n_states, q), n_states, q), n_states
