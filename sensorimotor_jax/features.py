@@ -40,7 +40,7 @@ import numpy as np
 from sensorimotor_jax._checks import check_memory, is_integer, is_real
 from sensorimotor_jax.metrics import feature_group_metrics, feature_match_metrics
 from sensorimotor_jax.retina import DIRECTIONS, RetinaLayout, coupled_targets
-from sensorimotor_jax.sensor import Sensor, decode_vector
+from sensorimotor_jax.sensor import Sensor
 from sensorimotor_jax.streaming import BlockRequest, count_table
 from sensorimotor_jax.union_find import components
 
@@ -146,14 +146,28 @@ def decoded_patches(prototypes, sensor: Sensor, layout: RetinaLayout) -> tuple[n
         if not np.isfinite(p).all():
             raise ValueError(f"prototypes[{layer}] holds NaN or infinite values; pass the K-means centres.")
     protos = [p.astype(np.float64) for p in protos]
-    # decode_vector indexes the sensor with Python ints: NumPy copies avoid a device slice per RF.
-    host = Sensor(np.asarray(sensor.alpha), np.asarray(sensor.beta), tuple(np.asarray(p) for p in sensor.perm))
+    alpha, beta = np.asarray(sensor.alpha, np.float64), np.asarray(sensor.beta, np.float64)
+    perms = [np.asarray(p) for p in sensor.perm]
     out = []
     for rf in range(layout.n_rf):
         layer = int(layout.layer_of_rf[rf])
         pos = int(np.searchsorted(layout.rfs_of_layer[layer], rf))
-        out.append(np.stack([decode_vector(host, layout, rf, v) for v in protos[layer][pos]]))
+        out.append(_decode_rf(alpha, beta, perms[layer][pos], layout, layer, pos, protos[layer][pos]))
     return tuple(out)
+
+
+def _decode_rf(alpha, beta, perm, layout: RetinaLayout, layer: int, pos: int, vectors: np.ndarray,
+               min_abs_alpha: float = 0.05) -> np.ndarray:
+    """(N, rf_size, rf_size): :func:`~sensorimotor_jax.sensor.decode_vector` of each of one RF's (N, d)
+    float64 ``vectors`` at once, the same elementwise arithmetic (so the same values)."""
+    px = layout.sample_pixels(layer)[pos][perm]  # (d, 2) retina pixels in vector order
+    a, b = alpha[px[:, 0], px[:, 1]], beta[px[:, 0], px[:, 1]]
+    safe = np.where(np.abs(a) < min_abs_alpha, np.copysign(min_abs_alpha, a), a)
+    raw = np.empty(vectors.shape, np.float64)
+    raw[:, perm] = np.clip((vectors - b) / safe, 0.0, 255.0)
+    k = layout.decimation[layer]
+    side = layout.rf_size // k
+    return raw.reshape(-1, side, side).repeat(k, axis=1).repeat(k, axis=2)  # np.kron with ones((k, k))
 
 
 def reduce_patches(patches: np.ndarray, k: int, how: str = "sample") -> np.ndarray:

@@ -124,6 +124,24 @@ def test_decoded_patches_invert_the_encoding(rng):
         np.testing.assert_allclose(patches[rf], want, atol=1e-6)
 
 
+def test_decoded_patches_are_decode_vector_of_each_prototype(rng):
+    """The per-RF decoding is sensor.decode_vector's, bit for bit, on prototypes far outside the
+    sensor's range (clipped) and alphas near 0 (the min_abs_alpha guard)."""
+    from sensorimotor_jax.sensor import decode_vector
+
+    layout = RetinaLayout(grid=5, rf_size=4, decimation=(1, 2, 4), n_states=(5, 4, 3))
+    sensor = _sensor(layout, rng)
+    sensor = sensor._replace(alpha=np.where(rng.random(np.shape(sensor.alpha)) < 0.2, 0.01, sensor.alpha))
+    protos = tuple(rng.normal(0, 300, (len(rfs), layout.n_states[layer], layout.layer_dim(layer)))
+                   for layer, rfs in enumerate(layout.rfs_of_layer))
+    patches = decoded_patches(protos, sensor, layout)
+    for rf in range(layout.n_rf):
+        layer = int(layout.layer_of_rf[rf])
+        pos = int(np.searchsorted(layout.rfs_of_layer[layer], rf))
+        want = np.stack([decode_vector(sensor, layout, rf, v) for v in protos[layer][pos]])
+        np.testing.assert_array_equal(patches[rf], want)
+
+
 def test_reduce_patches_sample_and_mean_by_hand():
     x = np.arange(16.0).reshape(4, 4)
     np.testing.assert_array_equal(reduce_patches(x, 2, "sample"), [[0, 2], [8, 10]])
