@@ -73,13 +73,21 @@ def information_distance(stay_counts, n_states: Sequence[int]) -> np.ndarray:
         raise ValueError(f"stay_counts must have shape (S, S) with S = sum(n_states) = {s}; got {c.shape}.")
     if c.dtype.kind not in "iuf":
         raise ValueError(f"stay_counts must be an integer or float array of counts; got dtype {c.dtype}.")
+    whole = c.dtype.kind in "iu"
     c = c.astype(np.float64)
     if not (np.isfinite(c).all() and (c >= 0).all()):
         raise ValueError("stay_counts must be finite and >= 0 (joint counts of simultaneous states).")
     member = (np.repeat(np.arange(len(sizes)), sizes)[:, None] == np.arange(len(sizes))[None, :]).astype(np.float64)
-    total = member.T @ c @ member  # (A, A): N of each block
-    row = c @ member  # (S, A): row sums of block (a(i), b)
-    col = member.T @ c  # (A, S): column sums of block (a, b(j))
+    if whole and c.sum() < 2**53:
+        # Sums of whole numbers below 2^53 are exact in any order: the products with member, without BLAS
+        # (whose threads, on a busy machine, cost more than the sums).
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        row, col = np.add.reduceat(c, starts, axis=1), np.add.reduceat(c, starts, axis=0)
+        total = np.add.reduceat(row, starts, axis=0)
+    else:
+        total = member.T @ c @ member  # (A, A): N of each block
+        row = c @ member  # (S, A): row sums of block (a(i), b)
+        col = member.T @ c  # (A, S): column sums of block (a, b(j))
     log_n = np.log(np.where(total > 0, total, 1.0))
     safe = np.where(total > 0, total, 1.0)
     h_ab = log_n - (member.T @ _xlogx(c) @ member) / safe

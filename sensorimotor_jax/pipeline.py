@@ -442,14 +442,44 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroi
     state = stay.init()
     motor = np.zeros(config.n_fixations, np.int32)
     shape = tuple(int(v) for v in setup.envs.shapes.max(axis=0))  # one program for every image
-    for e in range(config.n_environments):
+
+    def fixations(e):  # dispatched, not waited for; device_put: jnp.asarray compiles a program per host array
         image = np.zeros(shape, np.uint8)
         image[: setup.envs.shapes[e, 0], : setup.envs.shapes[e, 1]] = setup.envs.image(e)
-        states = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(image), setup.readout,
-                                            centroids, jnp.asarray(setup.his[e], jnp.int32), layout=layout,
-                                            n=config.n_fixations, lo=setup.margin))
+        image, hi = jax.device_put((image, np.asarray(setup.his[e], np.int32)))
+        return fixation_states(jax.random.fold_in(key, e), image, setup.readout, centroids, hi, layout=layout,
+                               n=config.n_fixations, lo=setup.margin)
+
+    pending = fixations(0) if config.n_environments else None
+    for e in range(config.n_environments):
+        states = pending
+        pending = fixations(e + 1) if e + 1 < config.n_environments else None  # senses while e is counted
+        states = np.asarray(states)
         state = stay.update(state, states, states, motor, validate=False)
     return stay.total(state)[0]
+
+
+class _Background:
+    """``fn(*args)`` computed on a thread while the run goes on (XLA and the numba counting kernel
+    release the GIL); :meth:`result` waits for it and raises what it raised. Not a daemon (see
+    :class:`Warmup`)."""
+
+    def __init__(self, fn: Callable, *args):
+        self._out, self._error = None, None
+        self._thread = threading.Thread(target=self._work, args=(fn, args), name=f"background-{fn.__name__}")
+        self._thread.start()
+
+    def _work(self, fn, args) -> None:
+        try:
+            self._out = fn(*args)
+        except BaseException as e:  # raised by result(), in the run's thread
+            self._error = e
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._out
 
 
 def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph, slab: int | None = None):
@@ -598,12 +628,15 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     with timed("information"):
         info = _information(config, setup, counts, sink, explored.counts, work_dir, options, progress_bar)
     log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], info.n_transitions)
+    # The stay counts need only the prototypes: they are counted on a thread through the search and the
+    # feature matches (host NumPy, mostly), which leaves the grounding the rest of its time.
+    stay_counts = _Background(_stay_counts, config, keys.fixations, setup, centroids)
     with timed("search"):
         trials = _search(config, keys, setup, centroids, info.mutual_information, info.counts)
     with timed("grounding"):
         matches = feature_matches(info.counts, host_centroids(), setup.sensor, layout, setup.saccades)
         groups = feature_groups(matches, layout, seed=host_seed(keys.shuffles))
-        stay = _stay_counts(config, keys.fixations, setup, centroids)
+        stay = stay_counts.result()
         coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
         structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
 
