@@ -12,6 +12,8 @@ Stages (``--stages``, comma separated; default all), one module each in
   blocked NumPy bincount, on realistic and on random states, and the other backends;
 * ``information``: jitted :func:`normalized_mutual_information` vs vectorised float64 NumPy;
 * ``search``: :func:`search_policy` + :func:`run_search` vs NumPy;
+* ``grounding``: the feature matches and groups, the stay counts and both maps, as
+  :func:`pipeline.run` computes them, vs NumPy + scipy + scikit-learn's ``MDS``;
 * ``end_to_end``: the Hydra app vs ``python -m benchmarks.lean_numpy_pipeline``, each in its
   own process, wall time and peak memory.
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 
-STAGES = ("environments", "kmeans", "exploration", "counts", "information", "search", "end_to_end")
+STAGES = ("environments", "kmeans", "exploration", "counts", "information", "search", "grounding", "end_to_end")
 
 
 def entry(stage: str):
