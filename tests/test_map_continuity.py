@@ -132,3 +132,16 @@ def test_continuity_map_recovers_the_layout_of_a_smooth_field_and_not_of_white_n
     assert fit <= 0.02 and fit < start and smooth.improved
     noise = map_continuity.continuity_map(_one_hot_stay_counts(_smooth_field_states(rng, 20_000, 0.0), 6), [6] * 49)
     assert map_scores.procrustes_disparity(GRID7, noise.positions) > 0.3  # nothing to learn: no layout
+
+
+def test_information_distance_of_whole_counts_is_the_float_tables_bit_for_bit():
+    """Integer counts have their block sums taken without BLAS (exact in any order): the same
+    distance, bit for bit, as the same table given as floats (the matrix products)."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        sizes = [int(v) for v in rng.integers(1, 30, rng.integers(3, 12))]
+        s = sum(sizes)
+        c = rng.integers(0, 5000, (s, s)) * (rng.random((s, s)) < 0.4)
+        c = c + c.T
+        np.testing.assert_array_equal(map_continuity.information_distance(c, sizes),
+                                      map_continuity.information_distance(c.astype(np.float64), sizes))

@@ -318,3 +318,12 @@ def test_maps_of_the_visual_field_reach_the_result(tiny_result):
         assert r.metrics[f"map_disparity_{name}"] == map_scores.procrustes_disparity(true, positions)
     assert r.metrics["map_disparity_structure"] < 1e-3
     assert isinstance(r.metrics["map_continuity_improved"], bool)
+
+
+def test_background_job_returns_its_value_and_raises_its_error_in_the_caller():
+    from sensorimotor_jax.pipeline import _Background
+
+    assert _Background(sorted, [3, 1, 2]).result() == [1, 2, 3]
+    job = _Background(int, "not a number")
+    with pytest.raises(ValueError, match="invalid literal"):
+        job.result()
