@@ -73,13 +73,21 @@ def information_distance(stay_counts, n_states: Sequence[int]) -> np.ndarray:
         raise ValueError(f"stay_counts must have shape (S, S) with S = sum(n_states) = {s}; got {c.shape}.")
     if c.dtype.kind not in "iuf":
         raise ValueError(f"stay_counts must be an integer or float array of counts; got dtype {c.dtype}.")
+    whole = c.dtype.kind in "iu"
     c = c.astype(np.float64)
     if not (np.isfinite(c).all() and (c >= 0).all()):
         raise ValueError("stay_counts must be finite and >= 0 (joint counts of simultaneous states).")
     member = (np.repeat(np.arange(len(sizes)), sizes)[:, None] == np.arange(len(sizes))[None, :]).astype(np.float64)
-    total = member.T @ c @ member  # (A, A): N of each block
-    row = c @ member  # (S, A): row sums of block (a(i), b)
-    col = member.T @ c  # (A, S): column sums of block (a, b(j))
+    if whole and c.sum() < 2**53:
+        # Sums of whole numbers below 2^53 are exact in any order: the products with member, without BLAS
+        # (whose threads, on a busy machine, cost more than the sums).
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        row, col = np.add.reduceat(c, starts, axis=1), np.add.reduceat(c, starts, axis=0)
+        total = np.add.reduceat(row, starts, axis=0)
+    else:
+        total = member.T @ c @ member  # (A, A): N of each block
+        row = c @ member  # (S, A): row sums of block (a(i), b)
+        col = member.T @ c  # (A, S): column sums of block (a, b(j))
     log_n = np.log(np.where(total > 0, total, 1.0))
     safe = np.where(total > 0, total, 1.0)
     h_ab = log_n - (member.T @ _xlogx(c) @ member) / safe
@@ -256,7 +264,8 @@ def embed_distance(
     knots = np.quantile(pairs, np.linspace(0.0, 1.0, int(n_knots) + 1))
     knots[0] = 0.0
     knots = np.maximum.accumulate(knots)
-    args = (jnp.asarray(pairs, jnp.float32), jnp.asarray(i), jnp.asarray(j), jnp.asarray(knots, jnp.float32))
+    # NumPy in, cast on the host: jnp.asarray of a host array (or a device cast) is a tiny program of its own.
+    args = (pairs.astype(np.float32), i.astype(np.int32), j.astype(np.int32), knots.astype(np.float32))
     fit = functools.partial(_stress_fit, steps=int(steps), learning_rate=float(learning_rate), n_knots=int(n_knots))
 
     starts = {}
@@ -266,9 +275,9 @@ def embed_distance(
         starts["isomap"] = _unit_rms(classical_mds(isomap_distance(d, min(int(n_neighbors), n - 1))))
     if init in ("auto", "mds"):
         starts["mds"] = _unit_rms(classical_mds(d))
-    scored = {name: float(fit(*args, jnp.asarray(x, jnp.float32), move=False)[2]) for name, x in starts.items()}
+    scored = {name: float(fit(*args, x.astype(np.float32), move=False)[2]) for name, x in starts.items()}
     chosen = min(scored, key=lambda k: (scored[k], k != "isomap"))
-    x, _, s2 = fit(*args, jnp.asarray(starts[chosen], jnp.float32), move=True)
+    x, _, s2 = fit(*args, starts[chosen].astype(np.float32), move=True)
     stress, initial = float(np.sqrt(max(float(s2), 0.0))), float(np.sqrt(max(scored[chosen], 0.0)))
     return ContinuityMap(_unit_rms(np.asarray(x, np.float64)), starts[chosen], stress, initial, stress < initial,
                          chosen, d)

@@ -248,8 +248,43 @@ class Keys(NamedTuple):
 
 
 def host_seed(key: jax.Array) -> int:
-    """A NumPy seed (an int in [0, 2^32)) drawn from ``key``, for the stages that draw on the host."""
-    return int(jax.random.bits(key, dtype=jnp.uint32))
+    """A NumPy seed (an int in [0, 2^32)) drawn from ``key``, for the stages that draw on the host.
+
+    ``int(jax.random.bits(key, dtype=jnp.uint32))``; for a threefry key (JAX's default) it is
+    hashed on the host (:func:`_threefry2x32`), without the five tiny programs JAX compiles for it.
+    """
+    data = _threefry_key_data(key)
+    if data is None:
+        return int(jax.random.bits(key, dtype=jnp.uint32))
+    x0, x1 = _threefry2x32(int(data[0]), int(data[1]), 0, 0)
+    return x0 ^ x1  # the partitionable bits of shape (): counter 0, both words xor-ed
+
+
+def _threefry_key_data(key) -> np.ndarray | None:
+    """The (2,) uint32 data of a concrete threefry key (typed or raw), or None for anything else."""
+    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable:
+        return None
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != () or str(jax.random.key_impl(key)) != "threefry2x32":
+            return None
+        key = jax.random.key_data(key)
+    elif jax.config.jax_default_prng_impl != "threefry2x32":
+        return None
+    data = np.asarray(key)
+    return data if data.shape == (2,) and data.dtype == np.uint32 else None
+
+
+def _threefry2x32(k0: int, k1: int, x0: int, x1: int) -> tuple[int, int]:
+    """The Threefry-2x32 hash of the counter words (x0, x1) under the key (k0, k1), as JAX computes it."""
+    mask, rotations = 0xFFFFFFFF, ((13, 15, 26, 6), (17, 29, 16, 24))
+    ks = (k0, k1, k0 ^ k1 ^ 0x1BD11BDA)
+    x0, x1 = (x0 + ks[0]) & mask, (x1 + ks[1]) & mask
+    for i in range(5):
+        for r in rotations[i % 2]:
+            x0 = (x0 + x1) & mask
+            x1 = (((x1 << r) | (x1 >> (32 - r))) & mask) ^ x0
+        x0, x1 = (x0 + ks[(i + 1) % 3]) & mask, (x1 + ks[(i + 2) % 3] + i + 1) & mask
+    return x0, x1
 
 
 def stage_keys(key: jax.Array) -> Keys:
@@ -425,14 +460,44 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroi
     state = stay.init()
     motor = np.zeros(config.n_fixations, np.int32)
     shape = tuple(int(v) for v in setup.envs.shapes.max(axis=0))  # one program for every image
-    for e in range(config.n_environments):
+
+    def fixations(e):  # dispatched, not waited for; device_put: jnp.asarray compiles a program per host array
         image = np.zeros(shape, np.uint8)
         image[: setup.envs.shapes[e, 0], : setup.envs.shapes[e, 1]] = setup.envs.image(e)
-        states = np.asarray(fixation_states(jax.random.fold_in(key, e), jnp.asarray(image), setup.readout,
-                                            centroids, jnp.asarray(setup.his[e], jnp.int32), layout=layout,
-                                            n=config.n_fixations, lo=setup.margin))
+        image, hi = jax.device_put((image, np.asarray(setup.his[e], np.int32)))
+        return fixation_states(jax.random.fold_in(key, e), image, setup.readout, centroids, hi, layout=layout,
+                               n=config.n_fixations, lo=setup.margin)
+
+    pending = fixations(0) if config.n_environments else None
+    for e in range(config.n_environments):
+        states = pending
+        pending = fixations(e + 1) if e + 1 < config.n_environments else None  # senses while e is counted
+        states = np.asarray(states)
         state = stay.update(state, states, states, motor, validate=False)
     return stay.total(state)[0]
+
+
+class _Background:
+    """``fn(*args)`` computed on a thread while the run goes on (XLA and the numba counting kernel
+    release the GIL); :meth:`result` waits for it and raises what it raised. Not a daemon (see
+    :class:`Warmup`)."""
+
+    def __init__(self, fn: Callable, *args):
+        self._out, self._error = None, None
+        self._thread = threading.Thread(target=self._work, args=(fn, args), name=f"background-{fn.__name__}")
+        self._thread.start()
+
+    def _work(self, fn, args) -> None:
+        try:
+            self._out = fn(*args)
+        except BaseException as e:  # raised by result(), in the run's thread
+            self._error = e
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._out
 
 
 def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph, slab: int | None = None):
@@ -460,7 +525,8 @@ def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, c
     search_env = np.asarray(as_world(config.environment).search_image(keys.search_env))
     hi = position_bounds(search_env.shape, layout, setup.margin, ["the search image"])[0]
     policy = search_policy(mi, counts, layout, setup.saccades)
-    trials = _run_search(keys.search, jnp.asarray(search_env), setup.readout, centroids, jnp.asarray(setup.shifts),
+    env, shifts = jax.device_put((search_env, setup.shifts))  # jnp.asarray compiles a program per host array
+    trials = _run_search(keys.search, env, setup.readout, centroids, shifts,
                          policy, layout=layout, n_trials=config.search_trials, lo=setup.margin,
                          hi=int(hi[0]) if hi[0] == hi[1] else (int(hi[0]), int(hi[1])),
                          max_saccades=config.search_max_saccades)
@@ -580,12 +646,15 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     with timed("information"):
         info = _information(config, setup, counts, sink, explored.counts, work_dir, options, progress_bar)
     log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], info.n_transitions)
+    # The stay counts need only the prototypes: they are counted on a thread through the search and the
+    # feature matches (host NumPy, mostly), which leaves the grounding the rest of its time.
+    stay_counts = _Background(_stay_counts, config, keys.fixations, setup, centroids)
     with timed("search"):
         trials = _search(config, keys, setup, centroids, info.mutual_information, info.counts)
     with timed("grounding"):
         matches = feature_matches(info.counts, host_centroids(), setup.sensor, layout, setup.saccades)
         groups = feature_groups(matches, layout, seed=host_seed(keys.shuffles))
-        stay = _stay_counts(config, keys.fixations, setup, centroids)
+        stay = stay_counts.result()
         coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
         structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
 

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import importlib
 
-STAGES = ("environments", "kmeans", "exploration", "counts", "information", "search", "end_to_end", "sweep")
+STAGES = ("environments", "kmeans", "exploration", "counts", "information", "search", "grounding", "end_to_end",
+          "sweep")
 
 
 def entry(stage: str):
