@@ -6,13 +6,14 @@ from __future__ import annotations
 import numpy as np
 
 from sensorimotor_jax._checks import check_array, is_real
+from sensorimotor_jax.joint_structure import joint_structure
 from sensorimotor_jax.map_scores import d_metric, d_topo, procrustes_disparity
 from sensorimotor_jax.retina import DIRECTIONS, RetinaLayout, coupled_targets
 from sensorimotor_jax.search import SearchTrials
 from sensorimotor_jax.statistics import BlockStatistics, benjamini_yekutieli_cutoff
 
 __all__ = ["structure_metrics", "search_metrics", "coupling_metrics", "feature_match_metrics", "feature_group_metrics",
-           "map_metrics", "exploration_metrics", "run_metrics"]
+           "map_metrics", "joint_metrics", "exploration_metrics", "run_metrics"]
 
 
 def structure_metrics(mutual_information: np.ndarray, layout: RetinaLayout, saccades: np.ndarray) -> dict:
@@ -138,7 +139,10 @@ def coupling_metrics(
       detected; 1.0 when none is detected), ``coupling_recall`` (detected among the true
       couplings; 0.0 when there are none), ``n_couplings_detected``, ``n_couplings_tested``,
       ``coupling_alpha`` and ``coupling_graph`` (the detected (q, a, b) as a sorted list of
-      [q, a, b] ints).
+      [q, a, b] ints); ``coupling_strongest`` (the argmax-z coupling [q, a, b] of every (q, a)
+      whose block the graph holds, sorted) and ``coupling_strongest_z`` (their z, float64): the
+      couplings the structure map is fitted to, that the joint rule is checked on
+      (:func:`joint_metrics`).
     """
     if not (is_real(alpha) and 0.0 < float(alpha) < 1.0):
         raise ValueError(f"alpha must be in (0, 1); got {alpha!r}.")
@@ -154,6 +158,7 @@ def coupling_metrics(
             raise ValueError(f"stats.{name} has shape {tuple(value.shape)}; expected (Q, A, A) = {shape} "
                              f"for {n_q} saccades and {n_rf} RFs.")
     best = {name: np.zeros((n_q, n_rf), np.int64) for name in ("nmi_miller_madow", "z")}
+    best_z = np.zeros((n_q, n_rf), np.float64)
     n_tested, index, p_low = 0, [], []
     for q0 in range(0, n_q, slab):
         q1 = min(q0 + slab, n_q)
@@ -166,6 +171,7 @@ def coupling_metrics(
             raise ValueError(f"stats.p_value[{q0 + i}, {a}, {b}] = {p[i, a, b]} is not a probability in [0, 1].")
         for name in best:
             best[name][q0:q1] = np.argmax(part[name], axis=2)
+        best_z[q0:q1] = np.take_along_axis(part["z"], best["z"][q0:q1, :, None], axis=2)[..., 0]
         candidate = (part["dof"] > 0).ravel()
         n_tested += int(candidate.sum())
         candidate &= p.ravel() <= alpha
@@ -179,6 +185,8 @@ def coupling_metrics(
     b = target[q, a]
     n_detected = len(detected)
     hits = int(np.isin(detected, (q * n_rf + a) * n_rf + b).sum())
+    strongest = (np.arange(n_q)[:, None] * n_rf + np.arange(n_rf)[None, :]) * n_rf + best["z"]  # (Q, A) flat
+    strong = np.isin(strongest, detected)
 
     return {
         **_recoveries("structure_recovery_miller_madow", best["nmi_miller_madow"], layout, q, a, b),
@@ -189,10 +197,13 @@ def coupling_metrics(
         "n_couplings_tested": n_tested,
         "coupling_alpha": float(alpha),
         "coupling_graph": np.stack(np.unravel_index(detected, shape), axis=1).tolist(),
+        "coupling_strongest": np.stack(np.unravel_index(strongest[strong], shape), axis=1).tolist(),
+        "coupling_strongest_z": best_z[strong].tolist(),
     }
 
 
 _COUPLING_FIELDS = ("nmi_miller_madow", "z", "p_value", "dof")
+_COUPLING_LISTS = ("coupling_graph", "coupling_strongest", "coupling_strongest_z")  # not results.json's scalars
 
 
 def _recoveries(name: str, best: np.ndarray, layout: RetinaLayout, q, a, b) -> dict:
@@ -346,6 +357,39 @@ def map_metrics(layout: RetinaLayout, structure, continuity) -> dict:
     return out
 
 
+def joint_metrics(layout: RetinaLayout, saccades: np.ndarray, structure, coupling: dict) -> dict:
+    """The joint rule (:func:`~sensorimotor_jax.joint_structure.joint_structure`) scored against the layout.
+
+    Args:
+      layout, saccades: the retina and its (Q, 2) saccades.
+      structure: the run's :class:`~sensorimotor_jax.map_structure.StructureMap`.
+      coupling: :func:`coupling_metrics`' dict (its ``coupling_strongest`` and ``coupling_strongest_z``:
+        the couplings the consistency is measured on, weighted by their z clipped at 0).
+
+    Returns:
+      dict with ``structure_recovery_joint`` (the fraction of coupled (q, a) whose predicted RF is
+      b*; 0.0 when the fit is rejected; ``..._same_resolution`` and ``..._cross_resolution`` as in
+      :func:`structure_metrics`), ``joint_consistency``, ``joint_accepted``, ``joint_n_predicted``
+      (the (q, a) given an RF), ``joint_precision`` (b* among them, (q, a) whose content leaves
+      the retina counted wrong; 1.0 when none) and ``joint_confidence_mean`` (over the predictions;
+      0.0 when none).
+    """
+    target = coupled_targets(layout, saccades)
+    cp = np.asarray(coupling["coupling_strongest"], np.int64).reshape(-1, 3)
+    joint = joint_structure(structure, cp, np.maximum(np.asarray(coupling["coupling_strongest_z"], np.float64), 0.0))
+    q, a = np.nonzero(target >= 0)
+    predicted = joint.target >= 0
+    n_predicted = int(predicted.sum())
+    return {
+        **_recoveries("structure_recovery_joint", joint.target, layout, q, a, target[q, a]),
+        "joint_consistency": joint.consistency,
+        "joint_accepted": joint.accepted,
+        "joint_n_predicted": n_predicted,
+        "joint_precision": float((joint.target[predicted] == target[predicted]).mean()) if n_predicted else 1.0,
+        "joint_confidence_mean": float(joint.confidence[predicted].mean()) if n_predicted else 0.0,
+    }
+
+
 def exploration_metrics(*, n_uniform: int, n_views: int, uniform_views: bool, n_saccades: int, n_environments: int,
                         n_positions, n_transitions: int) -> dict:
     """What the exploration saw: ``uniform_view_fraction`` (None when uniform views are
@@ -370,10 +414,10 @@ def run_metrics(layout: RetinaLayout, saccades: np.ndarray, *, mutual_informatio
     Args:
       layout, saccades: the retina and its (Q, 2) saccades.
       mutual_information: (Q, A, A) plug-in NMI (:func:`structure_metrics`).
-      coupling: :func:`coupling_metrics` of the block statistics (its ``coupling_graph`` is left out).
+      coupling: :func:`coupling_metrics` of the block statistics (its lists of couplings are left out).
       search: the search's :class:`~sensorimotor_jax.search.SearchTrials` (:func:`search_metrics`).
       feature_matches, feature_groups: their summaries (less ``per_layer_pair``, a table).
-      structure_map, continuity_map: the maps of the visual field (:func:`map_metrics`).
+      structure_map, continuity_map: the maps of the visual field (:func:`map_metrics`, :func:`joint_metrics`).
       exploration: :func:`exploration_metrics`.
 
     Returns:
@@ -381,10 +425,11 @@ def run_metrics(layout: RetinaLayout, saccades: np.ndarray, *, mutual_informatio
     """
     return {
         **structure_metrics(mutual_information, layout, saccades),
-        **{k: v for k, v in coupling.items() if k != "coupling_graph"},
+        **{k: v for k, v in coupling.items() if k not in _COUPLING_LISTS},
         **search_metrics(search),
         **{k: v for k, v in feature_matches.summary.items() if k != "per_layer_pair"},
         **feature_groups.summary,
         **map_metrics(layout, structure_map, continuity_map),
+        **joint_metrics(layout, saccades, structure_map, coupling),
         **exploration,
     }
