@@ -19,8 +19,9 @@ from typing import NamedTuple
 import numpy as np
 
 from sensorimotor_jax._checks import is_real
+from sensorimotor_jax.statistics import benjamini_yekutieli
 
-__all__ = ["JointStructure", "predict_targets", "joint_structure"]
+__all__ = ["JointStructure", "strongest_couplings", "predict_targets", "joint_structure"]
 
 MIN_CONSISTENCY = 0.5  # below it the translation model is rejected and nothing is predicted
 TOLERANCE = 0.5  # a predicted position hits an RF within this many median nearest-neighbour spacings
@@ -37,6 +38,31 @@ class JointStructure(NamedTuple):
     accepted: bool  # consistency >= min_consistency (else target is -1 and confidence 0 everywhere)
 
 
+def strongest_couplings(stats, *, alpha: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The couplings the data show: the argmax-z (q, a, b) of every (q, a) whose block is significant.
+
+    The same couplings as :func:`~sensorimotor_jax.metrics.coupling_metrics`' ``coupling_strongest``
+    (Benjamini-Yekutieli at false discovery rate ``alpha`` over the blocks with ``dof > 0``),
+    for statistics in memory.
+
+    Args:
+      stats: a :class:`~sensorimotor_jax.statistics.BlockStatistics` ((Q, A, A) fields ``z``,
+        ``p_value`` and ``dof``).
+      alpha: in (0, 1).
+
+    Returns:
+      ``(couplings, weights)``: (K, 3) int64 rows (q, a, b) sorted, and (K,) float64 z clipped at 0.
+    """
+    z = np.asarray(stats.z, np.float64)
+    if z.ndim != 3 or z.shape[1] != z.shape[2]:
+        raise ValueError(f"stats.z must have shape (Q, A, A); got {z.shape}.")
+    graph = np.asarray(benjamini_yekutieli(np.asarray(stats.p_value), alpha=alpha, tested=np.asarray(stats.dof) > 0))
+    b = np.argmax(z, axis=2)
+    q, a = np.nonzero(np.take_along_axis(graph, b[..., None], axis=2)[..., 0])
+    return (np.stack([q, a, b[q, a]], axis=1).astype(np.int64).reshape(-1, 3),
+            np.maximum(z[q, a, b[q, a]], 0.0))
+
+
 def predict_targets(structure, *, tolerance: float = TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
     """The RF at ``pos[a] + v_q`` for every (q, a), from the geometry of a structure map alone.
 
@@ -48,7 +74,7 @@ def predict_targets(structure, *, tolerance: float = TOLERANCE) -> tuple[np.ndar
 
     Returns:
       ``(target, residual)``: (Q, A) int64, the nearest placed RF or -1 (a unplaced, v_q
-      undetermined, or no placed RF within the tolerance); (Q, A) float64, its distance in
+      undetermined, no placed RF within the tolerance or several); (Q, A) float64, its distance in
       spacings, NaN where -1.
     """
     if not (is_real(tolerance) and float(tolerance) > 0):
@@ -68,14 +94,14 @@ def predict_targets(structure, *, tolerance: float = TOLERANCE) -> tuple[np.ndar
     gaps = np.linalg.norm(pos[sites, None] - pos[None, sites], axis=2)
     np.fill_diagonal(gaps, np.inf)
     spacing = float(np.median(gaps.min(axis=1)))
-    if not spacing > 0:
+    if not spacing > 1e-9 * float(np.max(np.abs(pos[sites]))):  # RFs collapsed onto each other: no places to tell
         return target, residual
     q, a = np.nonzero(placed[None, :] & np.isfinite(vec).all(axis=1)[:, None])
     landing = pos[a] + vec[q]  # (n, 2)
     dist = np.linalg.norm(landing[:, None] - pos[None, sites], axis=2) / spacing
     best = np.argmin(dist, axis=1)
     near = dist[np.arange(len(q)), best]
-    hit = near <= float(tolerance)
+    hit = (near <= float(tolerance)) & ((dist <= float(tolerance)).sum(axis=1) == 1)  # one RF there, not several
     target[q[hit], a[hit]] = sites[best[hit]]
     residual[q[hit], a[hit]] = near[hit]
     return target, residual
