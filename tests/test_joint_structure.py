@@ -143,7 +143,8 @@ def test_no_signal_predicts_nothing():
     assert (joint.target == -1).all() and (joint.confidence == 0).all()
     # Checked on every argmax coupling instead, the fit explains few of them either.
     allc, allw = argmax_couplings(stats.z)
-    assert joint_structure(sm, allc, allw).consistency < 0.3
+    on_all = joint_structure(sm, allc, allw)
+    assert on_all.consistency < 0.3 and (on_all.target == -1).all() and (on_all.confidence == 0).all()
     # The geometry alone, consistency ignored, predicts couplings that do not exist.
     assert (predict_targets(sm)[0] >= 0).sum() >= 10
     assert (joint_structure(sm, allc, allw, min_consistency=0.0).target >= 0).sum() >= 10
