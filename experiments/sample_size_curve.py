@@ -16,7 +16,11 @@ Runs ``python -m sensorimotor_jax -m +experiment=sample_size`` (squares and nois
 
 ``--extra RUN_DIR`` adds finished runs (e.g. ``+experiment=noise_full``, the 1e8 noise
 point) instead of running them again; pass
-``exploration.n_saccades=1000,10000,100000,1000000`` to leave them out of the sweep.
+``exploration.n_saccades=1000,10000,100000,1000000`` to leave them out of the sweep. A run
+made before the joint rule (no ``structure_recovery_joint`` in its results.json) is
+rescored from its ``model.npz`` (:func:`rescore`: the block statistics of its counts, the
+structure map of their strongest significant couplings, and the joint rule), after checking
+that the per-block rules it recomputes are the run's own.
 """
 
 from __future__ import annotations
@@ -25,10 +29,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 SWEEP_DIR = "multirun/sample_size"
 OUT_DIR = "docs/sample_size"
 DETECTORS = {"plug-in NMI": "structure_recovery", "Miller-Madow": "structure_recovery_miller_madow",
-             "significance (z)": "structure_recovery_significance"}
+             "significance (z)": "structure_recovery_significance", "joint": "structure_recovery_joint"}
 SUBSETS = {"all pairs": "", "same resolution": "_same_resolution", "cross-resolution": "_cross_resolution"}
 
 
@@ -51,6 +57,7 @@ def table_rows(rows: list[dict]) -> list[dict]:
     out = [{"env": _env(r), "saccades": r["n_saccades_total"],
             **{f"{name}": r[key] for name, key in DETECTORS.items()},
             **{f"{name}, cross-res.": r[key + "_cross_resolution"] for name, key in DETECTORS.items()},
+            "consistency": r["joint_consistency"],
             "precision": r["coupling_precision"], "recall": r["coupling_recall"],
             "repeat": r["view_repeat_fraction_expected"], "minutes": r.get("time_total", float("nan")) / 60}
            for r in rows]
@@ -77,12 +84,54 @@ def markdown(table: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+_RECOMPUTED = ("structure_recovery_miller_madow", "structure_recovery_significance", "coupling_precision",
+               "coupling_recall", "map_disparity_structure")
+
+
+def rescore(run_dir: str | Path) -> dict:
+    """The joint rule's metrics (:func:`~sensorimotor_jax.metrics.joint_metrics`) of a finished run, from
+    its model.npz, with the per-block metrics and the structure map's disparity recomputed beside them."""
+    from sensorimotor_jax.map_scores import procrustes_disparity
+    from sensorimotor_jax.map_structure import structure_map
+    from sensorimotor_jax.metrics import coupling_metrics, joint_metrics
+    from sensorimotor_jax.model_file import load_model
+    from sensorimotor_jax.statistics import block_statistics
+
+    model = load_model(Path(run_dir) / "model.npz")
+    layout, saccades = model.layout, np.asarray(model.saccades)
+    stats = block_statistics(np.asarray(model.counts), layout.rf_n_states)
+    stats = type(stats)(*(np.asarray(x) for x in stats))
+    coupling = coupling_metrics(stats, layout, saccades)
+    # As pipeline._maps: the map of the argmax-z couplings the coupling graph holds.
+    structure = structure_map(coupling["coupling_strongest"], layout.n_rf, len(saccades),
+                              np.maximum(coupling["coupling_strongest_z"], 0.0))
+    return {**{k: coupling[k] for k in _RECOMPUTED if k in coupling},
+            "map_disparity_structure": procrustes_disparity(np.asarray(layout.rf_rowcol, np.float64),
+                                                            structure.positions),
+            **joint_metrics(layout, saccades, structure, coupling)}
+
+
+def _with_joint(row: dict, run_dir: Path) -> dict:
+    """``row`` with the joint rule's metrics, rescored from the run's model.npz if its results.json lacks them."""
+    if "structure_recovery_joint" in row:
+        return row
+    new = rescore(run_dir)
+    for k in _RECOMPUTED:
+        if k in row and not np.isclose(row[k], new[k], rtol=1e-9, atol=1e-12):
+            raise ValueError(f"{run_dir}: rescored {k} = {new[k]}, but its results.json has {row[k]}: "
+                             "not the same counts or not the same code.")
+    print(f"{run_dir}: rescored from model.npz: structure_recovery_joint = {new['structure_recovery_joint']:.3f}, "
+          f"joint_consistency = {new['joint_consistency']:.3f}")
+    return {**row, **new}
+
+
 def aggregate(sweep_dir: str | None, out: str, extra: list[str] = ()) -> int:
     """Write summary.{csv,md} and sample_size.png of the finished runs into ``out``."""
     from sensorimotor_jax.aggregate import collect_runs, write_table
     from sensorimotor_jax.plots import plot_sweep
 
-    rows = [r for d in ([sweep_dir] if sweep_dir else []) + list(extra) for r in collect_runs(d)]
+    rows = [_with_joint(r, Path(d) / r["job"]) for d in ([sweep_dir] if sweep_dir else []) + list(extra)
+            for r in collect_runs(d)]
     Path(out).mkdir(parents=True, exist_ok=True)
     write_table(rows, Path(out) / "summary.csv")
     (Path(out) / "summary.md").write_text(markdown(table_rows(rows)))
