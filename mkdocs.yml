@@ -86,6 +86,7 @@ nav:
       - union_find: api/union_find.md
       - map_scores: api/map_scores.md
       - map_structure: api/map_structure.md
+      - joint_structure: api/joint_structure.md
       - map_continuity: api/map_continuity.md
       - feature_plots: api/feature_plots.md
       - config: api/config.md
