@@ -134,7 +134,7 @@ def joint_structure(structure, couplings, weights=None, *, min_consistency: floa
     target, residual = predict_targets(structure, tolerance=tolerance)
     n_q, n_rf = target.shape
     cp = np.asarray(couplings)
-    cp = cp.reshape(0, 3) if cp.size == 0 else cp
+    cp = np.zeros((0, 3), np.int64) if cp.size == 0 else cp
     if cp.ndim != 2 or cp.shape[1] != 3 or cp.dtype.kind not in "iu":
         raise ValueError(f"couplings must be a (K, 3) integer array of (q, a, b) rows; got shape {cp.shape}, "
                          f"dtype {cp.dtype}.")

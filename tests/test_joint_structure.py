@@ -193,7 +193,8 @@ def test_consistency_is_the_weighted_share_reproduced():
     # support: RF 0 has 2 agreeing couplings, RF 1 one, saccade 0 two
     assert j.support[0, 0] == 1 and j.target[0, 0] == 1
     assert j.confidence[0, 0] == pytest.approx(0.6 * 0.5)
-    assert joint_structure(sm, np.zeros((0, 3), np.int64)).consistency == 0.0
+    for none in (np.zeros((0, 3), np.int64), []):
+        assert joint_structure(sm, none).consistency == 0.0 and not joint_structure(sm, none).accepted
 
 
 def test_bad_input_is_refused():
