@@ -34,8 +34,8 @@ class JointStructure(NamedTuple):
     residual: np.ndarray  # (Q, A) float64: |pos[a] + v_q - pos[target]| in spacings; NaN where no RF is near
     support: np.ndarray  # (Q, A) int64: fewest agreeing couplings fixing pos[a], pos[target] and v_q; 0: none
     confidence: np.ndarray  # (Q, A) float64 in [0, 1]; 0 where nothing is predicted
-    consistency: float  # the share of the data's couplings the fit reproduces, in [0, 1] (0: none given)
-    accepted: bool  # consistency >= min_consistency (else target is -1 and confidence 0 everywhere)
+    consistency: float  # the weighted share of the data's couplings the fit reproduces, in [0, 1] (0: none given)
+    accepted: bool  # consistency >= min_consistency (else target -1, residual NaN, support and confidence 0)
 
 
 def strongest_couplings(stats, *, alpha: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +113,8 @@ def joint_structure(structure, couplings, weights=None, *, min_consistency: floa
 
     The consistency score is the weighted share of ``couplings`` (what the data show, e.g.
     the strongest coupling of every (q, a) that the coupling graph holds, weighted by its z)
-    whose target is the map's prediction. Translations explain all of them but the (q, a) whose content leaves
-    the retina; random one-to-one maps or no signal explain few. Below ``min_consistency``
+    whose target is the map's prediction. Translations explain all of them but the (q, a)
+    whose content leaves the retina; random one-to-one maps or no signal explain few. Below ``min_consistency``
     the translation model is rejected: nothing is predicted. A prediction's confidence is
     ``consistency * s / (s + 1) * (1 - residual / tolerance)``, with s its support: the fewest
     agreeing couplings that touch RF a, that touch the target RF, and of saccade q.
@@ -159,6 +159,7 @@ def joint_structure(structure, couplings, weights=None, *, min_consistency: floa
     accepted = consistency >= float(min_consistency) and total > 0
     if not accepted:
         target = np.full_like(target, -1)
+        residual = np.full_like(residual, np.nan)
         confidence[:] = 0.0
         support[:] = 0
     return JointStructure(target, residual, support, confidence, consistency, bool(accepted))

@@ -122,7 +122,7 @@ def test_permuted_saccades_are_flagged_and_no_structure_is_invented():
     assert sm is not None  # a map is fitted to something: only the consistency can reject it
     joint = joint_structure(sm, cp, w)
     assert joint.consistency < 0.3 and not joint.accepted
-    assert (joint.target == -1).all() and (joint.confidence == 0).all()
+    assert (joint.target == -1).all() and (joint.confidence == 0).all() and np.isnan(joint.residual).all()
     # A rule that ignores the consistency score invents structure: its predictions are mostly wrong.
     ungated = joint_structure(sm, cp, w, min_consistency=0.0)
     made = ungated.target >= 0
