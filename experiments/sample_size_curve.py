@@ -9,9 +9,10 @@ Runs ``python -m sensorimotor_jax -m +experiment=sample_size`` (squares and nois
 
 - ``summary.csv``: one row per run (its overrides, metrics and timings);
 - ``summary.md``: structure recovery by the plug-in NMI, Miller-Madow and significance (z)
-  rules, over all coupled pairs and over the cross-resolution ones, with the coupling
-  graph's precision and recall, one row per environment and total;
-- ``sample_size.png``: the three detectors against the total saccades, one panel per
+  rules and by the joint rule (with its consistency), over all coupled pairs and over the
+  cross-resolution ones, with the coupling graph's precision and recall, one row per
+  environment and total;
+- ``sample_size.png``: the four rules against the total saccades, one panel per
   environment and set of pairs (all, same resolution, cross-resolution).
 
 ``--extra RUN_DIR`` adds finished runs (e.g. ``+experiment=noise_full``, the 1e8 noise
