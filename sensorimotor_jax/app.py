@@ -16,9 +16,9 @@ written by every process, with the same content up to their own overrides).
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import hashlib
-import importlib
 import inspect
 import json
 import logging
@@ -30,7 +30,6 @@ import re
 import shutil
 import sys
 import tempfile
-import threading
 import time
 import traceback
 from pathlib import Path
@@ -50,6 +49,7 @@ from omegaconf.errors import MissingMandatoryValue
 from sensorimotor_jax import distributed, program_cache
 from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, load_checkpoint
+from sensorimotor_jax.figure_worker import FigureWorker, figure_data
 from sensorimotor_jax.model_file import Model, atomic_write_json, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
@@ -62,6 +62,7 @@ from sensorimotor_jax.pipeline import (
     warmup,
 )
 from sensorimotor_jax.run_dir import RunDirLock
+from sensorimotor_jax.streaming import count_table
 
 log = logging.getLogger(__name__)
 
@@ -279,8 +280,7 @@ def world_record(result: RunResult, cfg: DictConfig) -> dict:
     squares sweep job carries is not its world's), ``n_images`` (the world's images; None for a generator) and
     ``images`` (the names of the environments explored, e.g. file names)."""
     def path(key):
-        value = OmegaConf.select(cfg, key, default=None)
-        return None if value is None else os.path.abspath(os.path.expanduser(str(value)))
+        return _config_path(cfg, key)
 
     n = getattr(result.config.environment, "n", None)
     return {"name": str(cfg.env.name), "path": path("env.generator.path"),
@@ -288,36 +288,86 @@ def world_record(result: RunResult, cfg: DictConfig) -> dict:
             "n_images": None if n is None else int(n), "images": [str(name) for name in result.envs.names]}
 
 
+def _config_path(cfg: DictConfig, key: str) -> str | None:
+    value = OmegaConf.select(cfg, key, default=None)
+    return None if value is None else os.path.abspath(os.path.expanduser(str(value)))
+
+
+def figure_title(cfg: DictConfig) -> str:
+    """fig3.png's title: the environment, and the folder its generator reads if any."""
+    where = _config_path(cfg, "env.generator.path")
+    return f"{cfg.env.name} environment" + (f" ({where})" if where is not None else "")
+
+
+FIGURES = ("fig3", "fig4", "fig_features", "fig_maps")  # the app's figures, each <name>.png
+
+
+def figure_feed(worker: FigureWorker, cfg: DictConfig, config: ExperimentConfig, out_dir: Path):
+    """An ``on_stage`` for :func:`~sensorimotor_jax.pipeline.run` that hands ``worker`` each
+    figure as soon as its data exist; it records in ``worker.figures`` which it handed over
+    (a streamed run's Figs. 3 and 4, which read the counts store, are left to :func:`save_results`)."""
+    def on_stage(name: str, outputs: dict) -> None:
+        if name == "information":
+            if not count_table(outputs["counts"]).in_memory:
+                return
+            data = figure_data(config, **outputs)
+            worker.submit([("sensorimotor_jax.plots", "plot_fig3", (data, out_dir / "fig3.png"),
+                            {"title": figure_title(cfg)}),
+                           ("sensorimotor_jax.plots", "plot_fig4", (data, out_dir / "fig4.png"), {})])
+            worker.figures += ["fig3", "fig4"]
+        elif name == "feature_matches":
+            worker.submit([("sensorimotor_jax.feature_plots", "plot_feature_matches",
+                            (outputs["feature_matches"], out_dir / "fig_features.png"), {})])
+            worker.figures.append("fig_features")
+        elif name == "grounding":
+            worker.submit([("sensorimotor_jax.plots", "plot_visual_field_maps",
+                            (figure_data(config, grounding=outputs), out_dir / "fig_maps.png"), {})])
+            worker.figures.append("fig_maps")
+
+    return on_stage
+
+
 def save_results(
     result: RunResult, cfg: DictConfig, out_dir: Path, *, figures: bool = True, t_start: float | None = None,
-    write: bool = True,
+    write: bool = True, worker: FigureWorker | None = None,
 ) -> dict:
     """Write model.npz, the figures and results.json into ``out_dir``; return the JSON dict.
 
     ``t_start`` (a ``time.perf_counter()`` value) adds ``timings["total"]``, up to the JSON.
-    ``write=False`` (a process other than the writer) only builds the dict.
+    ``write=False`` (a process other than the writer) only builds the dict. ``worker``: the
+    :class:`FigureWorker` that :func:`figure_feed` gave the figures to during the run; they are
+    waited for here (``timings["figures"]``: the wait, ``timings["figures_worker"]``: its drawing),
+    and drawn here those it did not get.
     """
     world = world_record(result, cfg)
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
+    drawn = set() if worker is None else set(worker.figures)
     # The model file is written (and fsynced) on a thread while the figures are drawn.
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         saved = pool.submit(save_model, out_dir / "model.npz", model) if write else None
         timings = dict(result.timings)
         if figures and write:
-            from sensorimotor_jax import plots
             from sensorimotor_jax.pipeline import reset_peak_rss
 
             exact = result.stage_peak_rss_mib is not None and reset_peak_rss()  # the figures' own peak
             t0 = time.perf_counter()
-            where = f" ({world['path']})" if world["path"] is not None else ""
-            plots.plot_fig3(result, out_dir / "fig3.png", title=f"{cfg.env.name} environment{where}")
-            plots.plot_fig4(result, out_dir / "fig4.png")
+            if drawn != set(FIGURES):
+                from sensorimotor_jax import plots
+            if "fig3" not in drawn:
+                plots.plot_fig3(result, out_dir / "fig3.png", title=figure_title(cfg))
+            if "fig4" not in drawn:
+                plots.plot_fig4(result, out_dir / "fig4.png")
             if result.grounding is not None:
-                from sensorimotor_jax.feature_plots import plot_feature_matches
+                if "fig_features" not in drawn:
+                    from sensorimotor_jax.feature_plots import plot_feature_matches
 
-                plot_feature_matches(result.grounding["feature_matches"], out_dir / "fig_features.png")
-                plots.plot_visual_field_maps(result, out_dir / "fig_maps.png")
+                    plot_feature_matches(result.grounding["feature_matches"], out_dir / "fig_features.png")
+                if "fig_maps" not in drawn:
+                    plots.plot_visual_field_maps(result, out_dir / "fig_maps.png")
+            if worker is not None:
+                worker.wait()
+                timings["figures_worker"] = sum(worker.times.values())
             timings["figures"] = time.perf_counter() - t0
         if saved is not None:
             saved.result()
@@ -326,9 +376,10 @@ def save_results(
     if figures and write:
         from sensorimotor_jax.pipeline import peak_rss_mib, peak_rss_since_reset_mib
 
+        own = 0.0 if worker is None else worker.peak_rss_mib  # the worker process's peak
         if stage_peaks is not None:
-            stage_peaks["figures"] = peak_rss_since_reset_mib() if exact else peak_rss_mib()
-        peaks["figures"] = peak_rss_mib()  # read after: never below the figures' own
+            stage_peaks["figures"] = max(peak_rss_since_reset_mib() if exact else peak_rss_mib(), own)
+        peaks["figures"] = max(peak_rss_mib(), own)  # read after: never below the figures' own
     payload = {
         "metrics": result.metrics,
         "coupling_graph": result.coupling_graph,
@@ -416,18 +467,19 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     distributed.same_on_every_process(
         _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
         f"must see the same run dir (a shared filesystem)")
-    warm = warmup(config, options, fit_prototypes=prototypes is None)
-    if figures and write:  # import matplotlib while the run computes, not after it (not a daemon: see _fail)
-        threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
-    writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
-    # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
-    saving = every >= 0 and write
-    with writer:
-        result = run(config, jax.random.key(seed), options=options, resume=resume, prototypes=prototypes,
-                     on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
-                     progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
-                     warm=warm, checked=checked)
-    payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write)
+    # The figures' process starts now, to import matplotlib while the run computes (no worker: none drawn).
+    with FigureWorker() if figures and write else contextlib.nullcontext() as worker:
+        warm = warmup(config, options, fit_prototypes=prototypes is None)
+        writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
+        # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
+        saving = every >= 0 and write
+        with writer:
+            result = run(config, jax.random.key(seed), options=options, resume=resume, prototypes=prototypes,
+                         on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
+                         progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
+                         warm=warm, checked=checked,
+                         on_stage=None if worker is None else figure_feed(worker, cfg, config, out_dir))
+        payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write, worker=worker)
     del result  # its counts' lock on the work dir goes with it
     if write:
         (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts

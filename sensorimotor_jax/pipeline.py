@@ -461,6 +461,7 @@ def run(
     progress_bar: bool | None = None,
     warm: Warmup | None = None,
     checked: Checked | None = None,
+    on_stage: Callable[[str, dict], None] | None = None,
 ) -> RunResult:
     """Run the whole experiment: the paper's stages, one after the other.
 
@@ -485,6 +486,10 @@ def run(
         ``timings["warmup_<job>"]`` (they overlap the stages).
       checked: :func:`check_run` of this ``config`` and ``options`` (the same objects), e.g.
         by a caller that checked them before starting a warm-up: they are not checked again.
+      on_stage: called as ``on_stage(name, outputs)`` as soon as a stage's outputs exist (e.g. to
+        draw figures meanwhile): ``"information"`` with ``saccades``, ``sensor``, ``prototypes``,
+        ``counts`` and ``mutual_information``; ``"feature_matches"`` with ``feature_matches``;
+        ``"grounding"`` with ``structure_map`` and ``continuity_map``. The result is the same.
 
     Returns:
       A :class:`RunResult`.
@@ -497,7 +502,7 @@ def run(
     mesh = device_mesh(options.devices) if n_dev > 1 else None
     if slab >= config.n_motors:
         return _run(config, keys, mesh, slab, None, options, resume, prototypes, on_progress, progress_every,
-                    progress_bar, warm)
+                    progress_bar, warm, on_stage)
     own = options.work_dir is None
     work_dir = Path(tempfile.mkdtemp(prefix="sensorimotor_jax-") if own else options.work_dir)
     lock = None
@@ -505,7 +510,7 @@ def run(
         lock = RunDirLock(work_dir, name=WORK_LOCK, what="RunOptions.work_dir", hint=WORK_DIR_HINT).acquire()
         check_store_destination(work_dir / "counts.zarr")  # before the exploration, not after it
         result = _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress,
-                      progress_every, progress_bar, warm)
+                      progress_every, progress_bar, warm, on_stage)
     except BaseException:
         if lock is not None:
             lock.release()
@@ -545,7 +550,7 @@ WORK_DIR_HINT = ("Wait for it to finish, or give each run its own RunOptions.wor
 
 
 def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_progress, progress_every,
-         progress_bar, warm) -> RunResult:
+         progress_bar, warm, on_stage=None) -> RunResult:
     """:func:`run` after its checks, the paper's stages in order; a streamed run's ``work_dir``
     is locked by the caller (None: one table)."""
     layout, timed = config.layout, StageTimer(options.stage_peaks)
@@ -562,14 +567,19 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     with timed("information"):
         info = _information(config, setup, counts, sink, explored.counts, work_dir, options, progress_bar)
     log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], info.n_transitions)
+    stage_done = on_stage or (lambda name, outputs: None)
+    stage_done("information", {"saccades": setup.saccades, "sensor": setup.sensor, "prototypes": host_centroids(),
+                               "counts": info.counts, "mutual_information": info.mutual_information})
     with timed("search"):
         trials = _search(config, keys, setup, centroids, info.mutual_information, info.counts)
     with timed("grounding"):
         matches = feature_matches(info.counts, host_centroids(), setup.sensor, layout, setup.saccades)
+        stage_done("feature_matches", {"feature_matches": matches})
         groups = feature_groups(matches, layout, seed=host_seed(keys.shuffles))
         stay = _stay_counts(config, keys.fixations, setup, centroids)
         coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
         structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
+    stage_done("grounding", {"structure_map": structure, "continuity_map": continuity})
 
     metrics = run_metrics(
         layout, setup.saccades, mutual_information=info.mutual_information, coupling=coupling, search=trials,
