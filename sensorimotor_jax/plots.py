@@ -51,15 +51,18 @@ def kept_blocks(layout: RetinaLayout, saccades: np.ndarray) -> BlockRequest:
                         blocks=frozenset((q, a, b) for a, b, q in default_fig3_blocks(layout, saccades)))
 
 def _predictive_block(counts, q: int, a: int, b: int, *, n_states) -> np.ndarray:
-    """:func:`~sensorimotor_jax.information.predictive_block` in NumPy, the same float32 values
-    (its ops one by one on device were ~28 tiny XLA programs per run; a figure worker would compile them)."""
+    """:func:`~sensorimotor_jax.information.predictive_block` in NumPy, its float32 values bit for bit
+    (op by op on device it was ~28 tiny XLA programs a run, and a figure worker would compile them).
+
+    As XLA does it: each row times the reciprocal of its total (not a division), the total
+    summed in float32 (exact while a row holds fewer than 2^24 transitions)."""
     off = np.concatenate([[0], np.cumsum(n_states)])
     block = np.asarray(counts[q, off[a] : off[a + 1], off[b] : off[b + 1]])
     check_count_values(block[None], (int(q), int(off[a]), int(off[b])))
     block = block.astype(np.float32)
-    row = block.sum(axis=1, keepdims=True, dtype=np.float64).astype(np.float32)  # exact below 2^24 per row, as XLA's
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(row > 0, block / np.maximum(row, np.float32(1.0)), np.float32(1.0 / n_states[b]))
+    row = block.sum(axis=1, keepdims=True, dtype=np.float64).astype(np.float32)
+    return np.where(row > 0, block * (np.float32(1.0) / np.maximum(row, np.float32(1.0))),
+                    np.float32(1.0 / n_states[b]))
 
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:

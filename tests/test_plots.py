@@ -105,19 +105,23 @@ def test_synthetic_result_has_coupled_structure(result8):
 
 
 def _spy_blocks(monkeypatch):
-    """Record the (q, a, b) of every predictive_block call that plots makes."""
+    """Record the (q, a, b) of every block that plots reads, checking each against predictive_block."""
     calls = []
 
     def spy(counts, q, a, b, *, n_states):
         calls.append((int(q), int(a), int(b)))
-        return predictive_block(counts, q, a, b, n_states=n_states)
+        out = numpy_block(counts, q, a, b, n_states=n_states)
+        ref = np.asarray(predictive_block(np.asarray(counts), q, a, b, n_states=n_states))
+        assert out.dtype == ref.dtype and np.array_equal(out, ref)
+        return out
 
-    monkeypatch.setattr(plots, "predictive_block", spy)
+    numpy_block = plots._predictive_block
+    monkeypatch.setattr(plots, "_predictive_block", spy)
     return calls
 
 
 def test_figures_take_blocks_from_predictive_block(result8, tmp_path, monkeypatch):
-    """Figs. 3 and 4 read P(S^b | s^a_i, m_q) from information.predictive_block, not from a copy of it."""
+    """Figs. 3 and 4 read P(S^b | s^a_i, m_q), bit for bit information.predictive_block's, of the blocks they show."""
     calls = _spy_blocks(monkeypatch)
     plots.plot_fig3(result8, tmp_path / "f3.png", blocks=[(12, 11, 0), (6, 12, 3)])
     assert calls == [(0, 12, 11), (3, 6, 12)]
@@ -125,6 +129,32 @@ def test_figures_take_blocks_from_predictive_block(result8, tmp_path, monkeypatc
     plots.plot_fig4(result8, tmp_path / "f4.png", key_states=[(12, 0)])
     mi = result8.mutual_information
     assert calls == [(q, 12, int(np.argmax(mi[q, 12]))) for q in range(len(result8.saccades))]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_numpy_block_is_predictive_block_bit_for_bit(seed):
+    """The figures' NumPy block equals predictive_block's float32 values exactly (XLA multiplies by the
+    row total's reciprocal; a division differs in the last bit, enough to change a pixel of fig3),
+    on fresh counts: large and small totals, empty rows, int32 and int64."""
+    rng = np.random.default_rng(seed)
+    n_states = tuple(int(n) for n in rng.integers(2, 40, 5))
+    s = sum(n_states)
+    counts = rng.integers(0, 10 ** rng.integers(1, 7), (3, s, s))
+    counts[:, rng.random(s) < 0.2] = 0  # rows never observed
+    for dtype in (np.int64, np.int32):
+        c = counts.astype(dtype)
+        for q, a, b in [(0, 0, 1), (1, 2, 2), (2, 4, 3), (0, 3, 0)]:
+            ref = np.asarray(predictive_block(c, q, a, b, n_states=n_states))
+            out = plots._predictive_block(c, q, a, b, n_states=n_states)
+            assert out.dtype == ref.dtype == np.float32
+            np.testing.assert_array_equal(out, ref)
+
+
+def test_numpy_block_refuses_negative_counts(result8):
+    counts = np.array(result8.counts)
+    counts[0, 0, LAYOUT.rf_n_states[0]] = -1  # in the block (q, a, b) = (0, 0, 1)
+    with pytest.raises(ValueError, match="not a count"):
+        plots._predictive_block(counts, 0, 0, 1, n_states=LAYOUT.rf_n_states)
 
 
 # --------------------------------------------------------------------------- Fig. 3
