@@ -126,14 +126,15 @@ class FigureWorker:
             raise
 
     def close(self, *, kill: bool = False) -> None:
-        """End the process: let it finish its figures, or with ``kill`` stop it now."""
+        """End the process: let it finish its figures, or with ``kill`` stop it now. Either way
+        the pool's threads and the process are joined before this returns."""
         processes = list((getattr(self._pool, "_processes", None) or {}).values())  # to stop them for sure
         if kill:
             for f in self._futures:
                 f.cancel()
             for p in processes:
                 p.terminate()
-        self._pool.shutdown(wait=not kill, cancel_futures=kill)
+        self._pool.shutdown(wait=True, cancel_futures=kill)
         for p in processes:
             p.join(JOIN_TIMEOUT_S)
             if p.is_alive():
