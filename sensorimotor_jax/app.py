@@ -312,8 +312,8 @@ def figure_feed(worker: FigureWorker, cfg: DictConfig, config: ExperimentConfig,
                 return
             data = figure_data(config, **outputs)
             worker.submit([("sensorimotor_jax.plots", "plot_fig3", (data, out_dir / "fig3.png"),
-                            {"title": figure_title(cfg)}),
-                           ("sensorimotor_jax.plots", "plot_fig4", (data, out_dir / "fig4.png"), {})])
+                            {"title": figure_title(cfg)})])
+            worker.submit([("sensorimotor_jax.plots", "plot_fig4", (data, out_dir / "fig4.png"), {})])
             worker.figures += ["fig3", "fig4"]
         elif name == "feature_matches":
             worker.submit([("sensorimotor_jax.feature_plots", "plot_feature_matches",

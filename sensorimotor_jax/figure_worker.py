@@ -1,12 +1,12 @@
-"""The app's figures, drawn in a separate process while the run's later stages compute.
+"""The app's figures, drawn in separate processes while the run's later stages compute.
 
-:class:`FigureWorker` starts one process (the ``spawn`` context: never a fork of a process
-that runs JAX threads) that imports the plotting modules while the run starts, then draws
+:class:`FigureWorker` starts its processes (the ``spawn`` context: never a fork of a process
+that runs JAX threads) that import the plotting modules while the run starts, then draw
 each figure as soon as :meth:`FigureWorker.submit` hands it that figure's data (NumPy
 arrays, pickled). :meth:`FigureWorker.wait` returns once every figure is written, raising
 the first figure's error as the run's (its own type, e.g. a ValueError), or a
 :class:`FigureWorkerError` if the process died. Leaving the ``with`` block always ends the
-process, however the block ends (an error, Ctrl-C).
+processes, however the block ends (an error, Ctrl-C).
 
 matplotlib holds the GIL while it draws, so a thread would not overlap the stages; a
 process does, on the other core.
@@ -77,12 +77,16 @@ def _warm() -> None:
     importlib.import_module("sensorimotor_jax.feature_plots")
 
 
-class FigureWorker:
-    """One figure process; use as a context manager (the process ends when the block does)."""
+PROCESSES = 2  # after the run both cores are free: Fig. 3 on one, the three others on the other
 
-    def __init__(self):
-        self._pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        self._futures = [self._pool.submit(_warm)]  # starts the process now
+
+class FigureWorker:
+    """``processes`` figure processes; use as a context manager (they end when the block does).
+    Each :meth:`submit` goes to the first process free."""
+
+    def __init__(self, processes: int = PROCESSES):
+        self._pool = concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"))
+        self._futures = [self._pool.submit(_warm) for _ in range(processes)]  # starts the processes now
         self.figures: list[str] = []  # names of the figures submitted, for the caller's records
         self.times: dict[str, float] = {}
         self.peak_rss_mib = 0.0

@@ -72,7 +72,7 @@ def test_a_failing_figure_raises_its_error_and_the_others_are_drawn(result8, tmp
 def test_a_dead_worker_is_a_clear_error(result8, tmp_path):
     with FigureWorker() as worker:
         worker.wait()  # started and warm
-        (pid,) = [p.pid for p in _alive(worker)]
+        pid = _alive(worker)[0].pid
         os.kill(pid, signal.SIGKILL)
         worker.submit([("sensorimotor_jax.plots", "plot_fig4", (_data(result8), tmp_path / "f4.png"), {})])
         with pytest.raises(FigureWorkerError, match="figure worker process died"):
