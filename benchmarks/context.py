@@ -33,6 +33,7 @@ TARGETS = {
     "counts": {"ratio_min": 3.0, "steady_max_s": 2.0},
     "information": {"steady_max_s": 0.2},
     "end_to_end": {"ratio_min": 3.0, "steady_max_s": 30.0},
+    "figures": {"steady_max_s": 0.5},  # issue 23: a run's wall grows by at most 0.5 s with its figures
 }
 
 

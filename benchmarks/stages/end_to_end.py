@@ -65,17 +65,34 @@ def bench(ctx: Context, timer: StageTimer) -> dict:
     if s.memory_check:
         runs["ours_10x_fewer_saccades"] = ours_run("ours_small", [*overrides, "exploration.n_saccades=10000"])
     pair_walls = []  # (ours warm, lean): the machine's speed drifts, so alternate and take medians
+    figure_pairs = []  # (ours warm, the same with run.figures=false), run back to back
     if not s.e2e_quick:
         pair_walls.append((runs["ours_warm"]["wall_s"], runs["lean"]["wall_s"]))
         for i in range(s.e2e_pairs):
             w_i = ours_run(f"ours_warm_{i + 2}", overrides)
+            n_i = ours_run(f"ours_warm_{i + 2}_no_figures", [*overrides, "run.figures=false"])
             b_i = run_subprocess(lean_cmd, log_path=str(workdir / f"lean_{i + 2}.log"), env=env)
             print(f"[bench]   lean: {b_i['wall_s']:.1f} s wall", flush=True)
-            runs[f"ours_warm_{i + 2}"], runs[f"lean_{i + 2}"] = w_i, b_i
+            runs[f"ours_warm_{i + 2}"], runs[f"ours_warm_{i + 2}_no_figures"], runs[f"lean_{i + 2}"] = w_i, n_i, b_i
             pair_walls.append((w_i["wall_s"], b_i["wall_s"]))
+            figure_pairs.append((w_i["wall_s"], n_i["wall_s"]))
     info["runs"] = runs
     _rows(timer, s, runs, pair_walls, info["via"])
+    if figure_pairs:
+        _figures_row(timer, figure_pairs)
     return info
+
+
+def _figures_row(timer: StageTimer, figure_pairs: list) -> None:
+    """The figures' floor (issue 23): what they add to a warm run's wall, wall(figures on) - wall(figures off),
+    the median over pairs run back to back."""
+    costs = sorted(on - off for on, off in figure_pairs)
+    timer.row(f"  figures' cost to the run: wall(figures on) - wall(run.figures=false), median of "
+              f"{len(costs)} pairs", _wall(costs[len(costs) // 2], times=costs), None,
+              checks={"walls_on": [round(on, 2) for on, _ in figure_pairs],
+                      "walls_off": [round(off, 2) for _, off in figure_pairs]},
+              target=TARGETS["figures"], note="each pair back to back; the four figures are drawn in worker "
+              "processes while the run's later stages compute")
 
 
 def _app_key(name: str) -> str:
