@@ -18,6 +18,7 @@ import concurrent.futures
 import importlib
 import multiprocessing
 import resource
+import signal
 import sys
 import time
 import types
@@ -71,6 +72,12 @@ def _peak_rss_mib() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB on Linux
 
 
+def _ignore_interrupts() -> None:
+    """Ctrl-C reaches the whole process group: the run stops the workers (``__exit__``), so
+    they do not each print a KeyboardInterrupt traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _warm() -> None:
     """Import what the figures need, before their data arrive."""
     importlib.import_module("sensorimotor_jax.plots")
@@ -85,7 +92,8 @@ class FigureWorker:
     Each :meth:`submit` goes to the first process free."""
 
     def __init__(self, processes: int = PROCESSES):
-        self._pool = concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
+                                                            initializer=_ignore_interrupts)
         self._futures = [self._pool.submit(_warm) for _ in range(processes)]  # starts the processes now
         self.figures: list[str] = []  # names of the figures submitted, for the caller's records
         self.times: dict[str, float] = {}

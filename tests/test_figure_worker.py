@@ -145,3 +145,15 @@ def test_the_app_draws_its_figures_on_the_worker(compose_cfg, tmp_path, monkeypa
         a, b = imread(tmp_path / "w" / f"{name}.png"), imread(here / f"{name}.png")
         assert a.shape == b.shape and np.array_equal(a, b), name
     assert _no_children_left()
+
+
+def test_ctrl_c_is_the_runs_to_handle_not_the_workers(result8, tmp_path):
+    """Ctrl-C reaches the whole process group; the workers ignore it (the run stops them), printing no traceback."""
+    with FigureWorker() as worker:
+        worker.wait()
+        for p in _alive(worker):
+            os.kill(p.pid, signal.SIGINT)
+        worker.submit([("sensorimotor_jax.plots", "plot_fig4", (_data(result8), tmp_path / "f4.png"), {})])
+        worker.wait()
+    assert (tmp_path / "f4.png").is_file()
+    assert _no_children_left()
