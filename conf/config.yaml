@@ -75,6 +75,9 @@ run:
   checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
   progress_bar: null     # null: only on a terminal
   figures: true
+  # Processes that draw the figures, each figure as soon as its data exist, while the run's
+  # last stages compute (0: this process draws them, after the run).
+  figure_processes: 2
   # Several processes, one run (one process per host or GPU, e.g. SLURM tasks): each calls
   # jax.distributed.initialize() first; with devices=0 the mesh then spans every process's
   # devices. Only process 0 writes files. The last three null: detected (SLURM, Open MPI, TPU).

@@ -449,6 +449,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
+    drawers = _int(cfg, "run.figure_processes", 0, 8)
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -467,8 +468,8 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     distributed.same_on_every_process(
         _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
         f"must see the same run dir (a shared filesystem)")
-    # The figures' process starts now, to import matplotlib while the run computes (no worker: none drawn).
-    with FigureWorker() if figures and write else contextlib.nullcontext() as worker:
+    # The figures' processes start now, to import matplotlib while the run computes.
+    with FigureWorker(drawers) if figures and write and drawers > 0 else contextlib.nullcontext() as worker:
         warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
         # Every process flushes its counts at the same chunks (progress_every): the collectives must match.

@@ -61,6 +61,7 @@ BAD_OVERRIDES = [
     (["search.n_trials=0"], "search.n_trials", 1),
     (["run.checkpoint_every=x"], "run.checkpoint_every", 1),
     (["run.figures=maybe"], "run.figures", 1),
+    (["run.figures=true", "run.figure_processes=-1"], "run.figure_processes", 1),
     (["run.counts_backend=gpu"], "run.counts_backend", 1),
     (["run.figures=true", "kmeans.n_samples=1"], "kmeans.n_samples", 8),
 ]
@@ -249,8 +250,9 @@ def test_a_failed_run_leaves_no_daemon_thread(compose_cfg, tmp_path):
     finally:
         threading.Thread.start = original
     assert started, "the run starts background threads; the spy saw none"
-    # tqdm's monitor waits on a Python Event, never inside C code: it cannot abort an exit.
-    daemons = [t.name for t in started if t.daemon and t not in before and t.name != "tqdm_monitor"]
+    # tqdm's monitor waits on a Python Event, never inside C code: it cannot abort an exit. A daemon
+    # thread already ended (the figure workers' queue feeder, joined when the workers stop) cannot either.
+    daemons = [t.name for t in started if t.daemon and t.is_alive() and t not in before and t.name != "tqdm_monitor"]
     assert not daemons, daemons
 
 

@@ -108,7 +108,7 @@ def test_many_workers_one_after_another_leave_no_process(result8, tmp_path):
 @pytest.mark.integration
 def test_figures_off_starts_no_worker(compose_cfg, tmp_path, monkeypatch):
     """run.figures=false: no worker, and so no process, is started (it would fail the run here)."""
-    def refuse():
+    def refuse(*_):
         raise AssertionError("a figure worker was started with run.figures=false")
 
     monkeypatch.setattr(app, "FigureWorker", refuse)
