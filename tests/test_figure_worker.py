@@ -106,16 +106,19 @@ def test_many_workers_one_after_another_leave_no_process(result8, tmp_path):
 
 
 @pytest.mark.integration
-def test_figures_off_starts_no_worker(compose_cfg, tmp_path, monkeypatch):
-    """run.figures=false: no worker, and so no process, is started (it would fail the run here)."""
+@pytest.mark.parametrize("override, drawn", [("run.figures=false", False), ("run.figure_processes=0", True)])
+def test_no_worker_without_figures_or_figure_processes(compose_cfg, tmp_path, monkeypatch, override, drawn):
+    """run.figures=false starts no worker (and so no process); nor does run.figure_processes=0, whose
+    figures the run's own process draws after the run."""
     def refuse(*_):
-        raise AssertionError("a figure worker was started with run.figures=false")
+        raise AssertionError(f"a figure worker was started with {override}")
 
     monkeypatch.setattr(app, "FigureWorker", refuse)
     cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=100", "search.n_trials=10",
-                       "run.figures=false"])
+                       override])
     app.run_from_config(cfg, tmp_path)
-    assert (tmp_path / "results.json").is_file() and not (tmp_path / "fig3.png").exists()
+    assert (tmp_path / "results.json").is_file()
+    assert all((tmp_path / f"{name}.png").is_file() == drawn for name in app.FIGURES)
     assert not multiprocessing.active_children()
 
 
@@ -125,12 +128,15 @@ def test_the_app_draws_its_figures_on_the_worker(compose_cfg, tmp_path, monkeypa
     of the run's result; a failed run (the figure's error) leaves no process."""
     import sensorimotor_jax.pipeline as pipeline
 
-    results = []
+    results, stages = [], []
     run = pipeline.run
 
-    def keep(*args, **kwargs):
-        assert kwargs["on_stage"] is not None
-        results.append(run(*args, **kwargs))
+    def keep(*args, on_stage, **kwargs):
+        def seen(name, outputs):
+            stages.append(name)
+            on_stage(name, outputs)
+
+        results.append(run(*args, on_stage=seen, **kwargs))
         return results[-1]
 
     monkeypatch.setattr(app, "run", keep)
@@ -138,6 +144,7 @@ def test_the_app_draws_its_figures_on_the_worker(compose_cfg, tmp_path, monkeypa
     payload = app.run_from_config(cfg, tmp_path / "w")
     assert payload["timings"]["figures_worker"] > 0
     (result,) = results
+    assert stages == ["information", "feature_matches", "grounding"]
     here = tmp_path / "here"
     here.mkdir()
     app.save_results(result, cfg, here, figures=True)  # no worker: drawn in this process
