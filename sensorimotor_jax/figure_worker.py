@@ -127,7 +127,7 @@ class FigureWorker:
                     out = f.result()
                 except BrokenProcessPool as e:
                     raise FigureWorkerError(f"the figure worker process died before it drew every figure ({e}); "
-                                            f"run again, or with run.figures=false") from None
+                                            f"run again, or draw the figures in the run's own process") from None
                 if out is not None:
                     times, peak = out
                     self.times.update(times)
