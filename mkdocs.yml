@@ -88,6 +88,7 @@ nav:
       - map_structure: api/map_structure.md
       - map_continuity: api/map_continuity.md
       - feature_plots: api/feature_plots.md
+      - figure_worker: api/figure_worker.md
       - config: api/config.md
       - run_checks: api/run_checks.md
       - memory: api/memory.md
