@@ -89,6 +89,7 @@ nav:
       - joint_structure: api/joint_structure.md
       - map_continuity: api/map_continuity.md
       - feature_plots: api/feature_plots.md
+      - figure_worker: api/figure_worker.md
       - config: api/config.md
       - run_checks: api/run_checks.md
       - memory: api/memory.md
