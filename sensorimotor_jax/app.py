@@ -449,7 +449,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
-    drawers = _int(cfg, "run.figure_processes", 0, 8)
+    drawers = _figure_processes(cfg)
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -486,6 +486,14 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
         log.info("wrote %s", out_dir)
     return payload
+
+
+def _figure_processes(cfg: DictConfig) -> int:
+    """``run.figure_processes``; null: 2 for a single run, 0 (drawn in the job's process) in a
+    multirun, whose parallel jobs already share the cores and would each start the workers."""
+    if _value(cfg, "run.figure_processes") is not None:
+        return _int(cfg, "run.figure_processes", 0, 8)
+    return 0 if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN else 2
 
 
 def _resume_digest(resume, prototypes) -> np.ndarray:

@@ -164,3 +164,26 @@ def test_ctrl_c_is_the_runs_to_handle_not_the_workers(result8, tmp_path):
         worker.wait()
     assert (tmp_path / "f4.png").is_file()
     assert _no_children_left()
+
+
+@pytest.mark.parametrize("mode, value, expected", [("RUN", None, 2), ("MULTIRUN", None, 0), ("MULTIRUN", 3, 3),
+                                                   (None, None, 2), ("RUN", 0, 0)])
+def test_figure_processes_default_to_two_and_to_none_in_a_multirun(compose_cfg, monkeypatch, mode, value, expected):
+    """run.figure_processes=null: two workers for a single run, none for a multirun's job (its parallel jobs share
+    the cores); a number given is used as it is."""
+    from types import SimpleNamespace
+
+    from hydra.types import RunMode
+
+    class FakeHydraConfig:
+        @staticmethod
+        def initialized():
+            return mode is not None
+
+        @staticmethod
+        def get():
+            return SimpleNamespace(mode=getattr(RunMode, mode))
+
+    monkeypatch.setattr(app, "HydraConfig", FakeHydraConfig)
+    cfg = compose_cfg([] if value is None else [f"run.figure_processes={value}"])
+    assert app._figure_processes(cfg) == expected
