@@ -25,7 +25,7 @@ from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
 from sensorimotor_jax._checks import is_integer
-from sensorimotor_jax.count_checks import check_count_values
+from sensorimotor_jax.information import predictive_block
 from sensorimotor_jax.retina import RetinaLayout, coupled_targets
 from sensorimotor_jax.sensor import Sensor, decode_vector
 from sensorimotor_jax.streaming import BlockRequest, count_table
@@ -49,21 +49,6 @@ def kept_blocks(layout: RetinaLayout, saccades: np.ndarray) -> BlockRequest:
     default blocks (:func:`default_fig3_blocks`, ``streaming.N_NAMED_BLOCKS`` of them)."""
     return BlockRequest(pairs=frozenset({"diagonal", "target", "argmax"}), best_into=(layout.fovea,),
                         blocks=frozenset((q, a, b) for a, b, q in default_fig3_blocks(layout, saccades)))
-
-def _predictive_block(counts, q: int, a: int, b: int, *, n_states) -> np.ndarray:
-    """:func:`~sensorimotor_jax.information.predictive_block` in NumPy, its float32 values bit for bit
-    (op by op on device it was ~28 tiny XLA programs a run, and a figure worker would compile them).
-
-    As XLA does it: each row times the reciprocal of its total (not a division), the total
-    summed in float32 (exact while a row holds fewer than 2^24 transitions)."""
-    off = np.concatenate([[0], np.cumsum(n_states)])
-    block = np.asarray(counts[q, off[a] : off[a + 1], off[b] : off[b + 1]])
-    check_count_values(block[None], (int(q), int(off[a]), int(off[b])))
-    block = block.astype(np.float32)
-    row = block.sum(axis=1, keepdims=True, dtype=np.float64).astype(np.float32)
-    return np.where(row > 0, block * (np.float32(1.0) / np.maximum(row, np.float32(1.0))),
-                    np.float32(1.0 / n_states[b]))
-
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     path = Path(path)
@@ -272,7 +257,7 @@ def plot_fig3(
         axes = left.subplots(len(blocks), 1, squeeze=False)[:, 0]
         im = None
         for ax, (a, b, q) in zip(axes, blocks, strict=True):
-            block = np.asarray(_predictive_block(counts, q, a, b, n_states=layout.rf_n_states))
+            block = np.asarray(predictive_block(counts, q, a, b, n_states=layout.rf_n_states))
             if sort_rows:
                 block = block[np.lexsort((-block.max(axis=1), block.argmax(axis=1)))]
             im = ax.imshow(block, cmap=_BLOCK_CMAP, vmin=0.0, vmax=1.0, interpolation="nearest", aspect="auto")
@@ -340,7 +325,7 @@ def _ambiguous_state(result, layout, counts, mi, decoder, rf: int) -> list[int]:
     q = int(np.argmax(mi[:, rf, layout.fovea]))
     floor = np.median(freq[good])
     pool = [i for i in good if freq[i] >= floor]
-    second = np.sort(np.asarray(_predictive_block(counts, q, rf, layout.fovea, n_states=layout.rf_n_states)),
+    second = np.sort(np.asarray(predictive_block(counts, q, rf, layout.fovea, n_states=layout.rf_n_states)),
                      axis=1)[:, -2]
     pool.sort(key=lambda i: (-second[i], -freq[i]))
     return pool + [i for i in ranked if i not in pool]
@@ -467,7 +452,7 @@ def plot_fig4(
                 color="tab:red")
         for q, (dr, dc) in enumerate(saccades):
             b = int(np.argmax(mi[q, a]))
-            row = np.asarray(_predictive_block(counts, q, a, b, n_states=layout.rf_n_states))[i]
+            row = np.asarray(predictive_block(counts, q, a, b, n_states=layout.rf_n_states))[i]
             j = int(np.argmax(row))
             x0, y0 = cx + dc * pitch_x, cy + dr * pitch_y
             raw, feat = decoder(b, j)

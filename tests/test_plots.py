@@ -14,6 +14,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import functools  # noqa: E402
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import matplotlib.image as mpimg  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -110,13 +111,14 @@ def _spy_blocks(monkeypatch):
 
     def spy(counts, q, a, b, *, n_states):
         calls.append((int(q), int(a), int(b)))
-        out = numpy_block(counts, q, a, b, n_states=n_states)
-        ref = np.asarray(predictive_block(np.asarray(counts), q, a, b, n_states=n_states))
-        assert out.dtype == ref.dtype and np.array_equal(out, ref)
+        out = host_block(counts, q, a, b, n_states=n_states)
+        # the device program (a jax.Array's block), what the figures drew before they read NumPy blocks
+        ref = np.asarray(predictive_block(jnp.asarray(np.asarray(counts)), q, a, b, n_states=n_states))
+        assert isinstance(out, np.ndarray) and out.dtype == ref.dtype and np.array_equal(out, ref)
         return out
 
-    numpy_block = plots._predictive_block
-    monkeypatch.setattr(plots, "_predictive_block", spy)
+    host_block = plots.predictive_block
+    monkeypatch.setattr(plots, "predictive_block", spy)
     return calls
 
 
@@ -129,32 +131,6 @@ def test_figures_take_blocks_from_predictive_block(result8, tmp_path, monkeypatc
     plots.plot_fig4(result8, tmp_path / "f4.png", key_states=[(12, 0)])
     mi = result8.mutual_information
     assert calls == [(q, 12, int(np.argmax(mi[q, 12]))) for q in range(len(result8.saccades))]
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_numpy_block_is_predictive_block_bit_for_bit(seed):
-    """The figures' NumPy block equals predictive_block's float32 values exactly (XLA multiplies by the
-    row total's reciprocal; a division differs in the last bit, enough to change a pixel of fig3),
-    on fresh counts: large and small totals, empty rows, int32 and int64."""
-    rng = np.random.default_rng(seed)
-    n_states = tuple(int(n) for n in rng.integers(2, 40, 5))
-    s = sum(n_states)
-    counts = rng.integers(0, 10 ** rng.integers(1, 7), (3, s, s))
-    counts[:, rng.random(s) < 0.2] = 0  # rows never observed
-    for dtype in (np.int64, np.int32):
-        c = counts.astype(dtype)
-        for q, a, b in [(0, 0, 1), (1, 2, 2), (2, 4, 3), (0, 3, 0)]:
-            ref = np.asarray(predictive_block(c, q, a, b, n_states=n_states))
-            out = plots._predictive_block(c, q, a, b, n_states=n_states)
-            assert out.dtype == ref.dtype == np.float32
-            np.testing.assert_array_equal(out, ref)
-
-
-def test_numpy_block_refuses_negative_counts(result8):
-    counts = np.array(result8.counts)
-    counts[0, 0, LAYOUT.rf_n_states[0]] = -1  # in the block (q, a, b) = (0, 0, 1)
-    with pytest.raises(ValueError, match="not a count"):
-        plots._predictive_block(counts, 0, 0, 1, n_states=LAYOUT.rf_n_states)
 
 
 # --------------------------------------------------------------------------- Fig. 3
