@@ -76,9 +76,9 @@ run:
   progress_bar: null     # null: only on a terminal
   figures: true
   # Processes that draw the figures, each figure as soon as its data exist, while the run's
-  # last stages compute (0: this process draws them, after the run). null: 2 for a single
-  # run, 0 in a multirun (its jobs already share the cores; each would start its own).
-  figure_processes: null
+  # last stages compute; 0: this process draws them after the run. On 2 cores 0 was faster
+  # (the workers' start-up costs more than they overlap: benchmarks/NOTES.md v19).
+  figure_processes: 0
   # Several processes, one run (one process per host or GPU, e.g. SLURM tasks): each calls
   # jax.distributed.initialize() first; with devices=0 the mesh then spans every process's
   # devices. Only process 0 writes files. The last three null: detected (SLURM, Open MPI, TPU).

@@ -19,6 +19,7 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import hashlib
+import importlib
 import inspect
 import json
 import logging
@@ -30,6 +31,7 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -449,7 +451,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
-    drawers = _figure_processes(cfg)
+    drawers = _int(cfg, "run.figure_processes", 0, 8)
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -467,7 +469,10 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     distributed.same_on_every_process(
         _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
         f"must see the same run dir (a shared filesystem)")
-    # The figures' processes start now, to import matplotlib while the run computes.
+    # The figures' processes start now, to import matplotlib while the run computes; without them this
+    # process imports it on a thread meanwhile (not a daemon: see _fail).
+    if figures and write and drawers == 0:
+        threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
     with FigureWorker(drawers) if figures and write and drawers > 0 else contextlib.nullcontext() as worker:
         warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
@@ -486,14 +491,6 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         (out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # the model file now holds the counts
         log.info("wrote %s", out_dir)
     return payload
-
-
-def _figure_processes(cfg: DictConfig) -> int:
-    """``run.figure_processes``; null: 2 for a single run, 0 (drawn in the job's process) in a
-    multirun, whose parallel jobs already share the cores and would each start the workers."""
-    if _value(cfg, "run.figure_processes") is not None:
-        return _int(cfg, "run.figure_processes", 0, 8)
-    return 0 if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN else 2
 
 
 def _resume_digest(resume, prototypes) -> np.ndarray:

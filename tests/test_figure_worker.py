@@ -106,10 +106,11 @@ def test_many_workers_one_after_another_leave_no_process(result8, tmp_path):
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("override, drawn", [("run.figures=false", False), ("run.figure_processes=0", True)])
+@pytest.mark.parametrize("override, drawn", [("run.figures=false", False), ("run.figure_processes=0", True),
+                                             ("run.figures=true", True)])
 def test_no_worker_without_figures_or_figure_processes(compose_cfg, tmp_path, monkeypatch, override, drawn):
-    """run.figures=false starts no worker (and so no process); nor does run.figure_processes=0, whose
-    figures the run's own process draws after the run."""
+    """run.figures=false starts no worker (and so no process); nor does run.figure_processes=0 (the default),
+    whose figures the run's own process draws after the run."""
     def refuse(*_):
         raise AssertionError(f"a figure worker was started with {override}")
 
@@ -140,7 +141,8 @@ def test_the_app_draws_its_figures_on_the_worker(compose_cfg, tmp_path, monkeypa
         return results[-1]
 
     monkeypatch.setattr(app, "run", keep)
-    cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=100", "search.n_trials=10"])
+    cfg = compose_cfg(["+experiment=tiny", "env=squares_small", "exploration.n_saccades=100", "search.n_trials=10",
+                       "run.figure_processes=2"])
     payload = app.run_from_config(cfg, tmp_path / "w")
     assert payload["timings"]["figures_worker"] > 0
     (result,) = results
@@ -165,25 +167,3 @@ def test_ctrl_c_is_the_runs_to_handle_not_the_workers(result8, tmp_path):
     assert (tmp_path / "f4.png").is_file()
     assert _no_children_left()
 
-
-@pytest.mark.parametrize("mode, value, expected", [("RUN", None, 2), ("MULTIRUN", None, 0), ("MULTIRUN", 3, 3),
-                                                   (None, None, 2), ("RUN", 0, 0)])
-def test_figure_processes_default_to_two_and_to_none_in_a_multirun(compose_cfg, monkeypatch, mode, value, expected):
-    """run.figure_processes=null: two workers for a single run, none for a multirun's job (its parallel jobs share
-    the cores); a number given is used as it is."""
-    from types import SimpleNamespace
-
-    from hydra.types import RunMode
-
-    class FakeHydraConfig:
-        @staticmethod
-        def initialized():
-            return mode is not None
-
-        @staticmethod
-        def get():
-            return SimpleNamespace(mode=getattr(RunMode, mode))
-
-    monkeypatch.setattr(app, "HydraConfig", FakeHydraConfig)
-    cfg = compose_cfg([] if value is None else [f"run.figure_processes={value}"])
-    assert app._figure_processes(cfg) == expected
