@@ -15,7 +15,8 @@ Stages (``--stages``, comma separated; default all), one module each in
 * ``grounding``: the feature matches and groups, the stay counts and both maps, as
   :func:`pipeline.run` computes them, vs NumPy + scipy + scikit-learn's ``MDS``;
 * ``end_to_end``: the Hydra app vs ``python -m benchmarks.lean_numpy_pipeline``, each in its
-  own process, wall time and peak memory.
+  own process, wall time and peak memory, and the warm run without its figures;
+* ``sweep``: 8 paper runs on the joblib launcher vs 8 warm single runs on 2 cores.
 
 Every row reports the steady-state time of ours and of the baseline, their ratio
 (baseline / ours: above 1 means ours is faster) and our compile time (first call minus
