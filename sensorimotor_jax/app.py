@@ -302,6 +302,7 @@ def figure_title(cfg: DictConfig) -> str:
 
 
 FIGURES = ("fig3", "fig4", "fig_features", "fig_maps")  # the app's figures, each <name>.png
+MAX_FIGURE_PROCESSES = 8  # run.figure_processes: the figures are 4
 
 
 def figure_feed(worker: FigureWorker, cfg: DictConfig, config: ExperimentConfig, out_dir: Path):
@@ -451,7 +452,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
-    drawers = _int(cfg, "run.figure_processes", 0, 8)
+    drawers = _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)

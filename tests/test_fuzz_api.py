@@ -1112,7 +1112,7 @@ def test_explore_is_exact_or_refuses(data):
         n_saccades, valid = data.draw(st.sampled_from([0, -1, 2.5, None])), False
     elif change == "envs":
         envs, ok = _corrupt(data.draw, envs, kinds="iuf")
-        valid &= ok or (envs.dtype.kind in "iu" and envs.ndim == 3)
+        valid &= ok or (envs.dtype.kind in "iub" and envs.ndim == 3)  # bool images are 0 / 255 (images.py)
     elif change == "centroids":
         cents, valid = (cents[0][:, :1], cents[1]), False
     event(change if not valid else "valid")

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from sensorimotor_jax import config as run_config
 from sensorimotor_jax import environment, pipeline, run_checks, search
-from sensorimotor_jax.app import _int, experiment_config, run_options, run_seed
+from sensorimotor_jax.app import MAX_FIGURE_PROCESSES, _int, experiment_config, run_options, run_seed
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
@@ -74,6 +74,7 @@ HARD = {
     "kmeans.max_iter": lambda cfg, i: run_config.MAX_KMEANS_ITER,
     "search.max_saccades": lambda cfg, i: (_side(cfg) - int(cfg.retina.grid) * int(cfg.retina.rf_size) + 1) ** 2,
     "run.devices": lambda cfg, i: jax.device_count(),
+    "run.figure_processes": lambda cfg, i: MAX_FIGURE_PROCESSES,  # app._run_in
     "retina.grid": lambda cfg, i: 2 * len(cfg.retina.decimation) - 1,  # one layer per value of the lists
     "retina.rf_size": lambda cfg, i: _largest_rf_size(cfg),
     "retina.decimation[]": lambda cfg, i: int(cfg.retina.rf_size),
@@ -131,6 +132,7 @@ def _start(cfg) -> tuple[ExperimentConfig, RunOptions]:
     config, options = experiment_config(cfg), run_options(cfg)
     run_seed(cfg)
     _int(cfg, "run.checkpoint_every", lo=-1)
+    _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
     check_run(config, options)
     return config, options
 
