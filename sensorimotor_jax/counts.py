@@ -38,7 +38,7 @@ and every kernel ignores padded rows (motor = Q, weight 0).
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -66,6 +66,7 @@ __all__ = [
     "Counter",
     "CountsState",
     "counter",
+    "mapped_updates",
     "backend_names",
     "default_backend",
     "device_mesh",
@@ -635,14 +636,7 @@ class Counter:
         Returns:
           The new :class:`CountsState`.
         """
-        shifts = np.asarray(shifts)
-        for b in range(0, len(motor), block):
-            sl = slice(b, b + block)
-            m, yb, xb = motor[sl], y[sl], x[sl]
-            sh = shifts[m]
-            state = self.update(state, states[yb, xb], states[yb + sh[:, 0], xb + sh[:, 1]], m, weight=weight[sl],
-                                validate=False)
-        return state
+        return mapped_updates(self.update, state, states, motor, y, x, weight, shifts, block=block)
 
     def total(self, state: CountsState) -> np.ndarray:
         """The exact totals as a (Q, S, S) int64 NumPy array."""
@@ -704,6 +698,22 @@ def register_backend(cls: type[Counter]) -> type[Counter]:
         raise ValueError(f"a counting backend needs a name other than '' and 'auto'; {cls.__name__} has {cls.name!r}.")
     BACKENDS[cls.name] = cls
     return cls
+
+
+def mapped_updates(update: Callable, state, states: np.ndarray, motor: np.ndarray, y: np.ndarray, x: np.ndarray,
+                   weight: np.ndarray, shifts: np.ndarray, *, block: int):
+    """:meth:`Counter.update_mapped` through any ``update(state, pre, post, motor, weight=, validate=)``
+    (a counter's, or a streamed run's spool's): each batch of ``block`` rows gathered from the map
+    ``states`` and added with ``validate=False``. Arguments as :meth:`Counter.update_mapped`'s;
+    returns the new state."""
+    shifts = np.asarray(shifts)
+    for b in range(0, len(motor), block):
+        sl = slice(b, b + block)
+        m, yb, xb = motor[sl], y[sl], x[sl]
+        sh = shifts[m]
+        state = update(state, states[yb, xb], states[yb + sh[:, 0], xb + sh[:, 1]], m, weight=weight[sl],
+                       validate=False)
+    return state
 
 
 @register_backend

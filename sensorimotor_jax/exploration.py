@@ -29,6 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
 from sensorimotor_jax._checks import check_array, check_key, is_integer
+from sensorimotor_jax.counts import mapped_updates
 from sensorimotor_jax.distributed import place
 from sensorimotor_jax.kmeans import nearest_prototype
 from sensorimotor_jax.program_cache import stage
@@ -678,15 +679,9 @@ def explore_mapped(
         u, sh = np.asarray(uniform), shifts_px[motor]
         n_uniform += int(np.sum(weight * (u[pos[:, 0], pos[:, 1]].astype(np.int64)
                                           + u[pos[:, 0] + sh[:, 0], pos[:, 1] + sh[:, 1]])))
-        states = np.asarray(smap)
-        if hasattr(sink, "update_mapped"):  # the rows looked up by the kernel (a Counter)
-            state = sink.update_mapped(state, states, motor, pos[:, 0], pos[:, 1], weight, shifts_px,
-                                       block=plan.chunk_size)
-        else:
-            pre, post = states[pos[:, 0], pos[:, 1]], states[pos[:, 0] + sh[:, 0], pos[:, 1] + sh[:, 1]]
-            for b in range(0, len(motor), plan.chunk_size):  # bounded memory on any kernel
-                sl = slice(b, b + plan.chunk_size)
-                state = sink.update(state, pre[sl], post[sl], motor[sl], weight=weight[sl], validate=False)
+        # A counter looks the rows up itself (update_mapped); other sinks (a spool) get them batch by batch.
+        update = getattr(sink, "update_mapped", None) or functools.partial(mapped_updates, sink.update)
+        state = update(state, np.asarray(smap), motor, pos[:, 0], pos[:, 1], weight, shifts_px, block=plan.chunk_size)
         yield Progress(*_next_chunk(plan, e, c), state, n_uniform, n_views)
 
 
