@@ -17,6 +17,7 @@ saves and plots the result.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import logging
 import shutil
@@ -477,27 +478,14 @@ def _stay_counts(config: ExperimentConfig, key: jax.Array, setup: Setup, centroi
     return stay.total(state)[0]
 
 
-class _Background:
+def _in_background(fn: Callable, *args) -> concurrent.futures.Future:
     """``fn(*args)`` computed on a thread while the run goes on (XLA and the numba counting kernel
-    release the GIL); :meth:`result` waits for it and raises what it raised. Not a daemon (see
-    :class:`Warmup`)."""
-
-    def __init__(self, fn: Callable, *args):
-        self._out, self._error = None, None
-        self._thread = threading.Thread(target=self._work, args=(fn, args), name=f"background-{fn.__name__}")
-        self._thread.start()
-
-    def _work(self, fn, args) -> None:
-        try:
-            self._out = fn(*args)
-        except BaseException as e:  # raised by result(), in the run's thread
-            self._error = e
-
-    def result(self):
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._out
+    release the GIL); the future's ``result()`` waits for it and raises what it raised. The
+    executor's thread is joined at exit, as :class:`Warmup`'s."""
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"background-{fn.__name__}")
+    future = pool.submit(fn, *args)
+    pool.shutdown(wait=False)  # the job still runs; the thread ends with it
+    return future
 
 
 def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph, slab: int | None = None):
@@ -653,7 +641,7 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     log.info("exploration done in %.1fs: %d transitions counted", timed.timings["exploration"], info.n_transitions)
     # The stay counts need only the prototypes: they are counted on a thread through the search and the
     # feature matches (host NumPy, mostly), which leaves the grounding the rest of its time.
-    stay_counts = _Background(_stay_counts, config, keys.fixations, setup, centroids)
+    stay_counts = _in_background(_stay_counts, config, keys.fixations, setup, centroids)
     stage_done = on_stage or (lambda name, outputs: None)
     stage_done("information", {"saccades": setup.saccades, "sensor": setup.sensor, "prototypes": host_centroids(),
                                "counts": info.counts, "mutual_information": info.mutual_information})

@@ -321,9 +321,9 @@ def test_maps_of_the_visual_field_reach_the_result(tiny_result):
 
 
 def test_background_job_returns_its_value_and_raises_its_error_in_the_caller():
-    from sensorimotor_jax.pipeline import _Background
+    from sensorimotor_jax.pipeline import _in_background
 
-    assert _Background(sorted, [3, 1, 2]).result() == [1, 2, 3]
-    job = _Background(int, "not a number")
+    assert _in_background(sorted, [3, 1, 2]).result() == [1, 2, 3]
+    job = _in_background(int, "not a number")
     with pytest.raises(ValueError, match="invalid literal"):
         job.result()
