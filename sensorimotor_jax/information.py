@@ -170,9 +170,10 @@ def predictive_block(
         # XLA divides by a broadcast row as it multiplies by the row's reciprocal (a row that needs no
         # broadcast, N^b = 1, it divides by); so does this, bit for bit.
         block = block.astype(np.float32)
-        row = np.maximum(block.sum(axis=1, keepdims=True), np.float32(1.0))
+        total = block.sum(axis=1, keepdims=True)
+        row = np.maximum(total, np.float32(1.0))
         p = block / row if block.shape[1] == 1 else block * (np.float32(1.0) / row)
-        return np.where(block.sum(axis=1, keepdims=True) > 0, p, np.float32(1.0 / n_states[b]))
+        return np.where(total > 0, p, np.float32(1.0 / n_states[b]))
     block = block.astype(jnp.float32)
     row = jnp.sum(block, axis=1, keepdims=True)
     return jnp.where(row > 0, block / jnp.maximum(row, 1.0), 1.0 / n_states[b])
