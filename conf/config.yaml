@@ -75,10 +75,11 @@ run:
   checkpoint_every: 10   # chunks between checkpoints (and at the end of each environment); -1: never
   progress_bar: null     # null: only on a terminal
   figures: true
-  # Processes that draw the figures, each figure as soon as its data exist, while the run's
-  # last stages compute; 0: this process draws them after the run. On 2 cores 0 was faster
-  # (the workers' start-up costs more than they overlap: benchmarks/NOTES.md v19).
-  figure_processes: 0
+  # Processes that draw the figures beside this one when the run ends (this one draws what
+  # they have not taken). auto: the one that python -m sensorimotor_jax forks at start-up
+  # (Linux, 2 or more cores), which imports matplotlib while the run starts; elsewhere 0.
+  # 0: this process draws them all. N: N spawned processes (each re-imports JAX and Hydra).
+  figure_processes: auto
   # Several processes, one run (one process per host or GPU, e.g. SLURM tasks): each calls
   # jax.distributed.initialize() first; with devices=0 the mesh then spans every process's
   # devices. Only process 0 writes files. The last three null: detected (SLURM, Open MPI, TPU).

@@ -48,10 +48,10 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
-from sensorimotor_jax import distributed, program_cache
+from sensorimotor_jax import distributed, figure_worker, program_cache
 from sensorimotor_jax.aggregate import ERROR_NAME, SWEEP_START_NAME  # what a failed job and a sweep leave
 from sensorimotor_jax.checkpoint import CHECKPOINT_NAME, IMAGES_KEY, CheckpointWriter, load_checkpoint
-from sensorimotor_jax.figure_worker import FigureWorker, figure_data
+from sensorimotor_jax.figure_worker import FigureWorker, draw, figure_data
 from sensorimotor_jax.model_file import Model, atomic_write_json, leftover_temporaries, save_model
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
@@ -305,29 +305,38 @@ FIGURES = ("fig3", "fig4", "fig_features", "fig_maps")  # the app's figures, eac
 MAX_FIGURE_PROCESSES = 8  # run.figure_processes: the figures are 4
 
 
-def figure_feed(worker: FigureWorker, cfg: DictConfig, config: ExperimentConfig, out_dir: Path):
-    """An ``on_stage`` for :func:`~sensorimotor_jax.pipeline.run` that hands ``worker`` each
-    figure as soon as its data exist; it records in ``worker.figures`` which it handed over
-    (a streamed run's Figs. 3 and 4, which read the counts store, are left to :func:`save_results`)."""
-    def on_stage(name: str, outputs: dict) -> None:
-        if name == "information":
-            if not count_table(outputs["counts"]).in_memory:
-                return
-            data = figure_data(config, **outputs)
-            worker.submit([("sensorimotor_jax.plots", "plot_fig3", (data, out_dir / "fig3.png"),
-                            {"title": figure_title(cfg)})])
-            worker.submit([("sensorimotor_jax.plots", "plot_fig4", (data, out_dir / "fig4.png"), {})])
-            worker.figures += ["fig3", "fig4"]
-        elif name == "feature_matches":
-            worker.submit([("sensorimotor_jax.feature_plots", "plot_feature_matches",
-                            (outputs["feature_matches"], out_dir / "fig_features.png"), {})])
-            worker.figures.append("fig_features")
-        elif name == "grounding":
-            worker.submit([("sensorimotor_jax.plots", "plot_visual_field_maps",
-                            (figure_data(config, grounding=outputs), out_dir / "fig_maps.png"), {})])
-            worker.figures.append("fig_maps")
+def figure_processes(cfg: DictConfig) -> int | None:
+    """``run.figure_processes``: None for ``auto``, else an integer in [0, MAX_FIGURE_PROCESSES]."""
+    value = _value(cfg, "run.figure_processes")
+    if value == "auto":
+        return None
+    if isinstance(value, str):
+        raise ValueError(f"run.figure_processes must be auto or an integer between 0 and {MAX_FIGURE_PROCESSES}; "
+                         f"got {value!r}.")
+    return _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
 
-    return on_stage
+
+def figure_jobs(result: RunResult, cfg: DictConfig, out_dir: Path, *, portable: bool) -> list[tuple[str, tuple, bool]]:
+    """The app's figures of ``result`` as ``(name, job, portable)``, Fig. 3 (the largest) first;
+    ``job`` is a :func:`~sensorimotor_jax.figure_worker.draw` job. With ``portable``, a job that
+    another process can draw reads NumPy copies (:func:`figure_data`) instead of ``result``; a
+    streamed run's Figs. 3 and 4, which read its counts store, are never portable."""
+    def job(module, function, name, data, **kwargs):
+        return module, function, (data, out_dir / f"{name}.png"), kwargs
+
+    tables = portable and count_table(result.counts).in_memory
+    data = figure_data(result.config, saccades=result.saccades, sensor=result.sensor, prototypes=result.prototypes,
+                       counts=result.counts, mutual_information=result.mutual_information) if tables else result
+    jobs = [("fig3", job("sensorimotor_jax.plots", "plot_fig3", "fig3", data, title=figure_title(cfg)), tables),
+            ("fig4", job("sensorimotor_jax.plots", "plot_fig4", "fig4", data), tables)]
+    if result.grounding is not None:
+        maps = figure_data(result.config, grounding={k: result.grounding[k] for k in ("structure_map",
+                                                                                        "continuity_map")})
+        jobs += [("fig_features", job("sensorimotor_jax.feature_plots", "plot_feature_matches", "fig_features",
+                                      result.grounding["feature_matches"]), portable),
+                 ("fig_maps", job("sensorimotor_jax.plots", "plot_visual_field_maps", "fig_maps",
+                                  maps if portable else result), portable)]
+    return jobs
 
 
 def save_results(
@@ -337,15 +346,14 @@ def save_results(
     """Write model.npz, the figures and results.json into ``out_dir``; return the JSON dict.
 
     ``t_start`` (a ``time.perf_counter()`` value) adds ``timings["total"]``, up to the JSON.
-    ``write=False`` (a process other than the writer) only builds the dict. ``worker``: the
-    :class:`FigureWorker` that :func:`figure_feed` gave the figures to during the run; they are
-    waited for here (``timings["figures"]``: the wait, ``timings["figures_worker"]``: its drawing),
-    and drawn here those it did not get.
+    ``write=False`` (a process other than the writer) only builds the dict. ``worker``: a
+    :class:`FigureWorker` whose processes draw the figures beside this one, which draws those
+    they have not taken (:meth:`FigureWorker.wait`); ``timings["figures"]`` is the figures'
+    wall time, ``timings["figures_worker"]`` the seconds the worker drew.
     """
     world = world_record(result, cfg)
     model = Model(result.config.layout, result.saccades, result.sensor, result.prototypes, result.counts,
                   result.mutual_information)
-    drawn = set() if worker is None else set(worker.figures)
     # The model file is written (and fsynced) on a thread while the figures are drawn.
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         saved = pool.submit(save_model, out_dir / "model.npz", model) if write else None
@@ -355,21 +363,15 @@ def save_results(
 
             exact = result.stage_peak_rss_mib is not None and reset_peak_rss()  # the figures' own peak
             t0 = time.perf_counter()
-            if drawn != set(FIGURES):
-                from sensorimotor_jax import plots
-            if "fig3" not in drawn:
-                plots.plot_fig3(result, out_dir / "fig3.png", title=figure_title(cfg))
-            if "fig4" not in drawn:
-                plots.plot_fig4(result, out_dir / "fig4.png")
-            if result.grounding is not None:
-                if "fig_features" not in drawn:
-                    from sensorimotor_jax.feature_plots import plot_feature_matches
-
-                    plot_feature_matches(result.grounding["feature_matches"], out_dir / "fig_features.png")
-                if "fig_maps" not in drawn:
-                    plots.plot_visual_field_maps(result, out_dir / "fig_maps.png")
+            jobs = figure_jobs(result, cfg, out_dir, portable=worker is not None)
+            for _name, job, portable in jobs:
+                if portable:
+                    worker.submit([job])
+            for _name, job, portable in jobs:
+                if not portable:
+                    draw([job])
             if worker is not None:
-                worker.wait()
+                worker.wait()  # drawing here what the worker has not taken
                 timings["figures_worker"] = sum(worker.times.values())
             timings["figures"] = time.perf_counter() - t0
         if saved is not None:
@@ -452,7 +454,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     checked = check_run(config, options)  # once: run() is given the proof
     every = _int(cfg, "run.checkpoint_every", lo=-1)
     figures = _bool(cfg, "run.figures")
-    drawers = _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
+    drawers = figure_processes(cfg)
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -470,11 +472,17 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     distributed.same_on_every_process(
         _resume_digest(resume, prototypes), f"the processes found different checkpoints in {out_dir}: every process "
         f"must see the same run dir (a shared filesystem)")
-    # The figures' processes start now, to import matplotlib while the run computes; without them this
-    # process imports it on a thread meanwhile (not a daemon: see _fail).
-    if figures and write and drawers == 0:
+    # auto: the process forked by the entry point (python -m sensorimotor_jax) if there is one, else
+    # none; the spawned ones start now, to import matplotlib while the run computes. This process
+    # imports it on a thread meanwhile (not a daemon: see _fail): it draws what no worker has taken.
+    early = figure_worker.take_early()
+    if early is not None and not (figures and write and drawers is None):
+        early.close(kill=True)
+        early = None
+    if figures and write:
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
-    with FigureWorker(drawers) if figures and write and drawers > 0 else contextlib.nullcontext() as worker:
+    with early if early is not None else FigureWorker(drawers) if figures and write and drawers else \
+            contextlib.nullcontext() as worker:
         warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
         # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
@@ -484,7 +492,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
                          on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
                          progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
                          warm=warm, checked=checked,
-                         on_stage=None if worker is None else figure_feed(worker, cfg, config, out_dir))
+                         )
         del images  # alive until here: the run explored these (Generated.environments paints them once)
         payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write, worker=worker)
     del result  # its counts' lock on the work dir goes with it

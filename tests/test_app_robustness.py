@@ -62,6 +62,8 @@ BAD_OVERRIDES = [
     (["run.checkpoint_every=x"], "run.checkpoint_every", 1),
     (["run.figures=maybe"], "run.figures", 1),
     (["run.figures=true", "run.figure_processes=-1"], "run.figure_processes", 1),
+    (["run.figures=true", "run.figure_processes=9"], "run.figure_processes", 1),
+    (["run.figures=true", "run.figure_processes=many"], "run.figure_processes", 1),
     (["run.counts_backend=gpu"], "run.counts_backend", 1),
     (["run.figures=true", "kmeans.n_samples=1"], "kmeans.n_samples", 8),
 ]

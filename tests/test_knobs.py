@@ -15,7 +15,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from sensorimotor_jax import config as run_config
 from sensorimotor_jax import environment, pipeline, run_checks, search
-from sensorimotor_jax.app import MAX_FIGURE_PROCESSES, _int, experiment_config, run_options, run_seed
+from sensorimotor_jax.app import MAX_FIGURE_PROCESSES, _int, experiment_config, figure_processes, run_options, run_seed
 from sensorimotor_jax.pipeline import (
     ExperimentConfig,
     RunOptions,
@@ -132,7 +132,7 @@ def _start(cfg) -> tuple[ExperimentConfig, RunOptions]:
     config, options = experiment_config(cfg), run_options(cfg)
     run_seed(cfg)
     _int(cfg, "run.checkpoint_every", lo=-1)
-    _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
+    figure_processes(cfg)
     check_run(config, options)
     return config, options
 
