@@ -98,10 +98,12 @@ class CheckpointWriter:
         self.config, self.n_states = config, tuple(int(n) for n in n_states)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._buffer: np.ndarray | None = None
 
     def save(self, progress: Progress, prototypes) -> None:
-        arrays = _checkpoint_arrays(progress, prototypes, self.config, self.n_states)
-        self.wait()
+        self.wait()  # the previous write is done with the buffer
+        arrays = _checkpoint_arrays(progress, prototypes, self.config, self.n_states, buffer=self._buffer)
+        self._buffer = arrays.get("counts")  # the next snapshot is copied into it (no new pages to fault in)
         # Not a daemon: an exit while a daemon thread is inside C code can abort the interpreter.
         self._thread = threading.Thread(target=self._write, args=(arrays,), name="checkpoint")
         self._thread.start()
@@ -133,7 +135,9 @@ class CheckpointWriter:
             self._thread.join()
 
 
-def _checkpoint_arrays(progress: Progress, prototypes, config: dict, n_states) -> dict:
+def _checkpoint_arrays(progress: Progress, prototypes, config: dict, n_states,
+                       buffer: np.ndarray | None = None) -> dict:
+    """The checkpoint's members; the counts copied (into ``buffer`` when it has their shape and dtype)."""
     if is_spooled(progress.counts):  # a streamed run: its transitions are in the spool's files
         return {**_common_arrays(progress, prototypes, config, n_states),
                 "spool_rows": np.array(progress.counts.rows, np.int64),
@@ -146,8 +150,14 @@ def _checkpoint_arrays(progress: Progress, prototypes, config: dict, n_states) -
         raise ValueError(f"progress.counts must be the (Q, S, S) integer totals (Counter.total) with S = "
                          f"sum(n_states) = {sum(n_states)}; got {total.dtype} of shape {total.shape}.")
     # Copied here, so the caller may go on counting while the file is written.
-    dtype = np.int32 if total.max(initial=0) <= np.iinfo(np.int32).max else np.int64
-    return {**_common_arrays(progress, prototypes, config, n_states), "counts": np.array(total, dtype)}
+    fits = total.dtype == np.int32 or total.max(initial=0) <= np.iinfo(np.int32).max
+    dtype = np.dtype(np.int32 if fits else np.int64)
+    if buffer is not None and buffer.shape == total.shape and buffer.dtype == dtype:
+        counts = buffer
+        np.copyto(counts, total, casting="unsafe")  # exact: the values fit dtype
+    else:
+        counts = np.array(total, dtype)
+    return {**_common_arrays(progress, prototypes, config, n_states), "counts": counts}
 
 
 def _common_arrays(progress: Progress, prototypes, config: dict, n_states) -> dict:

@@ -638,10 +638,14 @@ class Counter:
         """
         return mapped_updates(self.update, state, states, motor, y, x, weight, shifts, block=block)
 
-    def total(self, state: CountsState) -> np.ndarray:
-        """The exact totals as a (Q, S, S) int64 NumPy array."""
-        total = host_array(state.low).astype(np.int64)
+    def total(self, state: CountsState, *, narrow: bool = False) -> np.ndarray:
+        """The exact totals as a (Q, S, S) NumPy array of its own: int64, or with ``narrow``
+        int32 while every high word is zero (the low words then hold the totals: a copy of
+        them, half the memory and no int64 temporaries; e.g. for a checkpoint)."""
         high = host_array(state.high)
+        if narrow and not high.any():
+            return np.array(host_array(state.low), np.int32)
+        total = host_array(state.low).astype(np.int64)
         if high.any():  # zero until the first carry: no int64 temporaries then
             total += high.astype(np.int64) << _CARRY_BITS
         return total

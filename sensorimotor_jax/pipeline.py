@@ -389,7 +389,8 @@ def _explore(config, options, keys, setup, centroids, host_centroids, counts: Co
                 log.info("environment %d/%d explored (%d saccades)", progress.env, config.n_environments,
                          config.n_saccades)
             if on_progress is not None:
-                on_progress(progress._replace(counts=counts.total(progress.counts)), env_done, host_centroids())
+                on_progress(progress._replace(counts=counts.total(progress.counts, narrow=True)), env_done,
+                            host_centroids())
     return progress
 
 
@@ -549,7 +550,8 @@ def run(
       on_progress: called as ``on_progress(progress, env_done, prototypes)`` whenever the
         exploration's counts are complete up to ``progress`` (at the end of each
         environment and every ``progress_every`` chunks), e.g. to write checkpoints;
-        ``progress.counts`` is then the (Q, S, S) int64 totals, or for a streamed run the
+        ``progress.counts`` is then the (Q, S, S) integer totals (int32 while they fit, else
+        int64; an array of its own), or for a streamed run the
         :class:`~sensorimotor_jax.streaming.SpoolState` of its spool in ``options.work_dir``.
       progress_every: chunks between those calls within an environment (None: only at
         the end of each environment).

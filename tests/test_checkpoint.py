@@ -168,6 +168,30 @@ def test_background_writer_leaves_the_last_checkpoint(tmp_path, rng):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_the_writers_reused_buffer_never_changes_a_write_in_flight(tmp_path, rng, monkeypatch):
+    """Each save copies the totals into one buffer, kept between saves: the next save waits for the
+    write before copying, so every write holds its own totals, whatever their dtype."""
+    import sensorimotor_jax.checkpoint as checkpoint
+
+    written, write = [], checkpoint.atomic_savez
+
+    def slow(path, arrays):
+        time.sleep(0.3)  # the next save() comes while this one is still being written
+        written.append(arrays["counts"].copy())
+        write(path, arrays)
+
+    monkeypatch.setattr(checkpoint, "atomic_savez", slow)
+    totals = [_totals(rng, 40 + 10 * i) for i in range(4)]
+    with CheckpointWriter(tmp_path, {"seed": 1}, N_STATES) as writer:
+        for i, (total, n) in enumerate(totals):
+            counts = total.astype(np.int32) if i % 2 else total  # int32 (narrow) and int64 totals
+            writer.save(Progress(0, i, counts, n // 3, 2 * n), ())
+    assert len(written) == len(totals)
+    for got, (total, _) in zip(written, totals, strict=True):
+        np.testing.assert_array_equal(got, total)
+    np.testing.assert_array_equal(load_checkpoint(tmp_path, {"seed": 1})[0].counts, totals[-1][0])
+
+
 def test_background_writer_raises_a_failed_write(tmp_path, rng):
     writer = CheckpointWriter(tmp_path / "missing" / "dir", {"seed": 1}, N_STATES)
     writer.save(_progress(0, 0, *_totals(rng, 9)), ())

@@ -380,6 +380,34 @@ def test_carry_prevents_int32_overflow(backend, rng):
     assert c.total(state)[0, 1, 1] == 8 * 2**30 + 70
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_narrow_totals_are_the_totals_in_int32_while_they_fit(backend, rng):
+    """total(narrow=True): the int64 totals' values, int32 while every high word is zero, int64 after a
+    carry into them; always an array of its own (counting on does not change it, nor it the state)."""
+    n_states, q = (3, 4), 2
+    c = counter(n_states, q, backend=backend)
+    state = c.init()
+    for big in (0, 5 * 2**30):
+        base = np.zeros((q, 7, 7), np.int64)
+        base[1, 0, 3] = big
+        state = c.restore(base)
+        pre = rng.integers(0, n_states, (300, 2)).astype(np.int32)
+        post = rng.integers(0, n_states, (300, 2)).astype(np.int32)
+        motor = rng.integers(0, q, 300).astype(np.int32)
+        state = c.update(state, pre, post, motor)
+        wide, narrow = c.total(state), c.total(state, narrow=True)
+        assert wide.dtype == np.int64 and narrow.dtype == (np.int64 if big else np.int32)
+        np.testing.assert_array_equal(narrow, base + ref_counts_bincount(pre, post, motor, n_states, q))
+        kept = narrow.copy()
+        narrow[:] = -1
+        np.testing.assert_array_equal(c.total(state), wide)
+        state = c.update(state, pre, post, motor)
+        np.testing.assert_array_equal(narrow, -1)
+        assert not np.shares_memory(c.total(state, narrow=True), np.asarray(state.low))
+        np.testing.assert_array_equal(c.total(state, narrow=True) - kept, ref_counts_bincount(pre, post, motor,
+                                                                                               n_states, q))
+
+
 def test_counts_state_fields():
     c = counter([3, 2], 2, backend="scatter")
     assert isinstance(c, Counter) and isinstance(c, ScatterCounter)
