@@ -325,8 +325,11 @@ def figure_jobs(result: RunResult, cfg: DictConfig, out_dir: Path, *, portable: 
         return module, function, (data, out_dir / f"{name}.png"), kwargs
 
     tables = portable and count_table(result.counts).in_memory
+    if tables:  # int32 while the counts fit: half the bytes to pickle and send
+        counts = np.asarray(result.counts)
+        counts = counts.astype(np.int32) if counts.max(initial=0) <= np.iinfo(np.int32).max else counts
     data = figure_data(result.config, saccades=result.saccades, sensor=result.sensor, prototypes=result.prototypes,
-                       counts=result.counts, mutual_information=result.mutual_information) if tables else result
+                       counts=counts, mutual_information=result.mutual_information) if tables else result
     jobs = [("fig3", job("sensorimotor_jax.plots", "plot_fig3", "fig3", data, title=figure_title(cfg)), tables),
             ("fig4", job("sensorimotor_jax.plots", "plot_fig4", "fig4", data), tables)]
     if result.grounding is not None:
@@ -458,9 +461,12 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
+    # The slow programs load (or compile) on threads from here on, beside the painting and the checks
+    # below; a run that may resume (a checkpoint is there) does not load K-means, which it may not need.
+    warm = warmup(config, options, fit_prototypes=not (out_dir / CHECKPOINT_NAME).is_file())
     # The images too: the same science may explore other images (a generator's files or code changed).
     images = explored_environments(config, jax.random.key(seed))
-    check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
+    check_views(config, images)
     fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images.digest()}
     if write:
         _remove_temporary_files(out_dir)
@@ -483,7 +489,6 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
     with early if early is not None else FigureWorker(drawers) if figures and write and drawers else \
             contextlib.nullcontext() as worker:
-        warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
         # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
         saving = every >= 0 and write
@@ -491,8 +496,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
             result = run(config, jax.random.key(seed), options=options, resume=resume, prototypes=prototypes,
                          on_progress=(lambda p, _done, protos: writer.save(p, protos)) if saving else None,
                          progress_every=every if every > 0 else None, progress_bar=progress_bar if write else False,
-                         warm=warm, checked=checked,
-                         )
+                         warm=warm, checked=checked)
         del images  # alive until here: the run explored these (Generated.environments paints them once)
         payload = save_results(result, cfg, out_dir, figures=figures, t_start=t_start, write=write, worker=worker)
     del result  # its counts' lock on the work dir goes with it
