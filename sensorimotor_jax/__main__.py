@@ -5,22 +5,11 @@ import sys
 import threading
 
 from sensorimotor_jax import figure_worker
+from sensorimotor_jax.app import finished_single_run, forks_figure_process, main
 
-# Flags after which Hydra runs no single job here (a sweep, a config print, help).
-NOT_A_SINGLE_RUN = frozenset({"-m", "--multirun", "-c", "--cfg", "-h", "--help", "--hydra-help", "-i", "--info",
-                              "-sc", "--shell-completion", "hydra.mode=MULTIRUN"})
-
-
-def is_single_run(argv: list[str]) -> bool:
-    """Whether the command line ``argv`` (without the program) runs one job in this process."""
-    return not NOT_A_SINGLE_RUN.intersection(a.split("=", 1)[0] if a.startswith("-") else a for a in argv)
-
-
-if __name__ == "__main__" and is_single_run(sys.argv[1:]) and "run.figures=false" not in sys.argv:
-    # Before Hydra, JAX's runtime or any thread: the figures' process (run.figure_processes=auto).
+if __name__ == "__main__" and forks_figure_process(sys.argv[1:]):
+    # Before JAX's runtime or any thread starts: the figures' process (run.figure_processes=auto).
     figure_worker.fork_early()
-
-from sensorimotor_jax.app import finished_single_run, main  # noqa: E402
 
 if __name__ == "__main__":
     try:

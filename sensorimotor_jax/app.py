@@ -316,6 +316,18 @@ def figure_processes(cfg: DictConfig) -> int | None:
     return _int(cfg, "run.figure_processes", 0, MAX_FIGURE_PROCESSES)
 
 
+# Flags after which Hydra runs no single job here (a sweep, a config print, help).
+NOT_A_SINGLE_RUN = frozenset({"-m", "--multirun", "-c", "--cfg", "-h", "--help", "--hydra-help", "-i", "--info",
+                              "-sc", "--shell-completion", "hydra.mode=MULTIRUN"})
+
+
+def forks_figure_process(argv: list[str]) -> bool:
+    """Whether ``python -m sensorimotor_jax`` with the command line ``argv`` (without the program)
+    forks its figure process first thing: a single run in this process, with figures."""
+    single = not NOT_A_SINGLE_RUN.intersection(a.split("=", 1)[0] if a.startswith("-") else a for a in argv)
+    return single and "run.figures=false" not in argv
+
+
 def figure_jobs(result: RunResult, cfg: DictConfig, out_dir: Path, *, portable: bool) -> list[tuple[str, tuple, bool]]:
     """The app's figures of ``result`` as ``(name, job, portable)``, Fig. 3 (the largest) first;
     ``job`` is a :func:`~sensorimotor_jax.figure_worker.draw` job. With ``portable``, a job that

@@ -11,12 +11,12 @@ Ctrl-C), and a process whose parent died ends by itself.
 
 Two ways to start them:
 
-- ``spawn`` (``run.figure_processes=N``): fresh interpreters, each re-importing the app, JAX
+- ``spawn`` (the app's N processes): fresh interpreters, each re-importing the app, JAX
   and Hydra (about 1.5 s of CPU each: on 2 cores more than their overlap saves).
 - :func:`fork_early`: one process forked by the app's entry point before JAX's runtime or
   any thread has started (``fork`` is unsafe after). It already holds the library's modules
   and imports only matplotlib, on the core that the run's start-up leaves idle. The app's
-  default (``run.figure_processes=auto``) on Linux with 2 or more cores.
+  default (``auto``) on Linux with 2 or more cores.
 
 matplotlib holds the GIL while it draws, so a thread would not overlap the stages; a
 process does, on the other core.

@@ -282,9 +282,9 @@ class Spool:
             start += n_per[k]
         return SpoolState(rows, total)
 
-    def total(self, state: SpoolState) -> SpoolState:
-        """What a checkpoint records (the counterpart of ``Counter.total``): the state itself,
-        as host arrays; the transitions are in the files."""
+    def total(self, state: SpoolState, *, narrow: bool = False) -> SpoolState:
+        """What a checkpoint records (the counterpart of ``Counter.total``; ``narrow`` changes
+        nothing): the state itself, as host arrays; the transitions are in the files."""
         return SpoolState(np.array(state.rows, np.int64), np.array(state.weight, np.int64))
 
     def restore(self, saved: SpoolState) -> SpoolState:

@@ -25,7 +25,6 @@ from matplotlib.image import imread  # noqa: E402
 from test_plots import LAYOUT, _synthetic_result  # noqa: E402
 
 from sensorimotor_jax import app, figure_worker, plots  # noqa: E402
-from sensorimotor_jax.__main__ import is_single_run  # noqa: E402
 from sensorimotor_jax.figure_worker import FigureWorker, figure_data  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -243,8 +242,9 @@ def test_a_figure_process_ends_when_its_parent_is_killed(start):
     (["-m", "seed=0,1"], False), (["--multirun"], False), (["--cfg", "job"], False), (["--cfg=job"], False),
     (["--help"], False), (["hydra.mode=MULTIRUN", "seed=0,1"], False), (["--info", "config"], False),
 ])
-def test_the_entry_point_forks_only_for_a_single_run(argv, single):
-    assert is_single_run(argv) is single
+def test_the_entry_point_forks_only_for_a_single_run_with_figures(argv, single):
+    assert app.forks_figure_process(argv) is single
+    assert not app.forks_figure_process([*argv, "run.figures=false"])
 
 
 @pytest.mark.integration

@@ -87,7 +87,8 @@ def test_on_progress_gets_the_totals_and_resuming_from_them_gives_the_same_count
         (2, 0, True)]
     s = TINY.total_states
     for i, (p, _, protos) in enumerate(reports):
-        assert isinstance(p.counts, np.ndarray) and p.counts.dtype == np.int64 and p.counts.shape == (8, s, s)
+        # int32 while the totals fit (all of them here), an array of its own
+        assert isinstance(p.counts, np.ndarray) and p.counts.dtype == np.int32 and p.counts.shape == (8, s, s)
         assert p.counts.sum() == 2000 * (i + 1) * TINY.n_rf**2 and p.n_views == 2 * 2000 * (i + 1)
         for a, b in zip(protos, tiny_result.prototypes, strict=True):
             np.testing.assert_array_equal(a, b)
