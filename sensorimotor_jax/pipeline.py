@@ -509,6 +509,13 @@ def _maps(layout: RetinaLayout, stats: BlockStatistics, stay: np.ndarray, graph,
     return structure, continuity_map(stay, layout.rf_n_states)
 
 
+def _timed_search(*args) -> tuple[SearchTrials, float]:
+    """(:func:`_search` of ``args``, its seconds)."""
+    t0 = time.perf_counter()
+    trials = _search(*args)
+    return trials, time.perf_counter() - t0
+
+
 def _search(config: ExperimentConfig, keys: Keys, setup: Setup, centroids, mi, counts) -> SearchTrials:
     layout = config.layout
     search_env = np.asarray(as_world(config.environment).search_image(keys.search_env))
@@ -647,8 +654,14 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     stage_done = on_stage or (lambda name, outputs: None)
     stage_done("information", {"saccades": setup.saccades, "sensor": setup.sensor, "prototypes": host_centroids(),
                                "counts": info.counts, "mutual_information": info.mutual_information})
-    with timed("search"):
-        trials = _search(config, keys, setup, centroids, info.mutual_information, info.counts)
+    # The search needs none of the grounding: it runs on a thread beside it (its programs, XLA's,
+    # release the GIL), unless each stage's own peak memory is measured (the stages then take turns).
+    search = (config, keys, setup, centroids, info.mutual_information, info.counts)
+    if options.stage_peaks:
+        with timed("search"):
+            trials = _search(*search)
+    else:
+        searched = _in_background(_timed_search, *search)
     with timed("grounding"):
         matches = feature_matches(info.counts, host_centroids(), setup.sensor, layout, setup.saccades)
         stage_done("feature_matches", {"feature_matches": matches})
@@ -657,6 +670,8 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
         coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
         structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
     stage_done("grounding", {"structure_map": structure, "continuity_map": continuity})
+    if not options.stage_peaks:
+        trials, timed.timings["search"] = searched.result()
 
     metrics = run_metrics(
         layout, setup.saccades, mutual_information=info.mutual_information, coupling=coupling, search=trials,
