@@ -244,6 +244,21 @@ class StageTimer:
         release_free_memory()
 
 
+    def beside(self, name: str, seconds: float, within: str) -> None:
+        """Record a stage that ran on a thread beside stage ``within`` and ended inside it:
+        its ``seconds``, and ``within``'s peaks (read when both had ended: never below its
+        own), placed just before ``within`` so that the records stay in the stages' order."""
+        def insert(record: dict, value) -> dict:
+            items = list(record.items())
+            at = [k for k, _ in items].index(within)
+            return dict(items[:at] + [(name, value)] + items[at:])
+
+        self.timings = insert(self.timings, seconds)
+        self.peak_rss_mib = insert(self.peak_rss_mib, self.peak_rss_mib[within])
+        if self.stage_peak_rss_mib is not None:
+            self.stage_peak_rss_mib = insert(self.stage_peak_rss_mib, self.stage_peak_rss_mib[within])
+
+
 def release_free_memory() -> None:
     """Hand the heap's free pages back to the OS (glibc's ``malloc_trim``; nothing elsewhere).
 

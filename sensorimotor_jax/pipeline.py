@@ -657,6 +657,7 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
     # The search needs none of the grounding: it runs on a thread beside it (its programs, XLA's,
     # release the GIL), unless each stage's own peak memory is measured (the stages then take turns).
     search = (config, keys, setup, centroids, info.mutual_information, info.counts)
+    searched = None
     if options.stage_peaks:
         with timed("search"):
             trials = _search(*search)
@@ -669,9 +670,11 @@ def _run(config, keys, mesh, slab, work_dir, options, resume, prototypes, on_pro
         stay = stay_counts.result()
         coupling = coupling_metrics(info.statistics, layout, setup.saccades, slab=slab)
         structure, continuity = _maps(layout, info.statistics, stay, coupling["coupling_graph"], slab)
+        if searched is not None:
+            trials, search_seconds = searched.result()  # done long before, as a rule
+    if searched is not None:
+        timed.beside("search", search_seconds, within="grounding")
     stage_done("grounding", {"structure_map": structure, "continuity_map": continuity})
-    if not options.stage_peaks:
-        trials, timed.timings["search"] = searched.result()
 
     metrics = run_metrics(
         layout, setup.saccades, mutual_information=info.mutual_information, coupling=coupling, search=trials,

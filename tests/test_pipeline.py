@@ -57,6 +57,21 @@ def test_same_seed_same_results(tiny_result):
     assert again.metrics == tiny_result.metrics
 
 
+def test_the_search_beside_the_grounding_gives_the_sequential_results(tiny_result):
+    """The search runs on a thread beside the grounding, or before it when each stage's peak is
+    measured: the same trials and metrics, and the timings in the stages' order either way."""
+    from sensorimotor_jax.pipeline import RunOptions
+
+    in_turn = run(tiny_config(), jax.random.key(0), progress_bar=False, options=RunOptions(stage_peaks=True))
+    for field in tiny_result.search._fields:
+        np.testing.assert_array_equal(getattr(in_turn.search, field), getattr(tiny_result.search, field))
+    assert in_turn.metrics == tiny_result.metrics
+    stages = ["environments", "kmeans", "exploration", "information", "search", "grounding"]
+    for result in (tiny_result, in_turn):
+        assert [k for k in result.timings if not k.startswith("warmup_")] == stages
+        assert list(result.peak_rss_mib) == stages
+
+
 def test_chunking_does_not_change_counts(tiny_result):
     # Keys are per saccade, so another chunk size (with a ragged last chunk) draws the same saccades.
     other = run(tiny_config(chunk_size=1500), jax.random.key(0), prototypes=tiny_result.prototypes,

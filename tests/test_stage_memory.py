@@ -32,6 +32,18 @@ def test_stage_peak_is_the_stages_own_and_peak_so_far_never_falls():
     assert memory.StageTimer().stage_peak_rss_mib is None  # off by default: the kernel's mark is left alone
 
 
+def test_a_stage_beside_another_takes_its_peaks_and_its_place():
+    timed = memory.StageTimer(stage_peaks=True)
+    for name in ("a", "b", "c"):
+        with timed(name):
+            pass
+    timed.beside("s", 0.25, within="b")
+    assert list(timed.timings) == list(timed.peak_rss_mib) == list(timed.stage_peak_rss_mib) == ["a", "s", "b", "c"]
+    assert timed.timings["s"] == 0.25
+    assert timed.peak_rss_mib["s"] == timed.peak_rss_mib["b"]
+    assert timed.stage_peak_rss_mib["s"] == timed.stage_peak_rss_mib["b"]
+
+
 # The measured run, in a child process: once to compile its programs, then again, measured from
 # its start. MALLOC_MMAP_THRESHOLD_ fixes glibc's mmap threshold, so that a freed large array goes
 # back to the OS at once: otherwise the heap keeps what the first run freed and the second reuses
