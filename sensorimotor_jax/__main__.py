@@ -5,11 +5,13 @@ import sys
 import threading
 
 from sensorimotor_jax import figure_worker
-from sensorimotor_jax.app import finished_single_run, forks_figure_process, main
+from sensorimotor_jax.app import finished_single_run, forks_figure_process, import_ahead, is_single_run, main
 
 if __name__ == "__main__" and forks_figure_process(sys.argv[1:]):
     # Before JAX's runtime or any thread starts: the figures' process (run.figure_processes=auto).
     figure_worker.fork_early()
+if __name__ == "__main__" and is_single_run(sys.argv[1:]):
+    import_ahead()  # beside Hydra's start-up
 
 if __name__ == "__main__":
     try:

@@ -321,11 +321,25 @@ NOT_A_SINGLE_RUN = frozenset({"-m", "--multirun", "-c", "--cfg", "-h", "--help",
                               "-sc", "--shell-completion", "hydra.mode=MULTIRUN"})
 
 
-def forks_figure_process(argv: list[str]) -> bool:
+def is_single_run(argv: list[str]) -> bool:
     """Whether ``python -m sensorimotor_jax`` with the command line ``argv`` (without the program)
-    forks its figure process first thing: a single run in this process, with figures."""
-    single = not NOT_A_SINGLE_RUN.intersection(a.split("=", 1)[0] if a.startswith("-") else a for a in argv)
-    return single and "run.figures=false" not in argv
+    runs one job in this process."""
+    return not NOT_A_SINGLE_RUN.intersection(a.split("=", 1)[0] if a.startswith("-") else a for a in argv)
+
+
+def forks_figure_process(argv: list[str]) -> bool:
+    """Whether ``python -m sensorimotor_jax`` with the command line ``argv`` forks its figure
+    process first thing: a single run in this process, with figures."""
+    return is_single_run(argv) and "run.figures=false" not in argv
+
+
+def import_ahead() -> threading.Thread:
+    """Start importing, on a thread, what a run would otherwise import on its main thread at its
+    first JAX program read from the program cache: ``scipy.linalg`` (about 0.2 s), which JAX's
+    CPU LAPACK set-up imports. Returns the thread (not a daemon: see :func:`_fail`)."""
+    thread = threading.Thread(target=importlib.import_module, args=("scipy.linalg",), name="import-ahead")
+    thread.start()
+    return thread
 
 
 def figure_jobs(result: RunResult, cfg: DictConfig, out_dir: Path, *, portable: bool) -> list[tuple[str, tuple, bool]]:

@@ -243,8 +243,23 @@ def test_a_figure_process_ends_when_its_parent_is_killed(start):
     (["--help"], False), (["hydra.mode=MULTIRUN", "seed=0,1"], False), (["--info", "config"], False),
 ])
 def test_the_entry_point_forks_only_for_a_single_run_with_figures(argv, single):
-    assert app.forks_figure_process(argv) is single
+    assert app.is_single_run(argv) is single and app.forks_figure_process(argv) is single
     assert not app.forks_figure_process([*argv, "run.figures=false"])
+    assert app.is_single_run([*argv, "run.figures=false"]) is single
+
+
+def test_import_ahead_imports_what_the_first_program_would_in_a_fresh_process():
+    proc = _python("""
+        import sys
+        from sensorimotor_jax.app import import_ahead
+        assert "scipy.linalg" not in sys.modules
+        thread = import_ahead()
+        assert thread.name == "import-ahead" and not thread.daemon
+        thread.join()
+        assert "scipy.linalg" in sys.modules
+        """)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
 
 
 @pytest.mark.integration
