@@ -488,7 +488,8 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
     # The slow programs load (or compile) on threads from here on, beside the painting and the checks
-    # below; a run that may resume (a checkpoint is there) does not load K-means, which it may not need.
+    # below (a run they refuse prints its error at once and exits when those threads end); a run that
+    # may resume (a checkpoint is there) does not load K-means, which it may not need.
     warm = warmup(config, options, fit_prototypes=not (out_dir / CHECKPOINT_NAME).is_file())
     # The images too: the same science may explore other images (a generator's files or code changed).
     images = explored_environments(config, jax.random.key(seed))
