@@ -487,13 +487,9 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
     progress_bar = _auto_bool(_value(cfg, "run.progress_bar"), "run.progress_bar")
     write = distributed.is_writer()
     out_dir.mkdir(parents=True, exist_ok=True)
-    # The slow programs load (or compile) on threads from here on, beside the painting and the checks
-    # below (a run they refuse prints its error at once and exits when those threads end); a run that
-    # may resume (a checkpoint is there) does not load K-means, which it may not need.
-    warm = warmup(config, options, fit_prototypes=not (out_dir / CHECKPOINT_NAME).is_file())
     # The images too: the same science may explore other images (a generator's files or code changed).
     images = explored_environments(config, jax.random.key(seed))
-    check_views(config, images)
+    check_views(config, images)  # before the warm-up: a refused run does not wait for its compiles
     fingerprint = {**science_fingerprint(cfg), IMAGES_KEY: images.digest()}
     if write:
         _remove_temporary_files(out_dir)
@@ -516,6 +512,7 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
     with early if early is not None else FigureWorker(drawers) if figures and write and drawers else \
             contextlib.nullcontext() as worker:
+        warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
         # Every process flushes its counts at the same chunks (progress_every): the collectives must match.
         saving = every >= 0 and write
