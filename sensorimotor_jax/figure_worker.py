@@ -200,7 +200,7 @@ class FigureWorker:
         process that died (killed, out of memory) are drawn here, with a warning.
 
         Raises:
-          a figure's own error (e.g. a ValueError), re-raised.
+          Exception: a figure's own error, re-raised as it is (e.g. a ValueError).
         """
         futures = None
         try:
