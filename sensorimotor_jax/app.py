@@ -510,8 +510,13 @@ def _run_in(cfg: DictConfig, out_dir: Path, t_start: float, config: ExperimentCo
         early = None
     if figures and write:
         threading.Thread(target=importlib.import_module, args=("sensorimotor_jax.plots",), name="import-plots").start()
-    with early if early is not None else FigureWorker(drawers) if figures and write and drawers else \
-            contextlib.nullcontext() as worker:
+    if early is not None:
+        drawing = early
+    elif figures and write and drawers:
+        drawing = FigureWorker(drawers)
+    else:
+        drawing = contextlib.nullcontext()
+    with drawing as worker:
         warm = warmup(config, options, fit_prototypes=prototypes is None)
         writer = CheckpointWriter(out_dir, fingerprint, config.layout.rf_n_states)
         # Every process flushes its counts at the same chunks (progress_every): the collectives must match.

@@ -643,10 +643,11 @@ class Counter:
         int32 while every high word is zero (the low words then hold the totals: a copy of
         them, half the memory and no int64 temporaries; e.g. for a checkpoint)."""
         high = host_array(state.high)
-        if narrow and not high.any():
+        carried = bool(high.any())  # zero until the first carry: no int64 temporaries then
+        if narrow and not carried:
             return np.array(host_array(state.low), np.int32)
         total = host_array(state.low).astype(np.int64)
-        if high.any():  # zero until the first carry: no int64 temporaries then
+        if carried:
             total += high.astype(np.int64) << _CARRY_BITS
         return total
 

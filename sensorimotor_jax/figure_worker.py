@@ -108,7 +108,6 @@ def _warm() -> None:
     PNG writer), before their data arrive."""
     importlib.import_module("sensorimotor_jax.plots")
     importlib.import_module("sensorimotor_jax.feature_plots")
-    import numpy as np
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(2, 1), dpi=50, layout="constrained")

@@ -243,7 +243,6 @@ class StageTimer:
         self.peak_rss_mib[name] = peak_rss_mib()  # read after: never below the stage's own
         release_free_memory()
 
-
     def beside(self, name: str, seconds: float, within: str) -> None:
         """Record a stage that ran on a thread beside stage ``within`` and ended inside it:
         its ``seconds``, and ``within``'s peaks (read when both had ended: never below its
